@@ -1,0 +1,59 @@
+"""Write a benchmark's section of ``benchmarks/RESULTS.md``, with the provenance of its numbers.
+
+Each benchmark script owns one section, delimited by ``<!-- BEGIN name -->`` / ``<!-- END name -->``
+markers, and rewrites only that section (atomically: temp file + rename), so numbers in
+RESULTS.md always come from a script run and carry the commit, date, machine and command.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+_HEADER = "# Benchmark results\n\nEvery section below is written by the script it names; do not edit numbers by hand.\n"
+
+
+def provenance() -> str:
+    """Commit, date, machine and command of the current run, as a Markdown list."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True, text=True
+        ).stdout.strip()
+        if dirty:
+            commit += " (+ uncommitted changes)"
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    import torch
+
+    machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or platform.system()}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)"
+    command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
+    date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"
+
+
+def update_section(name: str, title: str, body: str) -> None:
+    """Replace (or append) section ``name`` of RESULTS.md with ``title`` + provenance + ``body``."""
+    begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
+    block = f"{begin}\n## {title}\n\n{provenance()}\n{body.rstrip()}\n{end}"
+    text = RESULTS.read_text() if RESULTS.exists() else _HEADER
+    if begin in text and end in text:
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        text = head + block + tail
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    fd, tmp = tempfile.mkstemp(dir=RESULTS.parent, prefix=".RESULTS.", suffix=".md")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, RESULTS)
