@@ -1,0 +1,8 @@
+# @package _global_
+# Direct navigation as the authors' code runs it: MOVE only accelerates (c clipped to [0, 1]) and
+# the published evaluation used a 200-step horizon.
+defaults:
+  - direct
+env:
+  negative_acceleration: false
+  eval_max_steps: 200

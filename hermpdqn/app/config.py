@@ -1,0 +1,320 @@
+"""Structured configuration of a training run (Hydra dataclass schemas).
+
+The schema is registered in Hydra's ConfigStore as ``train_schema`` and used as the first entry
+of ``conf/config.yaml``'s defaults list, so Hydra rejects misspelt keys and wrongly typed values
+(with the key's full name) while composing, before anything is built. Range checks that a type
+cannot express (a negative learning rate, batch size 0, capacity below the batch size, ε outside
+[0, 1], ...) live in ``__post_init__`` and run in :func:`validate`, which the training app calls
+right after composition; each raises :class:`ConfigError` naming the key and what is allowed.
+
+The YAML presets under ``conf/`` fill these schemas: ``conf/env/*.yaml`` carries each task's
+hyper-parameters (paper §5 and the original code), ``conf/algo/*.yaml`` what distinguishes
+HER-MPDQN, HER-PDQN, MP-DQN and P-DQN.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import DictConfig, OmegaConf
+
+ENV_NAMES = ("direct", "relay")
+HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
+PARAM_BOUNDS = ("invert_gradients", "tanh")
+LOSS_FUNCTIONS = ("mse", "huber")
+PARAM_NOISES = ("none", "gaussian", "ou")
+LOGGER_BACKENDS = ("wandb", "none")
+WANDB_MODES = ("offline", "online", "disabled")
+DEVICES = ("cpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A configuration value is out of its allowed range; the message names the key."""
+
+
+def _check(cond: bool, key: str, value: Any, allowed: str) -> None:
+    if not cond:
+        raise ConfigError(f"invalid config value {key}={value!r}: {allowed}")
+
+
+def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
+    _check(value in choices, key, value, f"allowed values are {', '.join(choices)}")
+
+
+@dataclass
+class EnvConfig:
+    """The navigation task (paper §3 and §5) and the options where paper and code disagree."""
+
+    name: str = "direct"
+    """Which task: direct or relay."""
+    max_steps: int = 100
+    """Training horizon in steps (paper: 100)."""
+    eval_max_steps: int = 100
+    """Horizon of the greedy evaluation (paper text: 100; the published numbers used 200)."""
+    out_of_bounds_terminates: bool = True
+    """End the episode when the UAV leaves the [-1, 1]² arena (paper; the original relay code has no boundary)."""
+    negative_acceleration: bool = True
+    """MOVE's parameter c ∈ [-1, 1] accelerates by 0.5·c (paper); False clips c to [0, 1] as the original direct code."""
+    catch_far_hovers: bool = False
+    """Relay: a CATCH far from the supply hovers (original code) instead of advancing one step (paper)."""
+    goal_switching: bool = True
+    """Relay: the goal-switching mechanism (paper §4.2); set per algorithm by conf/algo."""
+
+
+@dataclass
+class AgentConfig:
+    """The networks: goal features, actor-parameter network π_θx, Q-network Q_θQ (paper Fig. 4)."""
+
+    qnet: dict[str, Any] = field(default_factory=lambda: {"_target_": "hermpdqn.modules.MultiPassQNet"})
+    """Q-network class by ``_target_`` (MultiPassQNet for MP-DQN, SinglePassQNet for P-DQN, or your own)."""
+    actor: dict[str, Any] = field(default_factory=lambda: {"_target_": "hermpdqn.modules.ActorParamNet"})
+    """Actor-parameter network class by ``_target_``."""
+    hidden_sizes: list[int] = field(default_factory=lambda: [128, 64])
+    """Hidden layer sizes of both networks (paper: (128, 64) direct, (256, 128, 64) relay)."""
+    param_bounds: str = "invert_gradients"
+    """How the actor keeps parameters in [-1, 1]: invert_gradients (original) or tanh."""
+
+    def __post_init__(self) -> None:
+        _check(
+            len(self.hidden_sizes) > 0 and all(h > 0 for h in self.hidden_sizes),
+            "agent.hidden_sizes",
+            self.hidden_sizes,
+            "must be a non-empty list of positive layer sizes",
+        )
+        _check_choice("agent.param_bounds", self.param_bounds, PARAM_BOUNDS)
+
+
+@dataclass
+class LossConfig:
+    """The P-DQN-family loss (paper eqs. 13-15), chosen by ``_target_``."""
+
+    _target_: str = "hermpdqn.objectives.PDQNLoss"
+    gamma: float = 0.99
+    """Discount factor γ."""
+    loss_function: str = "mse"
+    """Q regression loss: mse (paper eq. 13) or huber."""
+    clamp_target: bool = True
+    """Clamp the TD target to [-1/(1-γ), 0], the range of returns under the sparse reward."""
+
+    def __post_init__(self) -> None:
+        _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma, "must be in [0, 1)")
+        _check_choice("loss.loss_function", self.loss_function, LOSS_FUNCTIONS)
+
+
+@dataclass
+class OptimConfig:
+    """Optimisers and the update schedule (Algorithm 1)."""
+
+    lr_qvalue: float = 1e-2
+    """Adam learning rate of the Q-network α_θQ."""
+    lr_actor: float = 1e-3
+    """Adam learning rate of the actor-parameter network α_θx."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip of both networks (<= 0 disables)."""
+    tau: float = 0.001
+    """Soft target-update rate τ after every gradient step."""
+    batch_size: int = 128
+    """Minibatch size B."""
+    updates_per_episode: int = 40
+    """U: gradient steps after each completed episode (used when updates_from_length is false)."""
+    updates_from_length: bool = False
+    """Relay rule: U = floor(0.1·(T - 1)) + 1 for an episode of T steps."""
+    learning_starts: int = 128
+    """Stored transitions before the first update."""
+
+    def __post_init__(self) -> None:
+        for key in ("lr_qvalue", "lr_actor"):
+            value = getattr(self, key)
+            _check(value > 0 and math.isfinite(value), f"optim.{key}", value, "must be a positive number")
+        _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
+        _check(self.batch_size > 0, "optim.batch_size", self.batch_size, "must be a positive integer")
+        _check(
+            self.updates_per_episode >= 0,
+            "optim.updates_per_episode",
+            self.updates_per_episode,
+            "must be >= 0",
+        )
+        _check(self.learning_starts >= 0, "optim.learning_starts", self.learning_starts, "must be >= 0")
+
+
+@dataclass
+class ReplayConfig:
+    """The hindsight replay buffer (paper §4.2-4.3), chosen by ``_target_``."""
+
+    _target_: str = "hermpdqn.data.HindsightReplayBuffer"
+    capacity: int = 50_000
+    """Replay capacity R in transitions (paper: 50 000 direct, 150 000 relay)."""
+    strategy: str = "future"
+    """Hindsight goal strategy: future (paper), final, episode, or none (no relabelling)."""
+    k: int = 4
+    """Relabelled goals per real one: a sampled transition is relabelled with probability k/(k+1)."""
+
+    def __post_init__(self) -> None:
+        _check(self.capacity > 0, "replay.capacity", self.capacity, "must be a positive integer")
+        _check_choice("replay.strategy", self.strategy, HINDSIGHT_STRATEGIES)
+        _check(self.k >= 0, "replay.k", self.k, "must be >= 0")
+
+
+@dataclass
+class ExplorationConfig:
+    """ε-greedy with uniform random parameters, ε scheduled per episode (paper §5)."""
+
+    eps_initial: float = 0.05
+    """ε at episode 0."""
+    eps_final: float = 0.05
+    """ε after eps_decay_episodes episodes."""
+    eps_decay_episodes: int = 1
+    """Episodes of the linear decay from eps_initial to eps_final."""
+    param_noise: str = "none"
+    """Extra noise on the greedy parameters: none, gaussian or ou (Ornstein-Uhlenbeck)."""
+    noise_sigma: float = 0.1
+    """Scale of the parameter noise."""
+
+    def __post_init__(self) -> None:
+        for key in ("eps_initial", "eps_final"):
+            value = getattr(self, key)
+            _check(0.0 <= value <= 1.0, f"exploration.{key}", value, "must be in [0, 1]")
+        _check(
+            self.eps_decay_episodes >= 1,
+            "exploration.eps_decay_episodes",
+            self.eps_decay_episodes,
+            "must be >= 1",
+        )
+        _check_choice("exploration.param_noise", self.param_noise, PARAM_NOISES)
+        _check(self.noise_sigma >= 0, "exploration.noise_sigma", self.noise_sigma, "must be >= 0")
+
+
+@dataclass
+class EvalConfig:
+    """Greedy evaluation on fixed seeds (periodic during training, and the final protocol)."""
+
+    interval_episodes: int = 200
+    """Training episodes between periodic evaluations (0 disables them)."""
+    episodes: int = 100
+    """Episodes of each periodic evaluation (the final one uses top-level eval_episodes)."""
+    seed: int = 1_000_003
+    """Seed of the evaluation environments (fixed, independent of the training seed)."""
+    num_envs: int = 100
+    """Evaluation episodes run side by side."""
+
+    def __post_init__(self) -> None:
+        _check(self.interval_episodes >= 0, "eval.interval_episodes", self.interval_episodes, "must be >= 0")
+        _check(self.episodes > 0, "eval.episodes", self.episodes, "must be a positive integer")
+        _check(self.num_envs > 0, "eval.num_envs", self.num_envs, "must be a positive integer")
+
+
+@dataclass
+class LoggerConfig:
+    """Where metrics go besides the run directory's metrics.jsonl (always written)."""
+
+    backend: str = "wandb"
+    """wandb or none."""
+    mode: str = "offline"
+    """W&B mode: offline (default; upload later with `wandb sync`), online, or disabled."""
+    project: str = "hermpdqn"
+    """W&B project."""
+    group: str | None = None
+    """W&B group; defaults to the sweep directory's name so the runs of one sweep share a group."""
+    name: str | None = None
+    """W&B run name; defaults to algo-env-seed<seed>."""
+
+    def __post_init__(self) -> None:
+        _check_choice("logger.backend", self.backend, LOGGER_BACKENDS)
+        _check_choice("logger.mode", self.mode, WANDB_MODES)
+
+
+@dataclass
+class CheckpointConfig:
+    """Periodic checkpoints (networks, targets, optimisers, buffer, RNG states, counters)."""
+
+    interval_episodes: int = 500
+    """Training episodes between checkpoints (0: only the final one and on interruption)."""
+    keep_buffer: bool = True
+    """Include the replay buffer, so that a resumed run continues exactly."""
+
+    def __post_init__(self) -> None:
+        _check(
+            self.interval_episodes >= 0,
+            "checkpoint.interval_episodes",
+            self.interval_episodes,
+            "must be >= 0",
+        )
+
+
+@dataclass
+class TrainConfig:
+    """A whole training run. The top-level keys are the ones users override most."""
+
+    algo: str = "hermpdqn"
+    """Name of the algorithm preset (set by conf/algo; used for run names)."""
+    seed: int = 0
+    """Seed of everything random in training (networks, exploration, envs, replay sampling)."""
+    episodes: int = 2000
+    """Training budget in episodes (paper: 2000 direct, 30 000 relay)."""
+    eval_episodes: int = 1000
+    """Greedy episodes of the final evaluation (paper protocol: 1000)."""
+    num_envs: int = 1
+    """Training environments stepped side by side (1 reproduces the paper's sequential loop)."""
+    steps_per_batch: int = 1
+    """Steps of every environment per collector batch."""
+    device: str = "cpu"
+    """cpu or cuda."""
+    resume: str | None = None
+    """Checkpoint to resume from (a file, or a run directory holding checkpoints/last.pt)."""
+    progress: bool | None = None
+    """Progress bar: None shows it only on a terminal."""
+    env: EnvConfig = field(default_factory=EnvConfig)
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    replay: ReplayConfig = field(default_factory=ReplayConfig)
+    exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    logger: LoggerConfig = field(default_factory=LoggerConfig)
+    checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
+
+    def __post_init__(self) -> None:
+        _check(
+            isinstance(self.seed, int) and not isinstance(self.seed, bool),
+            "seed",
+            self.seed,
+            "must be an integer",
+        )
+        _check(self.episodes > 0, "episodes", self.episodes, "must be a positive integer")
+        _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes, "must be >= 0")
+        _check(self.num_envs > 0, "num_envs", self.num_envs, "must be a positive integer")
+        _check(self.steps_per_batch > 0, "steps_per_batch", self.steps_per_batch, "must be a positive integer")
+        _check_choice("device", self.device, DEVICES)
+        _check_choice("env.name", self.env.name, ENV_NAMES)
+        _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps, "must be a positive integer")
+        _check(
+            self.env.eval_max_steps > 0,
+            "env.eval_max_steps",
+            self.env.eval_max_steps,
+            "must be a positive integer",
+        )
+        _check(
+            self.replay.capacity >= self.optim.batch_size,
+            "replay.capacity",
+            self.replay.capacity,
+            f"must be at least optim.batch_size={self.optim.batch_size}",
+        )
+
+
+def register_configs() -> None:
+    """Register the schema in Hydra's ConfigStore (idempotent)."""
+    ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+
+
+def validate(cfg: DictConfig) -> TrainConfig:
+    """Run every range check of the schema on a composed config; raise ConfigError on a bad value."""
+    obj = OmegaConf.to_object(cfg)
+    if not isinstance(obj, TrainConfig):
+        raise ConfigError(
+            f"the composed config is a {type(obj).__name__}, not a TrainConfig: "
+            "conf/config.yaml must list train_schema first in its defaults"
+        )
+    return obj
