@@ -49,7 +49,9 @@ def save_checkpoint(payload: dict[str, Any], path: str | os.PathLike[str]) -> Pa
     return atomic_torch_save({"format": FORMAT, "format_version": FORMAT_VERSION, **payload}, path)
 
 
-def load_checkpoint(path: str | os.PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
+def load_checkpoint(
+    path: str | os.PathLike[str], map_location: str | torch.device = "cpu"
+) -> dict[str, Any]:
     """Load a checkpoint written by :func:`save_checkpoint` with ``weights_only=True``.
 
     Raises:
@@ -92,5 +94,7 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
         for candidate in (path / "checkpoints" / "last.pt", path / "last.pt"):
             if candidate.is_file():
                 return candidate
-        raise CheckpointError(f"run directory {str(path)!r} holds no checkpoints/last.pt to resume from")
+        raise CheckpointError(
+            f"run directory {str(path)!r} holds no checkpoints/last.pt to resume from"
+        )
     return path

@@ -68,9 +68,13 @@ class EnvConfig:
 class AgentConfig:
     """The networks: goal features, actor-parameter network π_θx, Q-network Q_θQ (paper Fig. 4)."""
 
-    qnet: dict[str, Any] = field(default_factory=lambda: {"_target_": "hermpdqn.modules.MultiPassQNet"})
+    qnet: dict[str, Any] = field(
+        default_factory=lambda: {"_target_": "hermpdqn.modules.MultiPassQNet"}
+    )
     """Q-network class by ``_target_`` (MultiPassQNet for MP-DQN, SinglePassQNet for P-DQN, or your own)."""
-    actor: dict[str, Any] = field(default_factory=lambda: {"_target_": "hermpdqn.modules.ActorParamNet"})
+    actor: dict[str, Any] = field(
+        default_factory=lambda: {"_target_": "hermpdqn.modules.ActorParamNet"}
+    )
     """Actor-parameter network class by ``_target_``."""
     hidden_sizes: list[int] = field(default_factory=lambda: [128, 64])
     """Hidden layer sizes of both networks (paper: (128, 64) direct, (256, 128, 64) relay)."""
@@ -128,16 +132,25 @@ class OptimConfig:
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
             value = getattr(self, key)
-            _check(value > 0 and math.isfinite(value), f"optim.{key}", value, "must be a positive number")
+            _check(
+                value > 0 and math.isfinite(value),
+                f"optim.{key}",
+                value,
+                "must be a positive number",
+            )
         _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
-        _check(self.batch_size > 0, "optim.batch_size", self.batch_size, "must be a positive integer")
+        _check(
+            self.batch_size > 0, "optim.batch_size", self.batch_size, "must be a positive integer"
+        )
         _check(
             self.updates_per_episode >= 0,
             "optim.updates_per_episode",
             self.updates_per_episode,
             "must be >= 0",
         )
-        _check(self.learning_starts >= 0, "optim.learning_starts", self.learning_starts, "must be >= 0")
+        _check(
+            self.learning_starts >= 0, "optim.learning_starts", self.learning_starts, "must be >= 0"
+        )
 
 
 @dataclass
@@ -201,7 +214,12 @@ class EvalConfig:
     """Evaluation episodes run side by side."""
 
     def __post_init__(self) -> None:
-        _check(self.interval_episodes >= 0, "eval.interval_episodes", self.interval_episodes, "must be >= 0")
+        _check(
+            self.interval_episodes >= 0,
+            "eval.interval_episodes",
+            self.interval_episodes,
+            "must be >= 0",
+        )
         _check(self.episodes > 0, "eval.episodes", self.episodes, "must be a positive integer")
         _check(self.num_envs > 0, "eval.num_envs", self.num_envs, "must be a positive integer")
 
@@ -286,10 +304,20 @@ class TrainConfig:
         _check(self.episodes > 0, "episodes", self.episodes, "must be a positive integer")
         _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes, "must be >= 0")
         _check(self.num_envs > 0, "num_envs", self.num_envs, "must be a positive integer")
-        _check(self.steps_per_batch > 0, "steps_per_batch", self.steps_per_batch, "must be a positive integer")
+        _check(
+            self.steps_per_batch > 0,
+            "steps_per_batch",
+            self.steps_per_batch,
+            "must be a positive integer",
+        )
         _check_choice("device", self.device, DEVICES)
         _check_choice("env.name", self.env.name, ENV_NAMES)
-        _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps, "must be a positive integer")
+        _check(
+            self.env.max_steps > 0,
+            "env.max_steps",
+            self.env.max_steps,
+            "must be a positive integer",
+        )
         _check(
             self.env.eval_max_steps > 0,
             "env.eval_max_steps",

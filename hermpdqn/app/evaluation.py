@@ -1,0 +1,124 @@
+"""Greedy evaluation on fixed seeds: the paper's protocol (1000 episodes, success rate eq. 18).
+
+Episodes run side by side in one batched environment seeded with a fixed evaluation seed, so
+every policy is scored on the same sequence of start states whatever the training seed. Each
+environment contributes its first episodes only up to the requested count; the rollout of a
+round stops once every environment has finished its episode.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+from hermpdqn import keys
+
+EVAL_KEYS = ("success_rate", "mean_reward", "mean_length", "episodes")
+
+
+@torch.no_grad()
+def evaluate_policy(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    make_env: Callable[[int], EnvBase],
+    *,
+    episodes: int,
+    seed: int,
+    num_envs: int = 100,
+    return_trajectories: int = 0,
+) -> dict[str, Any]:
+    """Run ``episodes`` greedy episodes; return success rate, mean reward and mean length.
+
+    Args:
+        policy: a module writing ``("action", "action_type")`` and ``("action", "action_params")``;
+            run under ``ExplorationType.DETERMINISTIC`` (no ε, no noise).
+        make_env: builds the evaluation env for a given ``num_envs``.
+        episodes: number of episodes (the paper: 1000).
+        seed: seed of the evaluation environments.
+        num_envs: episodes run side by side.
+        return_trajectories: also return the UAV (and supply) positions of the first few episodes,
+            for plots of trajectories (paper Fig. 7).
+
+    Returns:
+        ``{"success_rate", "mean_reward", "mean_length", "episodes"}`` and, if asked,
+        ``"trajectories"``: a list of dicts of position arrays.
+    """
+    if episodes <= 0:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    num_envs = min(num_envs, episodes)
+    env = make_env(num_envs)
+    env.set_seed(seed)
+    successes: list[torch.Tensor] = []
+    returns: list[torch.Tensor] = []
+    lengths: list[torch.Tensor] = []
+    trajectories: list[dict[str, Any]] = []
+    rounds = math.ceil(episodes / num_envs)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(rounds):
+            rollout = env.rollout(
+                max_steps=env.max_steps,
+                policy=policy,
+                break_when_any_done=False,
+                break_when_all_done=True,
+                auto_reset=True,
+            )
+            done = rollout["next", keys.DONE].squeeze(-1)  # [N, T]
+            # Steps at or before each env's first done belong to its first episode.
+            before = done.long().cumsum(-1) - done.long() == 0
+            reward = rollout["next", keys.REWARD].squeeze(-1)
+            success = rollout["next", keys.SUCCESS].squeeze(-1)
+            successes.append((success & before).any(-1))
+            returns.append((reward * before).sum(-1))
+            lengths.append(before.sum(-1))
+            if len(trajectories) < return_trajectories:
+                trajectories.extend(
+                    _trajectories(rollout, before, return_trajectories - len(trajectories))
+                )
+    success_t = torch.cat(successes)[:episodes].float()
+    result: dict[str, Any] = {
+        "success_rate": float(success_t.mean()),
+        "mean_reward": float(torch.cat(returns)[:episodes].mean()),
+        "mean_length": float(torch.cat(lengths)[:episodes].float().mean()),
+        "episodes": int(episodes),
+    }
+    if return_trajectories:
+        result["trajectories"] = trajectories
+    return result
+
+
+def _trajectories(rollout: TensorDictBase, before: torch.Tensor, n: int) -> list[dict[str, Any]]:
+    out = []
+    for i in range(min(n, rollout.shape[0])):
+        steps = int(before[i].sum())
+        pos = torch.cat(
+            [rollout[i, :1][keys.STATE_POSITION], rollout["next"][i, :steps][keys.STATE_POSITION]]
+        )
+        traj: dict[str, Any] = {
+            "position": pos.cpu().numpy(),
+            "heading": torch.cat(
+                [rollout[i, :1][keys.STATE_HEADING], rollout["next"][i, :steps][keys.STATE_HEADING]]
+            )
+            .squeeze(-1)
+            .cpu()
+            .numpy(),
+            "target": rollout[i, 0][keys.STATE_TARGET].cpu().numpy(),
+            "success": bool(rollout["next", keys.SUCCESS][i, :steps].any()),
+        }
+        if keys.STATE_SUPPLY in rollout.keys(include_nested=True):
+            traj["supply"] = (
+                torch.cat(
+                    [
+                        rollout[i, :1][keys.STATE_SUPPLY],
+                        rollout["next"][i, :steps][keys.STATE_SUPPLY],
+                    ]
+                )
+                .cpu()
+                .numpy()
+            )
+        out.append(traj)
+    return out

@@ -1,0 +1,79 @@
+"""``python -m hermpdqn.train``: the Hydra training application.
+
+Examples::
+
+    python -m hermpdqn.train                                   # HER-MPDQN, direct task, seed 0
+    python -m hermpdqn.train env=relay algo=hermpdqn seed=0..6 -m   # seven seeds, 0 to 6
+    python -m hermpdqn.train episodes=200 logger=none num_envs=8
+    python -m hermpdqn.train resume=outputs/hermpdqn-direct/seed0-20261212-101500
+
+``A..B`` (an inclusive integer range) is not Hydra grammar; :func:`expand_ranges` rewrites it
+to Hydra's ``range(A, B + 1)`` before Hydra parses the command line.
+"""
+
+from __future__ import annotations
+
+import re
+import sys
+
+import hydra
+from omegaconf import DictConfig
+
+from hermpdqn.app.config import register_configs
+
+_RANGE = re.compile(r"^(?P<key>[+~]?[\w./-]+)=(?P<lo>-?\d+)\.\.(?P<hi>-?\d+)$")
+
+
+def expand_ranges(argv: list[str]) -> list[str]:
+    """Rewrite every ``key=A..B`` override into Hydra's sweep ``key=range(A,B+1)`` (B inclusive)."""
+    out = []
+    for arg in argv:
+        m = _RANGE.match(arg)
+        if m is None:
+            out.append(arg)
+            continue
+        lo, hi = int(m["lo"]), int(m["hi"])
+        if hi < lo:
+            raise SystemExit(f"error: empty range in {arg!r}: {lo}..{hi} needs {hi} >= {lo}")
+        out.append(f"{m['key']}=range({lo},{hi + 1})")
+    return out
+
+
+register_configs()
+
+
+@hydra.main(version_base="1.3", config_path="conf", config_name="config")
+def main(cfg: DictConfig) -> float:
+    """Train one run (one job of a multirun) and return its final evaluation success rate."""
+    from hydra.core.hydra_config import HydraConfig
+
+    from hermpdqn.app.trainer import run_training
+
+    hc = HydraConfig.get()
+    result = run_training(cfg, run_dir=hc.runtime.output_dir, sweep_dir=_sweep_dir(hc))
+    final = result.final_eval
+    if final is not None:
+        print(
+            f"[{cfg.algo} {cfg.env.name} seed {cfg.seed}] final greedy evaluation over "
+            f"{final['episodes']} episodes: success rate {final['success_rate']:.3f}, "
+            f"mean reward {final['mean_reward']:.2f}, mean length {final['mean_length']:.1f}"
+        )
+    print(f"run directory: {result.run_dir}")
+    if result.wandb_dir:
+        print(
+            f"W&B offline files: {result.wandb_dir} (upload with `wandb sync {result.wandb_dir}`)"
+        )
+    return float("nan") if final is None else float(final["success_rate"])
+
+
+def _sweep_dir(hc: object) -> str | None:
+    from hydra.types import RunMode
+
+    if hc.mode == RunMode.MULTIRUN:  # type: ignore[attr-defined]
+        return str(hc.sweep.dir)  # type: ignore[attr-defined]
+    return None
+
+
+if __name__ == "__main__":
+    sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
+    main()

@@ -1,0 +1,114 @@
+"""Config schema: presets compose, bad values fail before training with a message naming the key."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException, MissingConfigException
+
+from hermpdqn.app.config import ConfigError, TrainConfig, register_configs, validate
+from hermpdqn.train import expand_ranges
+
+CONF = str(Path(__file__).resolve().parent.parent / "conf")
+register_configs()
+
+
+def _compose(*overrides: str) -> TrainConfig:
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        return validate(compose("config", overrides=list(overrides)))
+
+
+@pytest.mark.parametrize("env", ["direct", "relay", "direct_original", "relay_original"])
+@pytest.mark.parametrize("algo", ["hermpdqn", "herpdqn", "mpdqn", "pdqn"])
+def test_every_env_algo_pair_composes(env: str, algo: str) -> None:
+    cfg = _compose(f"env={env}", f"algo={algo}")
+    assert cfg.algo == algo
+    assert cfg.env.name == env.split("_")[0]
+    assert cfg.replay.strategy == ("none" if algo in ("mpdqn", "pdqn") else "future")
+    multi = algo in ("hermpdqn", "mpdqn")
+    assert cfg.agent.qnet["_target_"].endswith("MultiPassQNet" if multi else "SinglePassQNet")
+
+
+def test_task_hyperparameters_follow_the_paper() -> None:
+    direct, relay = _compose("env=direct"), _compose("env=relay")
+    assert (direct.episodes, relay.episodes) == (2000, 30000)
+    assert (direct.replay.capacity, relay.replay.capacity) == (50_000, 150_000)
+    assert (direct.optim.lr_qvalue, direct.optim.lr_actor) == (1e-2, 1e-3)
+    assert (relay.optim.lr_qvalue, relay.optim.lr_actor) == (1e-3, 1e-5)
+    assert direct.agent.hidden_sizes == [128, 64] and relay.agent.hidden_sizes == [256, 128, 64]
+    assert direct.optim.updates_per_episode == 40 and not direct.optim.updates_from_length
+    assert relay.optim.updates_from_length
+    assert relay.exploration.eps_initial == 1.0 and relay.exploration.eps_decay_episodes == 1000
+    assert _compose("env=relay", "algo=hermpdqn").env.goal_switching
+    assert not _compose("env=relay", "algo=herpdqn").env.goal_switching
+
+
+def test_original_presets_flip_the_disagreements() -> None:
+    d, r = _compose("env=direct_original"), _compose("env=relay_original")
+    assert not d.env.negative_acceleration and d.env.eval_max_steps == 200
+    assert (
+        r.env.catch_far_hovers
+        and not r.env.out_of_bounds_terminates
+        and r.env.eval_max_steps == 200
+    )
+    assert _compose("env=relay").env.out_of_bounds_terminates
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("optim.lr_qvalue=-1", "optim.lr_qvalue=-1.0: must be a positive number"),
+        ("optim.lr_actor=0", "optim.lr_actor=0.0"),
+        ("optim.batch_size=0", "optim.batch_size=0: must be a positive integer"),
+        ("replay.capacity=100", "replay.capacity=100: must be at least optim.batch_size=128"),
+        ("exploration.eps_initial=1.5", "exploration.eps_initial=1.5: must be in [0, 1]"),
+        ("exploration.eps_final=-0.1", "exploration.eps_final=-0.1"),
+        (
+            "replay.strategy=past",
+            "replay.strategy='past': allowed values are future, final, episode, none",
+        ),
+        ("episodes=0", "episodes=0"),
+        ("device=tpu", "device='tpu': allowed values are cpu, cuda"),
+    ],
+)
+def test_bad_values_name_the_key(override: str, message: str) -> None:
+    with pytest.raises(ConfigError) as err:
+        _compose(override)
+    assert message in str(err.value)
+
+
+@pytest.mark.parametrize(
+    ("override", "exc", "fragment"),
+    [
+        ("seed=abc", ConfigCompositionException, "seed"),
+        ("seed=1.5", ConfigCompositionException, "seed"),
+        ("optim.lr_qvlue=1", ConfigCompositionException, "optim.lr_qvlue"),
+        ("env=mars", MissingConfigException, "env/mars"),
+        ("algo=ddpg", MissingConfigException, "algo/ddpg"),
+    ],
+)
+def test_schema_rejects_while_composing(override: str, exc: type[Exception], fragment: str) -> None:
+    with pytest.raises(exc) as err:
+        _compose(override)
+    text = str(err.value) + str(err.value.__cause__ or "")
+    assert fragment in text
+
+
+def test_unknown_env_lists_the_allowed_ones() -> None:
+    with pytest.raises(MissingConfigException) as err:
+        _compose("env=mars")
+    for name in ("direct", "relay", "direct_original", "relay_original"):
+        assert name in str(err.value)
+
+
+def test_expand_ranges_is_inclusive() -> None:
+    assert expand_ranges(["seed=0..6", "-m"]) == ["seed=range(0,7)", "-m"]
+    assert expand_ranges(["seed=-2..1"]) == ["seed=range(-2,2)"]
+    assert expand_ranges(["algo=hermpdqn,mpdqn", "episodes=5"]) == [
+        "algo=hermpdqn,mpdqn",
+        "episodes=5",
+    ]
+    with pytest.raises(SystemExit, match="empty range"):
+        expand_ranges(["seed=3..1"])
