@@ -1,0 +1,358 @@
+"""Greedy parameterized-action policy, ε-greedy exploration, and the agent factory.
+
+Policy = GoalFeatures -> actor-parameter net -> clamp -> Q-net -> argmax (Figure 4):
+``("action", "action_type") = argmax_k Q(s, g, k, x_k)`` written together with all actions'
+parameters in ``("action", "action_params")``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.envs.utils import ExplorationType, exploration_type
+
+from hermpdqn import keys
+from hermpdqn.modules.goal_features import GoalFeatures, goal_features_dim
+from hermpdqn.modules.networks import ActorParamNet
+from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
+
+
+class GreedyAction(TensorDictModuleBase):
+    """``"action_value"`` [*, K] -> ``("action", "action_type")`` = argmax_k (int64, [*])."""
+
+    def __init__(
+        self,
+        *,
+        action_value_key: NestedKey = keys.ACTION_VALUE,
+        action_type_key: NestedKey = keys.ACTION_TYPE,
+    ) -> None:
+        super().__init__()
+        self.in_keys = [action_value_key]
+        self.out_keys = [action_type_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]).argmax(dim=-1))
+        return tensordict
+
+
+class _Clamp(nn.Module):
+    def __init__(self, low: Tensor, high: Tensor) -> None:
+        super().__init__()
+        self.register_buffer("low", low.clone())
+        self.register_buffer("high", high.clone())
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.maximum(torch.minimum(x, self.high), self.low)
+
+
+def _as_bounds(value: float | Sequence[float] | Tensor, param_dim: int) -> Tensor:
+    return torch.as_tensor(value, dtype=torch.float32).expand(param_dim).clone()
+
+
+class PDQNExploration(TensorDictModuleBase):
+    """ε-greedy over parameterized actions (the paper's exploration) plus optional parameter noise.
+
+    With probability ε (per environment row) the action type is drawn uniformly from K and all
+    parameters uniformly in [low, high]; otherwise the greedy action is kept and, if
+    ``param_noise`` is ``"gaussian"`` or ``"ou"``, noise is added to its parameters (then clamped
+    to the bounds). ε follows a per-*episode* linear schedule from ``eps_init`` to ``eps_end``
+    over ``eps_decay_episodes`` (relay: 1.0 -> 0.05 over 1000; direct: 0.05 constant); call
+    :meth:`set_episode` (or :meth:`step`) once per finished episode. Under any exploration type
+    other than RANDOM (e.g. ``ExplorationType.DETERMINISTIC`` at evaluation) it does nothing.
+
+    Why not torchrl's ``EGreedyModule`` / ``AdditiveGaussianModule`` /
+    ``OrnsteinUhlenbeckProcessModule``: they draw from the global torch RNG (no generator
+    argument in 0.14.1), so a run is reproducible only if nothing else touches that RNG, and they
+    anneal per call rather than per episode. Here every draw uses ``generator``.
+
+    Args:
+        num_actions: K.
+        low, high: parameter bounds [param_dim] (or scalars, with ``param_dim``).
+        eps_init, eps_end, eps_decay_episodes: the ε schedule (``eps_decay_episodes=0``: constant
+            ``eps_end``).
+        param_noise: ``"none"``, ``"gaussian"`` (N(0, σ²)) or ``"ou"`` (Ornstein-Uhlenbeck per
+            row, state reset by :meth:`reset_noise` or rows whose ``"is_init"`` is True).
+        noise_sigma, ou_theta: noise scale, OU mean reversion.
+        generator: torch.Generator for all draws; ``seed`` builds one if not given.
+    """
+
+    def __init__(
+        self,
+        num_actions: int,
+        *,
+        param_dim: int = 2,
+        low: float | Sequence[float] | Tensor = -1.0,
+        high: float | Sequence[float] | Tensor = 1.0,
+        eps_init: float = 1.0,
+        eps_end: float = 0.05,
+        eps_decay_episodes: int = 1000,
+        param_noise: Literal["none", "gaussian", "ou"] = "none",
+        noise_sigma: float = 0.1,
+        ou_theta: float = 0.15,
+        generator: torch.Generator | None = None,
+        seed: int | None = None,
+        action_type_key: NestedKey = keys.ACTION_TYPE,
+        action_params_key: NestedKey = keys.ACTION_PARAMS,
+        is_init_key: NestedKey = "is_init",
+    ) -> None:
+        super().__init__()
+        if num_actions < 1:
+            raise ValueError(f"num_actions must be >= 1, got {num_actions}")
+        for name, e in (("eps_init", eps_init), ("eps_end", eps_end)):
+            if not 0.0 <= e <= 1.0:
+                raise ValueError(f"{name} must be in [0, 1], got {e}")
+        if eps_decay_episodes < 0:
+            raise ValueError(f"eps_decay_episodes must be >= 0, got {eps_decay_episodes}")
+        if param_noise not in ("none", "gaussian", "ou"):
+            raise ValueError(f"param_noise must be 'none', 'gaussian' or 'ou', got {param_noise!r}")
+        self.num_actions = num_actions
+        self.register_buffer("low", _as_bounds(low, param_dim))
+        self.register_buffer("high", _as_bounds(high, param_dim))
+        if not bool((self.high > self.low).all()):
+            raise ValueError(
+                f"need high > low, got low={self.low.tolist()}, high={self.high.tolist()}"
+            )
+        self.eps_init, self.eps_end, self.eps_decay_episodes = eps_init, eps_end, eps_decay_episodes
+        self.param_noise, self.noise_sigma, self.ou_theta = param_noise, noise_sigma, ou_theta
+        if generator is None:
+            generator = torch.Generator()
+            generator.manual_seed(seed if seed is not None else torch.initial_seed() % 2**63)
+        self.generator = generator
+        self.episode = 0
+        self.eps = eps_init if eps_decay_episodes > 0 else eps_end
+        self._ou_state: Tensor | None = None
+        self.is_init_key = is_init_key
+        self.in_keys = [action_type_key, action_params_key]
+        self.out_keys = [action_type_key, action_params_key]
+
+    def set_episode(self, episode: int) -> float:
+        """Set the number of finished episodes; returns the new ε (linear, then constant)."""
+        if episode < 0:
+            raise ValueError(f"episode must be >= 0, got {episode}")
+        self.episode = episode
+        if self.eps_decay_episodes == 0:
+            self.eps = self.eps_end
+        else:
+            frac = min(episode / self.eps_decay_episodes, 1.0)
+            self.eps = self.eps_init + frac * (self.eps_end - self.eps_init)
+        return self.eps
+
+    def step(self, n_episodes: int = 1) -> float:
+        """Advance the schedule by ``n_episodes`` finished episodes."""
+        return self.set_episode(self.episode + n_episodes)
+
+    def reset_noise(self, mask: Tensor | None = None) -> None:
+        """Zero the OU state (all rows, or rows where ``mask`` is True)."""
+        if self._ou_state is None:
+            return
+        if mask is None:
+            self._ou_state = None
+        else:
+            self._ou_state[mask.reshape(self._ou_state.shape[:-1])] = 0.0
+
+    def _rand(self, shape: Sequence[int], like: Tensor) -> Tensor:
+        return torch.rand(tuple(shape), generator=self.generator, device=like.device)
+
+    def _randn(self, shape: Sequence[int], like: Tensor) -> Tensor:
+        return torch.randn(tuple(shape), generator=self.generator, device=like.device)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if exploration_type() not in (ExplorationType.RANDOM, None):
+            return tensordict
+        a_type: Tensor = tensordict.get(self.in_keys[0])
+        params: Tensor = tensordict.get(self.in_keys[1])
+        low, high = self.low.to(params.device), self.high.to(params.device)
+        if self.param_noise == "gaussian":
+            params = params + self.noise_sigma * self._randn(params.shape, params)
+        elif self.param_noise == "ou":
+            if self._ou_state is None or self._ou_state.shape != params.shape:
+                self._ou_state = torch.zeros_like(params)
+            if self.is_init_key in tensordict.keys(True):
+                self.reset_noise(tensordict.get(self.is_init_key))
+            # Euler step of dx = -θ·x dt + σ dW with dt = 1 (one env step).
+            self._ou_state = (
+                1.0 - self.ou_theta
+            ) * self._ou_state + self.noise_sigma * self._randn(params.shape, params)
+            params = params + self._ou_state
+        if self.param_noise != "none":
+            params = torch.maximum(torch.minimum(params, high), low)
+        if self.eps > 0.0:
+            explore = self._rand(a_type.shape, params) < self.eps
+            rand_type = torch.floor(self._rand(a_type.shape, params) * self.num_actions).long()
+            rand_type = rand_type.clamp_(max=self.num_actions - 1)
+            rand_params = low + (high - low) * self._rand(params.shape, params)
+            a_type = torch.where(explore, rand_type, a_type)
+            params = torch.where(explore.unsqueeze(-1), rand_params, params)
+        tensordict.set(self.out_keys[0], a_type)
+        tensordict.set(self.out_keys[1], params)
+        return tensordict
+
+
+def make_actor(
+    obs_dim: int,
+    *,
+    goal_dim: int = 2,
+    param_dim: int = 2,
+    hidden_sizes: Sequence[int] | str = "direct",
+    bound: Literal["invert_gradients", "tanh"] = "invert_gradients",
+    low: float | Sequence[float] = -1.0,
+    high: float | Sequence[float] = 1.0,
+    negative_slope: float = 0.01,
+    output_init_std: float = 0.01,
+) -> TensorDictModule:
+    """Actor-parameter network as a TensorDictModule: ``"goal_features"`` -> action params."""
+    net = ActorParamNet(
+        goal_features_dim(obs_dim, goal_dim),
+        param_dim,
+        hidden_sizes,
+        bound=bound,
+        low=low,
+        high=high,
+        negative_slope=negative_slope,
+        output_init_std=output_init_std,
+    )
+    return TensorDictModule(net, in_keys=[keys.GOAL_FEATURES], out_keys=[keys.ACTION_PARAMS])
+
+
+def make_qnet(
+    obs_dim: int,
+    action_param_slots: Sequence[Sequence[int]],
+    *,
+    goal_dim: int = 2,
+    param_dim: int = 2,
+    kind: Literal["multipass", "singlepass"] = "multipass",
+    hidden_sizes: Sequence[int] | str = "direct",
+    negative_slope: float = 0.01,
+    output_init_std: float = 0.01,
+) -> TensorDictModule:
+    """Q-network as a TensorDictModule: goal features + action params -> ``"action_value"``."""
+    classes = {"multipass": MultiPassQNet, "singlepass": SinglePassQNet}
+    if kind not in classes:
+        raise ValueError(f"kind must be one of {sorted(classes)}, got {kind!r}")
+    net = classes[kind](
+        goal_features_dim(obs_dim, goal_dim),
+        param_dim,
+        action_param_slots,
+        hidden_sizes,
+        negative_slope=negative_slope,
+        output_init_std=output_init_std,
+    )
+    return TensorDictModule(
+        net, in_keys=[keys.GOAL_FEATURES, keys.ACTION_PARAMS], out_keys=[keys.ACTION_VALUE]
+    )
+
+
+def make_policy(
+    actor: TensorDictModule,
+    qnet: TensorDictModule,
+    *,
+    goal_features: TensorDictModule | None = None,
+    low: float | Sequence[float] | Tensor = -1.0,
+    high: float | Sequence[float] | Tensor = 1.0,
+    exploration: PDQNExploration | None = None,
+) -> TensorDictSequential:
+    """Greedy policy (goal features -> params -> clamp -> Q -> argmax), optionally exploring.
+
+    The parameters are clamped to [low, high] before the Q-network sees them, so the greedy
+    choice is made on the parameters actually executed (an inverting-gradients actor may
+    overshoot its bounds slightly).
+    """
+    param_dim = int(actor.module.param_dim) if hasattr(actor.module, "param_dim") else 1
+    clamp = TensorDictModule(
+        _Clamp(_as_bounds(low, param_dim), _as_bounds(high, param_dim)),
+        in_keys=[keys.ACTION_PARAMS],
+        out_keys=[keys.ACTION_PARAMS],
+    )
+    parts: list[TensorDictModuleBase] = [
+        goal_features if goal_features is not None else GoalFeatures(),
+        actor,
+        clamp,
+        qnet,
+        GreedyAction(),
+    ]
+    if exploration is not None:
+        parts.append(exploration)
+    return TensorDictSequential(*parts)
+
+
+@dataclass
+class PDQNAgent:
+    """The pieces of one agent: networks (for the loss) and the acting policy."""
+
+    actor: TensorDictModule
+    qnet: TensorDictModule
+    policy: TensorDictSequential
+    exploration: PDQNExploration
+
+
+def make_agent(
+    *,
+    obs_dim: int,
+    num_actions: int,
+    action_param_slots: Sequence[Sequence[int]],
+    goal_dim: int = 2,
+    param_dim: int = 2,
+    qnet_kind: Literal["multipass", "singlepass"] = "multipass",
+    hidden_sizes: Sequence[int] | str = "direct",
+    actor_hidden_sizes: Sequence[int] | str | None = None,
+    bound: Literal["invert_gradients", "tanh"] = "invert_gradients",
+    low: float = -1.0,
+    high: float = 1.0,
+    eps_init: float = 1.0,
+    eps_end: float = 0.05,
+    eps_decay_episodes: int = 1000,
+    param_noise: Literal["none", "gaussian", "ou"] = "none",
+    noise_sigma: float = 0.1,
+    seed: int | None = None,
+) -> PDQNAgent:
+    """Build actor, Q-net (MP-DQN ``"multipass"`` or P-DQN ``"singlepass"``) and policy.
+
+    ``num_actions`` must equal ``len(action_param_slots)`` (checked). Seed the network
+    initialisation with ``torch.manual_seed`` beforehand; ``seed`` seeds exploration draws.
+    """
+    if num_actions != len(action_param_slots):
+        raise ValueError(
+            f"num_actions={num_actions} but action_param_slots names {len(action_param_slots)} "
+            f"actions: {action_param_slots}"
+        )
+    if math.isclose(low, high) or low > high:
+        raise ValueError(f"need low < high, got {low=}, {high=}")
+    actor = make_actor(
+        obs_dim,
+        goal_dim=goal_dim,
+        param_dim=param_dim,
+        hidden_sizes=actor_hidden_sizes if actor_hidden_sizes is not None else hidden_sizes,
+        bound=bound,
+        low=low,
+        high=high,
+    )
+    qnet = make_qnet(
+        obs_dim,
+        action_param_slots,
+        goal_dim=goal_dim,
+        param_dim=param_dim,
+        kind=qnet_kind,
+        hidden_sizes=hidden_sizes,
+    )
+    exploration = PDQNExploration(
+        num_actions,
+        param_dim=param_dim,
+        low=low,
+        high=high,
+        eps_init=eps_init,
+        eps_end=eps_end,
+        eps_decay_episodes=eps_decay_episodes,
+        param_noise=param_noise,
+        noise_sigma=noise_sigma,
+        seed=seed,
+    )
+    policy = make_policy(actor, qnet, low=low, high=high, exploration=exploration)
+    return PDQNAgent(actor=actor, qnet=qnet, policy=policy, exploration=exploration)

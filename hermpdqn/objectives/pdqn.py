@@ -1,0 +1,292 @@
+"""The P-DQN family's loss (paper eqs. 13-15) as a TorchRL ``LossModule``, and its update step.
+
+Works with either Q-network (:class:`~hermpdqn.modules.MultiPassQNet` for MP-DQN,
+:class:`~hermpdqn.modules.SinglePassQNet` for P-DQN) and with any user network that follows the
+same in/out keys.
+
+Q loss (eqs. 13-14): ``y = r + γ·(1 - terminated')·max_k Q'(s', k, x'(s'))`` with target copies
+Q', x' of both networks; optionally clamped to [-1/(1-γ), 0] (the range of returns of the
+0/-1 reward), then MSE or Huber between y and Q(s, k_t, x_t) for the *stored* action (type and
+parameters actually executed, as in the original code; eq. 13 writes π(s_t) for x_t).
+Bootstrapping is cut by ``("next", "terminated")`` only: a time-out (``truncated``) still
+bootstraps.
+
+Actor-parameter loss (eq. 15): ``-mean_b Σ_k Q(s_b, k, x_k(s_b))`` through a *frozen* Q-network
+(its weights are detached, so this loss gives no Q weight a gradient), and the Q loss reads
+only stored parameters, so it gives no actor weight a gradient. Both losses are therefore
+computed from the same weights and can share one backward pass (as TorchRL's DDPG loss does);
+the original code instead stepped the Q-network first and then evaluated eq. 15 with the
+updated Q.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule
+from tensordict.utils import NestedKey
+from torch import Tensor, nn
+from torchrl.objectives import LossModule, SoftUpdate
+
+from hermpdqn import keys
+from hermpdqn.modules.goal_features import GoalFeatures
+
+
+def _tuple_key(name: str) -> tuple[str, ...]:
+    return tuple(name.split("."))
+
+
+class PDQNLoss(LossModule):
+    """P-DQN / MP-DQN loss: ``"loss_qvalue"`` (eqs. 13-14) and ``"loss_actor"`` (eq. 15).
+
+    Args:
+        actor_network: TensorDictModule ``"goal_features"`` -> ``("action", "action_params")``.
+        qvalue_network: TensorDictModule ``["goal_features", ("action", "action_params")]`` ->
+            ``"action_value"`` [*, K].
+        goal_features: parameter-free module recomputing ``"goal_features"`` from the observation
+            and (relabelled) goals of the batch and of ``"next"``; default :class:`GoalFeatures`.
+            ``None`` reads ``"goal_features"`` from the batch as stored.
+        gamma: discount γ.
+        loss_function: ``"l2"`` (MSE, the original) or ``"smooth_l1"`` (Huber).
+        clamp_target: clamp y to ``target_bounds``.
+        target_bounds: (low, high) for the clamp; default ``(-1/(1-γ), 0)``, the range of
+            discounted returns of a 0/-1 reward (the original's [-100, 0] at γ=0.99).
+
+    Networks built by :mod:`hermpdqn.modules` are evaluated through their ``forward_with``
+    (weights passed explicitly), which skips TensorDict wrapping and parameter swapping; any
+    other network is run as a TensorDictModule with ``params.to_module(...)``.
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Keys read by the loss; change them with :meth:`set_keys`."""
+
+        observation: NestedKey = keys.OBSERVATION
+        achieved_goal: NestedKey = keys.ACHIEVED_GOAL
+        desired_goal: NestedKey = keys.DESIRED_GOAL
+        goal_features: NestedKey = keys.GOAL_FEATURES
+        action_type: NestedKey = keys.ACTION_TYPE
+        action_params: NestedKey = keys.ACTION_PARAMS
+        action_value: NestedKey = keys.ACTION_VALUE
+        reward: NestedKey = keys.REWARD
+        terminated: NestedKey = keys.TERMINATED
+
+    default_keys = _AcceptedKeys
+    tensor_keys: _AcceptedKeys
+
+    actor_network: TensorDictModule
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    qvalue_network: TensorDictModule
+    qvalue_network_params: TensorDictParams
+    target_qvalue_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: TensorDictModule,
+        qvalue_network: TensorDictModule,
+        *,
+        goal_features: nn.Module | Literal["default"] | None = "default",
+        gamma: float = 0.99,
+        loss_function: Literal["l2", "smooth_l1"] = "l2",
+        clamp_target: bool = True,
+        target_bounds: tuple[float, float] | None = None,
+    ) -> None:
+        super().__init__()
+        if not 0.0 <= gamma < 1.0:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}")
+        if loss_function not in ("l2", "smooth_l1"):
+            raise ValueError(f"loss_function must be 'l2' or 'smooth_l1', got {loss_function!r}")
+        self.gamma = float(gamma)
+        self.loss_function = loss_function
+        if target_bounds is None:
+            target_bounds = (-1.0 / (1.0 - gamma), 0.0)
+        if target_bounds[0] > target_bounds[1]:
+            raise ValueError(
+                f"target_bounds must be (low, high) with low <= high, got {target_bounds}"
+            )
+        self.target_bounds = (
+            (float(target_bounds[0]), float(target_bounds[1])) if clamp_target else None
+        )
+        self.goal_features = GoalFeatures() if goal_features == "default" else goal_features
+
+        self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
+        self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
+        # Fast path for our own networks: the weight keys in the order forward_with takes them.
+        self._actor_fn = getattr(actor_network.module, "forward_with", None)
+        self._q_fn = getattr(qvalue_network.module, "forward_with", None)
+        self._q_taken_fn = getattr(qvalue_network.module, "taken_value_with", None)
+        self._actor_wkeys = [_tuple_key(n) for n, _ in actor_network.named_parameters()]
+        self._q_wkeys = [_tuple_key(n) for n, _ in qvalue_network.named_parameters()]
+
+    # ------------------------------------------------------------------ network evaluation
+    def _weights(self, params: TensorDictBase, wkeys: Sequence[tuple[str, ...]]) -> list[Tensor]:
+        return [params.get(k) for k in wkeys]
+
+    def _actor(self, params: TensorDictBase, features: Tensor) -> Tensor:
+        if self._actor_fn is not None:
+            return self._actor_fn(self._weights(params, self._actor_wkeys), features)
+        td = TensorDict({self.actor_network.in_keys[0]: features}, batch_size=features.shape[:-1])
+        with params.to_module(self.actor_network, preserve_module_state=False):
+            return self.actor_network(td).get(self.actor_network.out_keys[0])
+
+    def _qvalues(
+        self,
+        params: TensorDictBase,
+        features: Tensor,
+        action_params: Tensor,
+        frozen: bool = False,
+    ) -> Tensor:
+        if self._q_fn is not None:
+            weights = self._weights(params, self._q_wkeys)
+            if frozen:
+                weights = [w.detach() for w in weights]
+            return self._q_fn(weights, features, action_params)
+        if frozen:
+            params = params.detach()
+        in_f, in_p = self.qvalue_network.in_keys[:2]
+        td = TensorDict({in_f: features, in_p: action_params}, batch_size=features.shape[:-1])
+        with params.to_module(self.qvalue_network, preserve_module_state=False):
+            return self.qvalue_network(td).get(self.qvalue_network.out_keys[0])
+
+    def _taken_qvalue(
+        self, params: TensorDictBase, features: Tensor, action_params: Tensor, action_type: Tensor
+    ) -> Tensor:
+        if self._q_taken_fn is not None:
+            return self._q_taken_fn(
+                self._weights(params, self._q_wkeys), features, action_params, action_type
+            )
+        q = self._qvalues(params, features, action_params)
+        return q.gather(-1, action_type.unsqueeze(-1)).squeeze(-1)
+
+    def _features(self, td: TensorDictBase) -> Tensor:
+        k = self.tensor_keys
+        if self.goal_features is None:
+            return td.get(k.goal_features)
+        gf = self.goal_features
+        if isinstance(gf, GoalFeatures):
+            # Call the feature function on tensors; rebinding the keys of the batch is not needed.
+            return gf.module(td.get(k.observation), td.get(k.achieved_goal), td.get(k.desired_goal))
+        return gf(td.select(*gf.in_keys).clone(False)).get(gf.out_keys[0])
+
+    # ------------------------------------------------------------------ the losses
+    @torch.no_grad()
+    def td_target(self, next_features: Tensor, reward: Tensor, terminated: Tensor) -> Tensor:
+        """Eq. 14 with target networks: r + γ·(1 - terminated)·max_k Q'(s', k, x'(s')) [B]."""
+        next_params = self._actor(self.target_actor_network_params, next_features)
+        next_q = self._qvalues(self.target_qvalue_network_params, next_features, next_params)
+        target = reward + self.gamma * (~terminated).to(reward.dtype) * next_q.max(dim=-1).values
+        if self.target_bounds is not None:
+            target = target.clamp(*self.target_bounds)
+        return target
+
+    def losses(
+        self,
+        features: Tensor,
+        action_type: Tensor,
+        action_params: Tensor,
+        reward: Tensor,
+        next_features: Tensor,
+        terminated: Tensor,
+    ) -> dict[str, Tensor]:
+        """Both losses from plain tensors (reward, terminated as [B]); see the module docstring."""
+        target = self.td_target(next_features, reward, terminated)
+        pred = self._taken_qvalue(self.qvalue_network_params, features, action_params, action_type)
+        if self.loss_function == "l2":
+            loss_q = F.mse_loss(pred, target)
+        else:
+            loss_q = F.smooth_l1_loss(pred, target)
+        actor_params = self._actor(self.actor_network_params, features)
+        q_all = self._qvalues(self.qvalue_network_params, features, actor_params, frozen=True)
+        loss_actor = -q_all.sum(dim=-1).mean()
+        return {
+            "loss_qvalue": loss_q,
+            "loss_actor": loss_actor,
+            "pred_value": pred.detach().mean(),
+            "target_value": target.mean(),
+            "td_error": (target - pred.detach()).abs().mean(),
+        }
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        """Reads a replay batch [B] (with ``"next"``), returns the losses and diagnostics."""
+        k = self.tensor_keys
+        nxt = tensordict.get("next")
+        reward = nxt.get(k.reward) if k.reward in nxt.keys(True) else tensordict.get(k.reward)
+        out = self.losses(
+            self._features(tensordict),
+            tensordict.get(k.action_type),
+            tensordict.get(k.action_params),
+            reward.reshape(tensordict.shape),
+            self._features(nxt),
+            nxt.get(k.terminated).reshape(tensordict.shape),
+        )
+        return TensorDict(out, batch_size=[])
+
+
+class PDQNUpdater:
+    """One gradient step of a sampled batch: both losses, two optimisers, soft target updates.
+
+    Adam for each network with its own learning rate and gradient-norm clip (the original:
+    clip 1.0 on both), then ``SoftUpdate`` of both targets (τ = 0.001 default) after every step.
+    The two losses touch disjoint weights, so one backward of their sum gives each network
+    exactly its own gradient.
+
+    Args:
+        loss: the :class:`PDQNLoss`.
+        actor_lr, qvalue_lr: learning rates (direct 1e-3 / 1e-2; relay 1e-5 / 1e-3).
+        actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds, ``None`` disables.
+        tau: soft-update rate of both targets.
+        fused: fused Adam kernels (fewer ops per step; falls back to foreach if unsupported).
+    """
+
+    def __init__(
+        self,
+        loss: PDQNLoss,
+        *,
+        actor_lr: float = 1e-3,
+        qvalue_lr: float = 1e-2,
+        actor_max_grad_norm: float | None = 1.0,
+        qvalue_max_grad_norm: float | None = 1.0,
+        tau: float = 0.001,
+        fused: bool = True,
+    ) -> None:
+        if not 0.0 < tau <= 1.0:
+            raise ValueError(f"tau must be in (0, 1], got {tau}")
+        self.loss = loss
+        self.soft_update = SoftUpdate(loss, tau=tau)
+        self.actor_params = [
+            p for p in loss.actor_network_params.values(True, True) if p.requires_grad
+        ]
+        self.qvalue_params = [
+            p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad
+        ]
+        kw: dict[str, bool] = {"fused": True} if fused else {"foreach": True}
+        self.actor_optim = torch.optim.Adam(self.actor_params, lr=actor_lr, **kw)
+        self.qvalue_optim = torch.optim.Adam(self.qvalue_params, lr=qvalue_lr, **kw)
+        self.actor_max_grad_norm = actor_max_grad_norm
+        self.qvalue_max_grad_norm = qvalue_max_grad_norm
+
+    def step(self, batch: TensorDictBase) -> TensorDict:
+        """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics."""
+        out = self.loss(batch)
+        self.actor_optim.zero_grad(set_to_none=True)
+        self.qvalue_optim.zero_grad(set_to_none=True)
+        (out["loss_qvalue"] + out["loss_actor"]).backward()
+        metrics = {k: v.detach() for k, v in out.items()}
+        if self.qvalue_max_grad_norm is not None:
+            metrics["grad_norm_qvalue"] = nn.utils.clip_grad_norm_(
+                self.qvalue_params, self.qvalue_max_grad_norm, foreach=True
+            )
+        if self.actor_max_grad_norm is not None:
+            metrics["grad_norm_actor"] = nn.utils.clip_grad_norm_(
+                self.actor_params, self.actor_max_grad_norm, foreach=True
+            )
+        self.qvalue_optim.step()
+        self.actor_optim.step()
+        self.soft_update.step()
+        return TensorDict(metrics, batch_size=[])
