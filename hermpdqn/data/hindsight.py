@@ -1,0 +1,254 @@
+"""The hindsight relabelling rule (paper §4.2-4.3, Algorithm 1), in one place.
+
+Everything that decides *which* goal a sampled transition is trained on, *what reward* it gets
+and *whether it is terminal* lives in :class:`HindsightRelabeller`. The replay buffer
+(:mod:`hermpdqn.data.buffer`) only keeps the episode bookkeeping and calls it at sample time.
+
+Relabelling at sample time instead of storing copies (Algorithm 1 stores k copies per step)
+gives the same distribution (a fraction ``k / (1 + k)`` of the sampled transitions carry a
+hindsight goal, 0.8 for k = 4) while keeping the buffer at one slot per real transition.
+
+The rule
+--------
+A relabel goal for the transition at step ``t`` is the **next** achieved goal
+``("next", "achieved_goal")`` of a step ``j`` of the *same* episode (of the same env) with
+``j`` in the candidate window of ``t``: the goal the agent actually reached *after* acting.
+(The achieved goal *before* the action at ``t`` is not reachable by that action; using it is
+one of the defects of torchrl's ``HERReplayBuffer``.)
+
+- ``future``: ``j`` uniform in ``[t, end]`` (includes ``t`` itself and the last step, which
+  the original code never used);
+- ``final``: ``j = end``;
+- ``episode``: ``j`` uniform in ``[start, end]``;
+- ``none``: nothing is rewritten (the MP-DQN / P-DQN baselines).
+
+``[start, end]`` is the whole episode, or with goal switching the stage segment of ``t`` (below).
+
+For every transition of a hindsight strategy (relabelled or not) the networks' goal inputs are
+rewritten consistently: ``"desired_goal"`` and ``("next", "desired_goal")`` both become the
+relabel goal (the observation holds no goal features, so nothing stale is left); the reward is
+recomputed with the environment's ``compute_reward(next achieved goal, goal)`` (eqs. 6-7);
+``("next", "terminated")`` is ``out-of-bounds termination OR (goal reached AND
+successes_terminate)``: success termination depends on the goal, out-of-bounds termination does
+not. ``terminal_on_relabelled_success=False`` reproduces the original code instead: every
+transition keeps the environment's terminal flag (a relabelled success is not terminal).
+
+Goal switching (GSM, relay task)
+--------------------------------
+The stage of a transition is ``("state", "carrying")`` at ``t``. The environment writes the
+goals by stage: before the catch achieved = UAV position, desired = supply; from the step where
+the UAV carries the supply on, achieved = supply, desired = target. The *catch transition* is
+the one with ``carrying[t] = False`` and ``carrying[t+1] = True``: its ``"desired_goal"`` is the
+supply, its ``("next", "desired_goal")`` the target and its ``("next", "achieved_goal")`` the
+supply position, as the environment wrote them.
+
+Candidate goals never cross the stage boundary: a pre-catch transition is relabelled only with
+next achieved goals of pre-catch steps ``j >= t`` (the catch step included: UAV positions reached
+before or at the catch), a post-catch one only with supply positions reached while carrying.
+
+Learning signal, per kind of transition (``r``: reward, ``term``: bootstrap cut):
+
+1. **Carrying at t** (stage 2), real goal = target or a hindsight supply position:
+   ``r = compute_reward(next achieved, goal)``, terminal on success. With the real goal this is
+   exactly the task's reward and termination.
+2. **Pre-catch, hindsight goal** g' (a UAV position reached before/at the catch): sub-goal
+   reaching, ``r = compute_reward(next achieved, g')``, terminal on success,
+   ``("next", "desired_goal") = g'``.
+3. **Pre-catch, real goal** (the supply): the stage-1 goal is *acquiring* the supply, which
+   happens only on the catch transition. Non-catch steps get ``r = -1`` and are not terminal
+   (except out of bounds), so they bootstrap from the next pre-catch state with the same goal.
+   The catch transition gets ``r = 0`` (the goal it is trained on, the supply, is acquired; the
+   env writes it as the next achieved goal) and is **not** terminal: it bootstraps from the next
+   state with the next stage's goal, ``Q(s_{t+1}, target)``, exactly as the environment wrote
+   ``("next", "desired_goal")``.
+
+Why (3): the real-goal chain then estimates the task's own value function (the stage-1 value
+is the cost of reaching and catching the supply *plus* the discounted stage-2 value from where
+the catch happened), which is what the greedy policy needs to prefer catching and delivering.
+Rewarding ``compute_reward(UAV position, supply) = 0`` on non-catch steps near the supply would
+make parking next to the supply worth 0 forever (better than any delivery, whose value is
+negative), and making the real stage-1 success terminal would cut the link to stage 2, so the
+policy would have no reason to CATCH. The catch reward is 0 rather than the task's -1: the goal
+the transition is trained on (the supply) is reached on it; the value differs from the task
+return by at most one step's reward.
+
+Known approximation: a hindsight stage-1 goal within ``goal_radius`` of the real supply is
+trained as a terminal sub-goal (2) while the real goal (3) is not; the two meet only in that
+small region around the supply. Under the ``episode`` strategy a relabelled catch transition
+whose (earlier) goal was not reached bootstraps from the carrying state with that goal.
+
+Without GSM (conventional HER, the paper's baseline) the relay env writes achieved = supply and
+desired = target at every step, and the rule is the plain one over the whole episode.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Literal, get_args
+
+import torch
+from tensordict import TensorDictBase
+
+from hermpdqn import keys
+
+Strategy = Literal["future", "final", "episode", "none"]
+STRATEGIES: tuple[str, ...] = get_args(Strategy)
+
+ComputeReward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+NEXT_ACHIEVED_GOAL = ("next", keys.ACHIEVED_GOAL)
+NEXT_DESIRED_GOAL = ("next", keys.DESIRED_GOAL)
+NEXT_REWARD = ("next", keys.REWARD)
+NEXT_TERMINATED = ("next", keys.TERMINATED)
+NEXT_TRUNCATED = ("next", keys.TRUNCATED)
+NEXT_DONE = ("next", keys.DONE)
+NEXT_SUCCESS = ("next", keys.SUCCESS)
+NEXT_CARRYING = ("next", *keys.STATE_CARRYING)
+
+# Diagnostics written into every relabelled sample (cheap, and what the tests check).
+RELABELLED: tuple[str, str] = ("hindsight", "relabelled")
+GOAL_INDEX: tuple[str, str] = ("hindsight", "goal_index")
+
+
+def relabel_probability(k: int) -> float:
+    """Fraction of sampled transitions that get a hindsight goal: ``1 - 1 / (1 + k)``.
+
+    Storing k relabelled copies beside each real transition (Algorithm 1) makes a uniform draw
+    hit a copy with this probability; relabelling at sample time with it is equivalent.
+    """
+    return k / (1.0 + k)
+
+
+def segment_offsets(
+    episode_id: torch.Tensor, stage: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-row offsets back to the start (``lo``) and forward to the end (``hi``) of its segment.
+
+    Rows are consecutive steps of whole episodes (``episode_id`` non-decreasing, shape [L]). A
+    segment is an episode, or with goal switching (``stage`` given, shape [L] bool) a maximal
+    run of steps of one episode with the same stage. Vectorised: no per-row Python.
+    """
+    n = episode_id.shape[0]
+    boundary = torch.ones(n, dtype=torch.bool, device=episode_id.device)
+    if n > 1:
+        change = episode_id[1:] != episode_id[:-1]
+        if stage is not None:
+            change = change | (stage[1:] != stage[:-1])
+        boundary[1:] = change
+    seg = torch.cumsum(boundary.long(), 0) - 1
+    starts = torch.nonzero(boundary).squeeze(-1)
+    ends = torch.cat([starts[1:] - 1, starts.new_tensor([n - 1])])
+    row = torch.arange(n, device=episode_id.device)
+    return row - starts[seg], ends[seg] - row
+
+
+class HindsightRelabeller:
+    """Relabels a sampled batch of transitions with hindsight goals (paper §4.2, Algorithm 1).
+
+    Args:
+        compute_reward: ``(achieved_goal, desired_goal) -> Tensor[..., 1]``, 0.0 within the goal
+            radius else -1.0 (the environment's ``compute_reward``, eqs. 6-7).
+        strategy: ``"future"`` (default), ``"final"``, ``"episode"`` or ``"none"``.
+        k: hindsight goals per real transition in Algorithm 1; relabel probability k / (1 + k).
+        successes_terminate: whether reaching the goal ends an episode in the environment.
+        goal_switching: relabel by stage (GSM, relay); see the module docstring.
+        terminal_on_relabelled_success: ``False`` reproduces the original code (relabelled
+            transitions keep the environment's terminal flag).
+    """
+
+    def __init__(
+        self,
+        compute_reward: ComputeReward,
+        *,
+        strategy: Strategy = "future",
+        k: int = 4,
+        successes_terminate: bool = True,
+        goal_switching: bool = False,
+        terminal_on_relabelled_success: bool = True,
+    ) -> None:
+        if strategy not in STRATEGIES:
+            raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
+        if isinstance(k, bool) or not isinstance(k, int) or k < 0:
+            raise ValueError(f"k={k!r} must be an int >= 0 (hindsight goals per transition)")
+        if not callable(compute_reward):
+            raise TypeError(f"compute_reward={compute_reward!r} is not callable")
+        self.compute_reward = compute_reward
+        self.strategy: Strategy = strategy
+        self.k = k
+        self.successes_terminate = bool(successes_terminate)
+        self.goal_switching = bool(goal_switching)
+        self.terminal_on_relabelled_success = bool(terminal_on_relabelled_success)
+
+    @property
+    def active(self) -> bool:
+        """Whether sampling rewrites anything (``strategy != "none"``)."""
+        return self.strategy != "none"
+
+    def goal_offsets(
+        self, lo: torch.Tensor, hi: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Draw, for each sampled step, the offset ``j - t`` of its goal step and the relabel mask.
+
+        ``lo``/``hi`` [B]: offsets back to the start and forward to the end of the candidate
+        segment. One uniform per sample for the mask and one for the step: ``floor(u * n)``
+        is uniform over ``n`` candidates.
+        """
+        b = lo.shape[0]
+        u = torch.rand(2, b, generator=generator, device=lo.device)
+        mask = u[0] < relabel_probability(self.k)
+        if self.strategy == "future":
+            off = (u[1] * (hi + 1)).long()
+        elif self.strategy == "final":
+            off = hi.long()
+        else:  # "episode"
+            off = (u[1] * (lo + hi + 1)).long() - lo
+        # floor(u * n) may round up to n when u is within float eps of 1.
+        off = torch.minimum(off, hi.long())
+        return off, mask
+
+    def relabel(
+        self, batch: TensorDictBase, new_goal: torch.Tensor, mask: torch.Tensor
+    ) -> TensorDictBase:
+        """Rewrite goals, reward and terminal flags of ``batch`` [B] in place and return it.
+
+        ``new_goal`` [B, goal_dim]: the candidate hindsight goal of each row; ``mask`` [B]:
+        which rows take it (the others keep their real goal).
+        """
+        m = mask.unsqueeze(-1)
+        goal = torch.where(m, new_goal, batch.get(keys.DESIRED_GOAL))
+        next_goal = torch.where(m, new_goal, batch.get(NEXT_DESIRED_GOAL))
+        next_achieved = batch.get(NEXT_ACHIEVED_GOAL)
+        reward = self.compute_reward(next_achieved, goal).to(torch.float32)
+        reached = reward == 0
+        if self.goal_switching:
+            carrying = batch.get(keys.STATE_CARRYING)
+            pre_catch_real = ~carrying & ~m
+            catch = pre_catch_real & batch.get(NEXT_CARRYING)
+            # Stage-1 real goal (module docstring, case 3): acquired only by the catch, which
+            # bootstraps into the stage-2 value instead of ending the episode.
+            stage1 = torch.where(catch, torch.zeros_like(reward), torch.full_like(reward, -1.0))
+            reward = torch.where(pre_catch_real, stage1, reward)
+            reached = reached & ~pre_catch_real
+        env_terminated = batch.get(NEXT_TERMINATED)
+        if self.terminal_on_relabelled_success:
+            # Out-of-bounds termination is goal-independent; success termination follows the goal.
+            goal_free = env_terminated & ~batch.get(NEXT_SUCCESS)
+            terminated = goal_free | (reached & self.successes_terminate)
+        else:
+            terminated = env_terminated
+        batch.set(keys.DESIRED_GOAL, goal)
+        batch.set(NEXT_DESIRED_GOAL, next_goal)
+        batch.set(NEXT_REWARD, reward)
+        if batch.get(keys.REWARD, None) is not None:
+            batch.set(keys.REWARD, reward)
+        batch.set(NEXT_TERMINATED, terminated)
+        batch.set(NEXT_DONE, terminated | batch.get(NEXT_TRUNCATED))
+        batch.set(RELABELLED, m)
+        return batch
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(strategy={self.strategy!r}, k={self.k}, "
+            f"successes_terminate={self.successes_terminate}, goal_switching={self.goal_switching}, "
+            f"terminal_on_relabelled_success={self.terminal_on_relabelled_success})"
+        )

@@ -1,0 +1,385 @@
+"""Hindsight replay buffer: write path, relabelling rule, GSM stages, determinism, persistence.
+
+Synthetic collector output encodes identity in the values: for env e, episode q (per env),
+step s: ``observation = [e, q, s]``, ``("next", "achieved_goal") = [100 e + q, s + 1]``, so
+every goal names the (env, episode, step) it was reached at, and two goals of different steps
+are >= 1 apart (radius 0.5): a relabelled reward is 0 exactly when the goal step is t itself.
+"""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from hermpdqn.data import HindsightReplayBuffer, relabel_probability
+from hermpdqn.data.hindsight import GOAL_INDEX, RELABELLED
+
+RADIUS = 0.5
+
+# Tests sample batches of many sizes from buffers built with the default batch size.
+pytestmark = pytest.mark.filterwarnings("ignore:Got conflicting batch_sizes")
+
+
+def compute_reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    far = torch.linalg.vector_norm(achieved - desired, dim=-1, keepdim=True) >= RADIUS
+    return -far.to(torch.float32)
+
+
+def _episode(e: int, q: int, length: int, success: bool, catch: int | None) -> TensorDict:
+    """One episode of env e; ``catch``: step of the catch transition (GSM), or None."""
+    s = torch.arange(length, dtype=torch.float32)
+    code = torch.full((length,), 100.0 * e + q)
+    ag = torch.stack([code, s], -1)
+    next_ag = torch.stack([code, s + 1], -1)
+    supply = torch.tensor([-1.0 - e, -1.0 - q]).expand(length, 2)
+    target = torch.tensor([-50.0 - e, -1.0 - q]).expand(length, 2)
+    if catch is None:
+        desired = next_desired = target.clone()
+        carrying = next_carrying = torch.zeros(length, 1, dtype=torch.bool)
+    else:
+        carrying = (torch.arange(length) > catch).unsqueeze(-1)
+        next_carrying = (torch.arange(length) >= catch).unsqueeze(-1)
+        desired = torch.where(carrying, target, supply)
+        next_desired = torch.where(next_carrying, target, supply)
+    last = torch.zeros(length, 1, dtype=torch.bool)
+    last[-1] = True
+    if success:
+        next_ag[-1] = next_desired[-1]
+    succ = last & success
+    state = {"carrying": carrying, "position": ag.clone()}
+    return TensorDict(
+        {
+            "observation": torch.stack([torch.full((length,), float(e)), code - 100 * e, s], -1),
+            "achieved_goal": ag,
+            "desired_goal": desired,
+            "action": {
+                "action_type": torch.zeros(length, dtype=torch.int64),
+                "action_params": torch.zeros(length, 2),
+            },
+            "state": state,
+            "collector": {"traj_ids": torch.full((length,), q)},
+            "next": {
+                "observation": torch.zeros(length, 3),
+                "achieved_goal": next_ag,
+                "desired_goal": next_desired,
+                "state": {"carrying": next_carrying, "position": next_ag.clone()},
+                "reward": torch.where(succ, 0.0, -1.0),
+                "terminated": succ.clone(),
+                "truncated": last & ~success,
+                "done": last.clone(),
+                "success": succ.clone(),
+            },
+        },
+        [length],
+    )
+
+
+def make_batches(
+    num_envs: int, frames: int, num_batches: int, *, seed: int = 0, gsm: bool = False
+) -> tuple[list[TensorDict], dict[int, list[int]]]:
+    """Collector-like [N, T] batches with staggered episode lengths per env.
+
+    Returns the batches and, per env, the lengths of the episodes that complete in them.
+    """
+    g = torch.Generator().manual_seed(seed)
+    rows, complete = [], {}
+    for e in range(num_envs):
+        eps, total, q = [], 0, 0
+        while total < frames * num_batches:
+            length = int(torch.randint(1, 13, (1,), generator=g)) + e
+            success = bool(torch.rand(1, generator=g) < 0.5)
+            catch = int(torch.randint(0, length, (1,), generator=g)) if gsm else None
+            eps.append(_episode(e, q, length, success, catch))
+            total, q = total + length, q + 1
+        stream = torch.cat(eps)[: frames * num_batches]
+        rows.append(stream)
+        lens = [ep.shape[0] for ep in eps]
+        done_at = torch.cumsum(torch.tensor(lens), 0)
+        complete[e] = [
+            n for n, d in zip(lens, done_at.tolist(), strict=True) if d <= frames * num_batches
+        ]
+    full = torch.stack(rows)  # [N, frames * num_batches]
+    return [full[:, b * frames : (b + 1) * frames] for b in range(num_batches)], complete
+
+
+def fill(buffer: HindsightReplayBuffer, batches: list[TensorDict]) -> int:
+    return sum(buffer.extend_trajectories(b).num_episodes for b in batches)
+
+
+def make_buffer(**kw) -> HindsightReplayBuffer:
+    kw.setdefault("capacity", 10_000)
+    kw.setdefault("seed", 0)
+    return HindsightReplayBuffer(compute_reward=compute_reward, **kw)
+
+
+def decode_goal(goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(env, episode, step + 1) a synthetic achieved goal was reached at."""
+    code = goal[:, 0].round().long()
+    return code // 100, code % 100, goal[:, 1].round().long()
+
+
+def test_write_path_counts_and_lengths_per_env() -> None:
+    batches, complete = make_batches(3, 7, 6)
+    rb = make_buffer()
+    lengths, envs = [], []
+    for b in batches:
+        out = rb.extend_trajectories(b)
+        assert out.lengths.shape == (out.num_episodes,)
+        lengths += out.lengths.tolist()
+        envs += out.env_ids.tolist()
+    for e in range(3):
+        assert [n for n, env in zip(lengths, envs, strict=True) if env == e] == complete[e]
+    assert len(rb) == sum(sum(v) for v in complete.values())
+    sample = rb.sample(64)
+    assert sample.get("collector", None) is None
+
+
+def test_episode_stats_success_and_return() -> None:
+    ep = _episode(0, 0, 5, success=True, catch=None)
+    rb = make_buffer()
+    out = rb.extend_trajectories(ep.unsqueeze(0))
+    assert out.num_episodes == 1
+    assert out.successes.tolist() == [True]
+    assert out.returns.tolist() == [-4.0]
+
+
+def _check_future_goals(sample: TensorDict) -> None:
+    e, q, s = sample["observation"].round().long().unbind(-1)
+    relabelled = sample[RELABELLED].squeeze(-1)
+    ge, gq, gs = decode_goal(sample["desired_goal"])
+    # Successful episodes' last next achieved goal is the real target, not a coded goal.
+    coded = sample["desired_goal"][:, 0] >= 0
+    r = relabelled & coded
+    assert torch.equal(ge[r], e[r]), "goal from another env"
+    assert torch.equal(gq[r], q[r]), "goal from another episode"
+    assert bool((gs[r] >= s[r] + 1).all()), "goal from a step before t"
+    assert torch.equal(sample["desired_goal"], sample["next", "desired_goal"])
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_future_goals_same_episode_step_at_or_after_t(num_envs: int) -> None:
+    batches, _ = make_batches(num_envs, 5, 12, seed=1)
+    rb = make_buffer()
+    fill(rb, batches)
+    sample = rb.sample(4096)
+    _check_future_goals(sample)
+    frac = sample[RELABELLED].float().mean().item()
+    assert abs(frac - relabel_probability(4)) < 0.03
+    # Not relabelled: the real goal, untouched.
+    keep = ~sample[RELABELLED].squeeze(-1)
+    assert bool((sample["desired_goal"][keep] < 0).all())
+
+
+def test_goal_index_bookkeeping_matches_data() -> None:
+    batches, _ = make_batches(3, 4, 10, seed=2)
+    rb = make_buffer()
+    fill(rb, batches)
+    sample = rb.sample(2048)
+    es = rb.episode_sampler
+    idx, gidx = sample["index"], sample[GOAL_INDEX]
+    assert torch.equal(es.episode[idx], es.episode[gidx])
+    assert torch.equal(es.env[idx], es.env[gidx])
+    assert bool((es.step[gidx] >= es.step[idx]).all())
+    stored = rb.storage[gidx]["next", "achieved_goal"]
+    r = sample[RELABELLED].squeeze(-1)
+    assert torch.equal(sample["desired_goal"][r], stored[r])
+
+
+@pytest.mark.parametrize("strategy", ["future", "episode"])
+def test_relabelled_reward_and_terminated_consistent(strategy: str) -> None:
+    batches, _ = make_batches(3, 6, 10, seed=3)
+    rb = make_buffer(strategy=strategy)
+    fill(rb, batches)
+    sample = rb.sample(4096)
+    reward = compute_reward(sample["next", "achieved_goal"], sample["desired_goal"])
+    assert torch.equal(sample["next", "reward"], reward)
+    reached = reward == 0
+    assert torch.equal(sample["next", "terminated"], reached)
+    assert torch.equal(sample["next", "done"], reached | sample["next", "truncated"])
+    r = sample[RELABELLED].squeeze(-1)
+    # Relabelled with its own next achieved goal: a success, terminal (the original kept it not).
+    own = r & (sample[GOAL_INDEX] == sample["index"])
+    assert own.any() and bool(sample["next", "terminated"][own].all())
+    if strategy == "episode":
+        # An env success relabelled to an earlier goal is no longer terminal.
+        moved = r & sample["next", "success"].squeeze(-1) & (reward.squeeze(-1) < 0)
+        assert moved.any() and not bool(sample["next", "terminated"][moved].any())
+
+
+def test_original_semantics_keep_env_terminal_flag() -> None:
+    batches, _ = make_batches(2, 6, 8, seed=3)
+    rb = make_buffer(terminal_on_relabelled_success=False)
+    fill(rb, batches)
+    sample = rb.sample(2048)
+    stored = rb.storage[sample["index"]]
+    assert torch.equal(sample["next", "terminated"], stored["next", "terminated"])
+
+
+def test_final_uses_last_achieved_goal() -> None:
+    batches, _ = make_batches(3, 5, 8, seed=4)
+    rb = make_buffer(strategy="final")
+    fill(rb, batches)
+    sample = rb.sample(2048)
+    es = rb.episode_sampler
+    r = sample[RELABELLED].squeeze(-1)
+    gidx = sample[GOAL_INDEX][r]
+    assert torch.equal(es.step[gidx], es.length[gidx] - 1)
+    assert torch.equal(es.episode[gidx], es.episode[sample["index"][r]])
+    last = rb.storage[gidx]["next", "achieved_goal"]
+    assert torch.equal(sample["desired_goal"][r], last)
+
+
+def test_episode_strategy_stays_in_episode() -> None:
+    batches, _ = make_batches(3, 5, 8, seed=5)
+    rb = make_buffer(strategy="episode")
+    fill(rb, batches)
+    sample = rb.sample(4096)
+    es = rb.episode_sampler
+    idx, gidx = sample["index"], sample[GOAL_INDEX]
+    assert torch.equal(es.episode[idx], es.episode[gidx])
+    assert bool((es.step[gidx] < es.step[idx]).any()), "episode strategy never looks back"
+
+
+def test_strategy_none_leaves_everything_untouched() -> None:
+    batches, _ = make_batches(3, 5, 8, seed=6)
+    rb = HindsightReplayBuffer(capacity=10_000, strategy="none", seed=0)
+    fill(rb, batches)
+    sample = rb.sample(512)
+    stored = rb.storage[sample["index"]]
+    for key in [
+        "desired_goal",
+        ("next", "desired_goal"),
+        ("next", "reward"),
+        ("next", "terminated"),
+    ]:
+        assert torch.equal(sample[key], stored[key])
+    assert RELABELLED not in sample.keys(True)
+
+
+def test_past_capacity_samples_only_intact_episodes() -> None:
+    batches, _ = make_batches(3, 7, 40, seed=7)  # ~840 steps into capacity 97: ~9 wraps
+    rb = make_buffer(capacity=97)
+    for b in batches:
+        rb.extend_trajectories(b)
+        if rb.num_sampleable == 0:
+            continue
+        sample = rb.sample(256)
+        es = rb.episode_sampler
+        idx = sample["index"]
+        # The whole episode of every sampled slot is still in the storage.
+        start = (idx - es.step[idx]) % 97
+        assert torch.equal(es.episode[start], es.episode[idx])
+        assert bool((es.step[start] == 0).all())
+        _check_future_goals(sample)
+        if es.num_written > 97:  # at most one episode (<= 14 steps) is partly overwritten
+            assert rb.num_sampleable > 97 - 14
+
+
+def test_gsm_stage_respected_around_the_catch() -> None:
+    batches, _ = make_batches(3, 6, 12, seed=8, gsm=True)
+    rb = make_buffer(goal_switching=True, strategy="future")
+    fill(rb, batches)
+    sample = rb.sample(8192)
+    es = rb.episode_sampler
+    idx, gidx = sample["index"], sample[GOAL_INDEX]
+    carry = rb.storage[idx]["state", "carrying"].squeeze(-1)
+    goal_carry = rb.storage[gidx]["state", "carrying"].squeeze(-1)
+    r = sample[RELABELLED].squeeze(-1)
+    assert torch.equal(carry[r], goal_carry[r]), "goal from the other stage"
+    assert torch.equal(es.episode[idx], es.episode[gidx])
+    assert bool((es.step[gidx] >= es.step[idx]).all())
+    next_carry = sample["next", "state", "carrying"].squeeze(-1)
+    catch = ~carry & next_carry
+    real = ~r
+    # Catch transition, real goal: trained on the supply, reward 0, bootstraps into the target.
+    c = catch & real
+    assert c.any()
+    stored = rb.storage[idx]
+    assert torch.equal(sample["desired_goal"][c], stored["desired_goal"][c])
+    assert torch.equal(sample["next", "desired_goal"][c], stored["next", "desired_goal"][c])
+    assert not torch.equal(sample["desired_goal"][c], sample["next", "desired_goal"][c])
+    assert bool((sample["next", "reward"][c] == 0).all())
+    assert not bool(sample["next", "terminated"][c].any())
+    # Pre-catch, real goal, not the catch: -1 per step, never terminal.
+    p = ~carry & ~next_carry & real
+    assert p.any() and bool((sample["next", "reward"][p] == -1).all())
+    assert not bool(sample["next", "terminated"][p].any())
+    # Relabelled catch transitions with 'future' can only take their own next achieved goal.
+    rc = catch & r
+    assert rc.any() and torch.equal(gidx[rc], idx[rc])
+    assert bool((sample["next", "reward"][rc] == 0).all())
+    # Every other row: reward against the goal it is trained on.
+    other = ~(real & ~carry)
+    reward = compute_reward(sample["next", "achieved_goal"], sample["desired_goal"])
+    assert torch.equal(sample["next", "reward"][other], reward[other])
+    post_real = carry & real
+    assert torch.equal(sample["next", "terminated"][post_real], reward[post_real] == 0)
+
+
+def test_without_gsm_goals_cross_the_catch() -> None:
+    batches, _ = make_batches(2, 6, 12, seed=8, gsm=True)
+    rb = make_buffer(goal_switching=False)
+    fill(rb, batches)
+    sample = rb.sample(8192)
+    idx, gidx = sample["index"], sample[GOAL_INDEX]
+    carry = rb.storage[idx]["state", "carrying"].squeeze(-1)
+    goal_carry = rb.storage[gidx]["state", "carrying"].squeeze(-1)
+    assert bool((carry != goal_carry).any())
+
+
+def test_same_seed_same_batches() -> None:
+    batches, _ = make_batches(3, 5, 8, seed=9)
+    a, b, c = make_buffer(seed=7), make_buffer(seed=7), make_buffer(seed=8)
+    for rb in (a, b, c):
+        fill(rb, batches)
+    for _ in range(3):
+        sa, sb, sc = a.sample(128), b.sample(128), c.sample(128)
+        assert (sa == sb).all()
+    assert not torch.equal(sa["index"], sc["index"])
+
+
+@pytest.mark.parametrize("how", ["state_dict", "dumps"])
+def test_save_load_round_trip_identical_samples(how: str, tmp_path) -> None:
+    batches, _ = make_batches(3, 5, 10, seed=10)
+    kw = {"capacity": 61, "goal_switching": False}
+    rb = make_buffer(**kw)
+    fill(rb, batches[:7])  # past capacity, with partial episodes pending
+    assert any(rb._partial)
+    rb.sample(32)
+    other = make_buffer(seed=123, **kw)
+    if how == "state_dict":
+        other.load_state_dict(rb.state_dict())
+    else:
+        rb.dumps(tmp_path / "rb")
+        other.loads(tmp_path / "rb")
+    assert (rb.sample(128) == other.sample(128)).all()
+    # Partial episodes resumed: the next writes complete the same episodes in both.
+    for b in batches[7:]:
+        out_a, out_b = rb.extend_trajectories(b), other.extend_trajectories(b)
+        assert torch.equal(out_a.lengths, out_b.lengths)
+    assert (rb.sample(128) == other.sample(128)).all()
+    assert rb.num_sampleable == other.num_sampleable
+
+
+def test_memmap_storage(tmp_path) -> None:
+    batches, _ = make_batches(2, 5, 6, seed=11)
+    rb = make_buffer(storage="memmap", scratch_dir=tmp_path / "mm")
+    fill(rb, batches)
+    _check_future_goals(rb.sample(512))
+
+
+def test_bad_arguments_are_named() -> None:
+    with pytest.raises(ValueError, match="strategy='later'"):
+        make_buffer(strategy="later")
+    with pytest.raises(ValueError, match="k=-1"):
+        make_buffer(k=-1)
+    with pytest.raises(ValueError, match="needs compute_reward"):
+        HindsightReplayBuffer(capacity=10)
+    rb = make_buffer(goal_switching=True)
+    with pytest.raises(KeyError, match="carrying"):
+        rb.extend_trajectories(_episode(0, 0, 3, False, None).exclude("state").unsqueeze(0))
+    rb = make_buffer()
+    rb.extend_trajectories(make_batches(3, 4, 1)[0][0])
+    with pytest.raises(ValueError, match="2 envs"):
+        rb.extend_trajectories(make_batches(2, 4, 1)[0][0])
