@@ -1,0 +1,144 @@
+"""Replay throughput: sampling with hindsight relabelling vs without, and write cost per episode.
+
+One buffer (capacity 150 000, relay-task keys) is filled through the collector write path
+(``extend_trajectories`` on [N, T] batches); then batches of 128 are sampled with the
+relabeller set to ``future`` (k = 4), ``future`` + goal switching, and ``none`` in
+interleaved repeats (same storage, same data), reporting medians. Goal: relabelled sampling
+costs at most 2x plain sampling.
+
+    python benchmarks/replay_throughput.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from benchmarks._results import update_section
+from hermpdqn.data import HindsightRelabeller, HindsightReplayBuffer
+
+RADIUS = 0.06
+
+
+def compute_reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    """The relay env's rule (eqs. 6-7): 0 within the goal radius, else -1."""
+    far = torch.linalg.vector_norm(achieved - desired, dim=-1, keepdim=True) >= RADIUS
+    return -far.to(torch.float32)
+
+
+def collector_batch(n: int, t: int, g: torch.Generator, obs_dim: int = 10) -> TensorDict:
+    """Random relay-shaped collector output [n, t], episodes ending with probability 1/60."""
+
+    def state() -> dict[str, torch.Tensor]:
+        return {
+            "position": torch.rand(n, t, 2, generator=g),
+            "speed": torch.rand(n, t, 1, generator=g),
+            "heading": torch.rand(n, t, 1, generator=g),
+            "target": torch.rand(n, t, 2, generator=g),
+            "supply": torch.rand(n, t, 2, generator=g),
+            "carrying": torch.rand(n, t, 1, generator=g) < 0.5,
+        }
+
+    done = torch.rand(n, t, 1, generator=g) < 1 / 60
+    success = done & (torch.rand(n, t, 1, generator=g) < 0.5)
+    return TensorDict(
+        {
+            "observation": torch.rand(n, t, obs_dim, generator=g),
+            "achieved_goal": torch.rand(n, t, 2, generator=g),
+            "desired_goal": torch.rand(n, t, 2, generator=g),
+            "action": {
+                "action_type": torch.randint(3, (n, t), generator=g),
+                "action_params": torch.rand(n, t, 2, generator=g),
+            },
+            "state": state(),
+            "collector": {"traj_ids": torch.zeros(n, t, dtype=torch.int64)},
+            "next": {
+                "observation": torch.rand(n, t, obs_dim, generator=g),
+                "achieved_goal": torch.rand(n, t, 2, generator=g),
+                "desired_goal": torch.rand(n, t, 2, generator=g),
+                "state": state(),
+                "reward": torch.where(success, 0.0, -1.0),
+                "terminated": success,
+                "truncated": done & ~success,
+                "done": done,
+                "success": success,
+            },
+        },
+        [n, t],
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    capacity, batch, num_envs, frames = 150_000, 128, 16, 100
+    repeats, calls = (3, 50) if args.quick else (7, 300)
+
+    g = torch.Generator().manual_seed(0)
+    rb = HindsightReplayBuffer(capacity=capacity, compute_reward=compute_reward, seed=0)
+    batches = [
+        collector_batch(num_envs, frames, g) for _ in range(capacity // (num_envs * frames) + 8)
+    ]
+    write_s, episodes = 0.0, 0
+    for b in batches:
+        t0 = time.perf_counter()
+        episodes += rb.extend_trajectories(b).num_episodes
+        write_s += time.perf_counter() - t0
+    steps = len(rb)
+
+    relabellers = {
+        "none (plain replay)": HindsightRelabeller(compute_reward, strategy="none"),
+        "future, k=4": HindsightRelabeller(compute_reward, strategy="future", k=4),
+        "future, k=4, goal switching": HindsightRelabeller(
+            compute_reward, strategy="future", k=4, goal_switching=True
+        ),
+    }
+    times: dict[str, list[float]] = {name: [] for name in relabellers}
+    for _ in range(repeats):
+        for name, relabeller in relabellers.items():
+            rb.relabeller = relabeller
+            for _ in range(10):
+                rb.sample(batch)
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                rb.sample(batch)
+            times[name].append((time.perf_counter() - t0) / calls)
+    med = {name: statistics.median(ts) for name, ts in times.items()}
+    plain = med["none (plain replay)"]
+
+    lines = [
+        f"Capacity {capacity}, buffer filled with {steps} transitions ({episodes} episodes, "
+        f"{num_envs} envs x {frames} frames per write, relay-task keys), batch {batch}, "
+        f"median of {repeats} repeats x {calls} samples.",
+        "",
+        "| sampling | µs / batch | transitions / s | cost vs plain |",
+        "|---|---|---|---|",
+    ]
+    for name, m in med.items():
+        lines.append(f"| {name} | {m * 1e6:.0f} | {batch / m:,.0f} | {m / plain:.2f}x |")
+    lines += [
+        "",
+        f"Write path (`extend_trajectories`, per-env episode assembly + bookkeeping + storage "
+        f"write): {write_s / episodes * 1e6:.0f} µs per completed episode "
+        f"({write_s / steps * 1e6:.1f} µs per transition).",
+        "",
+        "Goal: relabelled sampling at most 2x plain sampling.",
+    ]
+    body = "\n".join(lines)
+    print(body)
+    if not args.quick:
+        update_section("replay_throughput", "Replay throughput (hindsight relabelling)", body)
+
+
+if __name__ == "__main__":
+    main()
