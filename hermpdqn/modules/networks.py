@@ -10,6 +10,7 @@ this small).
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from typing import Literal
 
@@ -57,9 +58,7 @@ class FunctionalMLP(nn.Module):
             raise ValueError(f"in/out features must be positive, got {in_features}, {out_features}")
         self.negative_slope = float(negative_slope)
         widths = (in_features, *sizes)
-        self.hidden = nn.ModuleList(
-            nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:], strict=True)
-        )
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(widths))
         self.out = nn.Linear(widths[-1], out_features)
         for layer in self.hidden:
             nn.init.kaiming_normal_(layer.weight, a=self.negative_slope, nonlinearity="leaky_relu")
@@ -68,8 +67,15 @@ class FunctionalMLP(nn.Module):
         nn.init.zeros_(self.out.bias)
 
     def weights(self) -> list[Tensor]:
-        """The weights in ``named_parameters()`` order, as ``forward_with`` takes them."""
-        return list(self.parameters())
+        """The weights in ``named_parameters()`` order, as ``forward_with`` takes them.
+
+        Read by attribute, not through ``parameters()``, so that weights swapped in by
+        ``TensorDict.to_module`` (plain tensors, not ``nn.Parameter``) are used too.
+        """
+        out: list[Tensor] = []
+        for layer in (*self.hidden, self.out):
+            out += [layer.weight, layer.bias]
+        return out
 
     def hidden_with(self, weights: Sequence[Tensor], x: Tensor, start: int = 0) -> Tensor:
         """Hidden layers ``start..`` applied to ``x`` with explicit weights."""

@@ -1,0 +1,176 @@
+"""PDQNLoss (paper eqs. 13-15) and the update step."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from hermpdqn import keys
+from hermpdqn.modules import make_agent
+from hermpdqn.objectives import PDQNLoss, PDQNUpdater
+
+DIRECT = ((0,), (1,))
+RELAY = ((0,), (1,), ())
+
+
+def _batch(n: int, obs_dim: int, k: int, seed: int = 0) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+
+    def obs() -> dict[str, torch.Tensor]:
+        return {
+            "observation": torch.randn(n, obs_dim, generator=g),
+            "achieved_goal": torch.rand(n, 2, generator=g),
+            "desired_goal": torch.rand(n, 2, generator=g),
+        }
+
+    nxt = obs()
+    nxt["reward"] = -torch.ones(n, 1)
+    nxt["terminated"] = torch.rand(n, 1, generator=g) < 0.3
+    nxt["truncated"] = ~nxt["terminated"] & (torch.rand(n, 1, generator=g) < 0.5)
+    nxt["done"] = nxt["terminated"] | nxt["truncated"]
+    return TensorDict(
+        {
+            **obs(),
+            "action": {
+                "action_type": torch.randint(k, (n,), generator=g),
+                "action_params": torch.rand(n, 2, generator=g) * 2 - 1,
+            },
+            "next": nxt,
+        },
+        [n],
+    )
+
+
+def _loss(kind: str = "multipass", slots=RELAY, **kw) -> PDQNLoss:
+    torch.manual_seed(0)
+    agent = make_agent(
+        obs_dim=5,
+        num_actions=len(slots),
+        action_param_slots=slots,
+        hidden_sizes=(16, 8),
+        qnet_kind=kind,
+    )
+    # larger output weights than the N(0, 0.01) default so that Q-values are not all ~0
+    torch.nn.init.normal_(agent.qnet.module.out.weight, std=1.0)
+    return PDQNLoss(agent.actor, agent.qnet, **kw)
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+def test_losses_touch_disjoint_weights(kind):
+    loss = _loss(kind)
+    out = loss(_batch(32, 5, 3))
+    out["loss_actor"].backward(retain_graph=True)
+    assert all(p.grad is None for p in loss.qvalue_network_params.values(True, True))
+    assert any(
+        p.grad is not None and p.grad.abs().sum() > 0
+        for p in loss.actor_network_params.values(True, True)
+    )
+    for p in loss.actor_network_params.values(True, True):
+        p.grad = None
+    out["loss_qvalue"].backward()
+    assert all(p.grad is None for p in loss.actor_network_params.values(True, True))
+    assert all(
+        p.grad is not None for p in loss.qvalue_network_params.values(True, True) if p.requires_grad
+    )
+
+
+def test_td_target_terminated_vs_truncated_by_hand():
+    loss = _loss(gamma=0.9, clamp_target=False)
+    b = _batch(4, 5, 3)
+    b["next", "reward"] = torch.tensor([[-1.0], [-1.0], [0.0], [-1.0]])
+    b["next", "terminated"] = torch.tensor([[False], [True], [True], [False]])
+    b["next", "truncated"] = torch.tensor([[True], [False], [False], [False]])
+    feats = loss._features(b["next"])
+    with torch.no_grad():
+        x = loss.actor_network.module.forward_with(
+            loss._weights(loss.target_actor_network_params, loss._actor_wkeys), feats
+        )
+        q = loss.qvalue_network.module.forward_with(
+            loss._weights(loss.target_qvalue_network_params, loss._q_wkeys), feats, x
+        )
+    vmax = q.max(-1).values
+    expected = torch.stack(
+        [-1 + 0.9 * vmax[0], torch.tensor(-1.0), torch.tensor(0.0), -1 + 0.9 * vmax[3]]
+    )
+    got = loss.td_target(
+        feats, b["next", "reward"].squeeze(-1), b["next", "terminated"].squeeze(-1)
+    )
+    torch.testing.assert_close(got, expected)
+    # and the loss itself uses that target with the stored action's Q (MSE, eq. 13)
+    out = loss(b)
+    pred = loss.qvalue_network.module(loss._features(b), b[keys.ACTION_PARAMS])
+    pred = pred.gather(-1, b[keys.ACTION_TYPE][:, None]).squeeze(-1)
+    torch.testing.assert_close(out["loss_qvalue"], ((pred - expected) ** 2).mean())
+
+
+def test_target_clamp_default_range():
+    loss = _loss(gamma=0.99)
+    assert loss.target_bounds == pytest.approx((-100.0, 0.0))
+    feats = torch.randn(3, 10)
+    t = loss.td_target(feats, torch.tensor([5.0, -500.0, -1.0]), torch.tensor([True, True, True]))
+    torch.testing.assert_close(t, torch.tensor([0.0, -100.0, -1.0]))
+
+
+def test_actor_loss_is_minus_sum_over_actions():
+    loss = _loss()
+    b = _batch(8, 5, 3)
+    out = loss(b)
+    f = loss._features(b)
+    x = loss.actor_network.module(f)
+    q = loss.qvalue_network.module(f, x)
+    torch.testing.assert_close(out["loss_actor"], -q.sum(-1).mean())
+
+
+def test_set_keys_and_generic_path_agree():
+    loss = _loss()
+    b = _batch(8, 5, 3)
+    fast = loss(b)
+    # the generic TensorDictModule path (used for networks without forward_with)
+    loss._actor_fn = loss._q_fn = loss._q_taken_fn = None
+    slow = loss(b)
+    torch.testing.assert_close(fast["loss_qvalue"], slow["loss_qvalue"])
+    torch.testing.assert_close(fast["loss_actor"], slow["loss_actor"])
+    loss.set_keys(terminated="my_term")
+    b["next", "my_term"] = torch.ones(8, 1, dtype=torch.bool)
+    b["next", "terminated"] = torch.zeros(8, 1, dtype=torch.bool)
+    out = loss(b)
+    torch.testing.assert_close(out["target_value"], torch.tensor(-1.0))
+
+
+def test_soft_update_moves_targets_by_tau():
+    loss = _loss()
+    up = PDQNUpdater(loss, tau=0.25, actor_lr=1e-2, qvalue_lr=1e-2)
+    before = loss.target_qvalue_network_params.clone()
+    before_actor = loss.target_actor_network_params.clone()
+    up.step(_batch(16, 5, 3))
+    for key, tgt in loss.target_qvalue_network_params.items(True, True):
+        src = loss.qvalue_network_params.get(key)
+        torch.testing.assert_close(tgt, before.get(key) + 0.25 * (src.data - before.get(key)))
+    for key, tgt in loss.target_actor_network_params.items(True, True):
+        src = loss.actor_network_params.get(key)
+        torch.testing.assert_close(
+            tgt, before_actor.get(key) + 0.25 * (src.data - before_actor.get(key))
+        )
+    assert not torch.equal(
+        loss.target_qvalue_network_params.get(("module", "out", "weight")),
+        before.get(("module", "out", "weight")),
+    )
+
+
+def test_updater_reduces_q_loss_on_fixed_batch():
+    loss = _loss(slots=DIRECT)
+    up = PDQNUpdater(loss, qvalue_lr=1e-2, actor_lr=1e-3)
+    b = _batch(64, 5, 2)
+    first = up.step(b)
+    for _ in range(100):
+        last = up.step(b)
+    assert last["loss_qvalue"] < 0.5 * first["loss_qvalue"]
+    assert set(last.keys()) >= {"loss_qvalue", "loss_actor", "grad_norm_qvalue", "grad_norm_actor"}
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="gamma"):
+        _loss(gamma=1.0)
+    with pytest.raises(ValueError, match="loss_function"):
+        _loss(loss_function="l3")
