@@ -120,23 +120,29 @@ def test_inverting_gradients_never_push_params_past_bounds():
         loss.backward()
         opt.step()
         assert bool((x >= -1.0).all() and (x <= 1.0).all())
-    # a network trained by Adam at the original's lr towards the bounds stays inside too
-    torch.manual_seed(0)
-    actor = ActorParamNet(5, 2, (16,), bound="invert_gradients")
-    opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
-    feats = torch.randn(64, 5)
-    direction = torch.tensor([1.0, -1.0])  # Q wants slot 0 up and slot 1 down, without limit
-    for _ in range(1000):
-        loss = -(actor(feats) * direction).sum(-1).mean()
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    with torch.no_grad():
-        y = actor(feats)
-    # shared weights let single samples hover slightly around the bound (the batch-mean
-    # gradient balances them); the policy clamps what is executed
-    assert bool((y.abs() <= 1.05).all()), y.abs().max()
-    assert y[:, 0].mean() > 0.9 and y[:, 1].mean() < -0.9  # it did move up to the bounds
+
+    # A network trained by Adam towards the bounds settles at them (single samples may hover
+    # slightly around a bound: momentum and shared weights; the policy clamps what is executed),
+    # whereas the same network without the rule runs away.
+    def train(invert: bool) -> torch.Tensor:
+        torch.manual_seed(0)
+        actor = ActorParamNet(5, 2, (16,), bound="invert_gradients")
+        opt = torch.optim.Adam(actor.parameters(), lr=1e-3)
+        feats = torch.randn(64, 5)
+        direction = torch.tensor([1.0, -1.0])  # Q wants slot 0 up and slot 1 down, no limit
+        for _ in range(1500):
+            y = actor(feats) if invert else actor.out(actor.hidden_with(actor.weights(), feats))
+            loss = -(y * direction).sum(-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            return actor(feats)
+
+    y = train(invert=True)
+    assert 0.95 < y[:, 0].mean() < 1.05 and -1.05 < y[:, 1].mean() < -0.95
+    assert bool((y.abs() < 1.2).all()), y.abs().max()
+    assert train(invert=False).abs().max() > 2.0
 
 
 def test_tanh_bound_is_within_bounds():
