@@ -214,35 +214,35 @@ class HindsightRelabeller:
         ``new_goal`` [B, goal_dim]: the candidate hindsight goal of each row; ``mask`` [B]:
         which rows take it (the others keep their real goal).
         """
+        # String-key gets/sets on the "next" sub-TensorDict: nested-key access costs several
+        # times more per call, and this runs once per gradient step.
+        nxt = batch.get("next")
         m = mask.unsqueeze(-1)
         goal = torch.where(m, new_goal, batch.get(keys.DESIRED_GOAL))
-        next_goal = torch.where(m, new_goal, batch.get(NEXT_DESIRED_GOAL))
-        next_achieved = batch.get(NEXT_ACHIEVED_GOAL)
-        reward = self.compute_reward(next_achieved, goal).to(torch.float32)
+        next_goal = torch.where(m, new_goal, nxt.get(keys.DESIRED_GOAL))
+        reward = self.compute_reward(nxt.get(keys.ACHIEVED_GOAL), goal).to(torch.float32)
         reached = reward == 0
         if self.goal_switching:
-            carrying = batch.get(keys.STATE_CARRYING)
-            pre_catch_real = ~carrying & ~m
-            catch = pre_catch_real & batch.get(NEXT_CARRYING)
-            # Stage-1 real goal (module docstring, case 3): acquired only by the catch, which
+            state, carrying = keys.STATE_CARRYING
+            pre_catch_real = ~(batch.get(state).get(carrying) | m)
+            catch = nxt.get(state).get(carrying)
+            # Stage-1 real goal (module docstring, case 3): -1 per step, 0 on the catch, which
             # bootstraps into the stage-2 value instead of ending the episode.
-            stage1 = torch.where(catch, torch.zeros_like(reward), torch.full_like(reward, -1.0))
-            reward = torch.where(pre_catch_real, stage1, reward)
+            reward = torch.where(pre_catch_real, catch.to(torch.float32) - 1.0, reward)
             reached = reached & ~pre_catch_real
-        env_terminated = batch.get(NEXT_TERMINATED)
+        terminated = nxt.get(keys.TERMINATED)
         if self.terminal_on_relabelled_success:
             # Out-of-bounds termination is goal-independent; success termination follows the goal.
-            goal_free = env_terminated & ~batch.get(NEXT_SUCCESS)
-            terminated = goal_free | (reached & self.successes_terminate)
-        else:
-            terminated = env_terminated
+            terminated = terminated & ~nxt.get(keys.SUCCESS)
+            if self.successes_terminate:
+                terminated = terminated | reached
         batch.set(keys.DESIRED_GOAL, goal)
-        batch.set(NEXT_DESIRED_GOAL, next_goal)
-        batch.set(NEXT_REWARD, reward)
         if batch.get(keys.REWARD, None) is not None:
             batch.set(keys.REWARD, reward)
-        batch.set(NEXT_TERMINATED, terminated)
-        batch.set(NEXT_DONE, terminated | batch.get(NEXT_TRUNCATED))
+        nxt.set(keys.DESIRED_GOAL, next_goal)
+        nxt.set(keys.REWARD, reward)
+        nxt.set(keys.TERMINATED, terminated)
+        nxt.set(keys.DONE, terminated | nxt.get(keys.TRUNCATED))
         batch.set(RELABELLED, m)
         return batch
 
