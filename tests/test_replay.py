@@ -383,3 +383,33 @@ def test_bad_arguments_are_named() -> None:
     rb.extend_trajectories(make_batches(3, 4, 1)[0][0])
     with pytest.raises(ValueError, match="2 envs"):
         rb.extend_trajectories(make_batches(2, 4, 1)[0][0])
+
+
+def test_real_direct_env_rollouts_through_collector() -> None:
+    envs = pytest.importorskip("hermpdqn.envs")
+    from torchrl.collectors import Collector
+
+    env = envs.DirectNavigationEnv(num_envs=3, seed=0, max_steps=20)
+    collector = Collector(env, policy=None, frames_per_batch=3 * 15, total_frames=3 * 15 * 8)
+    rb = HindsightReplayBuffer(
+        capacity=200,
+        compute_reward=env.compute_reward,
+        successes_terminate=env.successes_terminate,
+        exclude_keys=(),  # keep the collector's traj_ids to check episode identity
+        seed=0,
+    )
+    completed = sum(rb.extend_trajectories(td).num_episodes for td in collector)
+    collector.shutdown()
+    assert completed >= 3
+    sample = rb.sample(1024)
+    idx, gidx = sample["index"], sample[GOAL_INDEX]
+    stored, goal_rows = rb.storage[idx], rb.storage[gidx]
+    # Same trajectory of the same env (the collector's own ids), a step at or after t.
+    assert torch.equal(stored["collector", "traj_ids"], goal_rows["collector", "traj_ids"])
+    assert bool((rb.episode_sampler.step[gidx] >= rb.episode_sampler.step[idx]).all())
+    reward = env.compute_reward(sample["next", "achieved_goal"], sample["desired_goal"])
+    assert torch.equal(sample["next", "reward"], reward)
+    # Real goals: the recomputed reward and terminal flag are the env's own.
+    real = ~sample[RELABELLED].squeeze(-1)
+    assert torch.equal(sample["next", "reward"][real], stored["next", "reward"][real])
+    assert torch.equal(sample["next", "terminated"][real], stored["next", "terminated"][real])
