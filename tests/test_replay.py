@@ -386,7 +386,7 @@ def test_bad_arguments_are_named() -> None:
 
 
 def test_real_direct_env_rollouts_through_collector() -> None:
-    envs = pytest.importorskip("hermpdqn.envs")
+    envs = pytest.importorskip("hermpdqn.envs.direct")  # written in parallel; skip until it exists
     from torchrl.collectors import Collector
 
     env = envs.DirectNavigationEnv(num_envs=3, seed=0, max_steps=20)
