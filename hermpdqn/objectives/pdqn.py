@@ -270,6 +270,21 @@ class PDQNUpdater:
         self.qvalue_optim = torch.optim.Adam(self.qvalue_params, lr=qvalue_lr, **kw)
         self.actor_max_grad_norm = actor_max_grad_norm
         self.qvalue_max_grad_norm = qvalue_max_grad_norm
+        # The soft update is SoftUpdate's rule (target <- target + τ·(source - target)), applied
+        # with one foreach lerp over cached tensor lists: SoftUpdate.step() rebuilds detached
+        # TensorDicts of both networks every call, which measured here cost more than the whole
+        # rest of a direct-task update. ``self.soft_update`` stays available (and registered
+        # with the loss) for code that calls it.
+        self._tau = float(tau)
+        self._targets: list[Tensor] = []
+        self._sources: list[Tensor] = []
+        for name in ("actor_network", "qvalue_network"):
+            src = getattr(loss, f"{name}_params")
+            tgt = getattr(loss, f"target_{name}_params")
+            for key, p in src.items(True, True):
+                if p.requires_grad:
+                    self._sources.append(p.data)
+                    self._targets.append(tgt.get(key).data)
 
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics."""
@@ -288,5 +303,6 @@ class PDQNUpdater:
             )
         self.qvalue_optim.step()
         self.actor_optim.step()
-        self.soft_update.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._sources, self._tau)
         return TensorDict(metrics, batch_size=[])

@@ -1,0 +1,242 @@
+"""Gradient steps per second of the P-DQN/MP-DQN update, against an original-style baseline.
+
+Measured in the same run, one thread, batch 128, both networks (Q + actor-parameter) and soft
+target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
+- ours: ``PDQNUpdater.step`` on a replay-shaped TensorDict (the public LossModule path);
+- baseline: a plain-PyTorch update in the style of the original code (separate nn.Modules,
+  Q forward on the K-fold repeated input, Q step, then a fresh actor forward and actor step
+  through the updated Q, default Adam, per-parameter Python soft-update loop);
+- the cost of one multi-pass forward against K separate passes.
+
+Run: ``python benchmarks/update_throughput.py [--quick]``; writes its RESULTS.md section.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import statistics
+import time
+from collections.abc import Callable
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict
+from torch import nn
+
+from benchmarks._results import update_section
+from hermpdqn.modules import MultiPassQNet, make_agent
+from hermpdqn.objectives import PDQNLoss, PDQNUpdater
+
+SETUPS = {
+    "direct": {"slots": ((0,), (1,)), "obs_dim": 9, "hidden": (128, 64), "lr": (1e-3, 1e-2)},
+    "relay": {
+        "slots": ((0,), (1,), ()),
+        "obs_dim": 10,
+        "hidden": (256, 128, 64),
+        "lr": (1e-5, 1e-3),
+    },
+}
+BATCH = 128
+
+
+def timeit(fn: Callable[[], object], n: int, repeats: int) -> float:
+    """Median seconds per call over ``repeats`` blocks of ``n`` calls (after a warm-up block)."""
+    for _ in range(max(n // 4, 3)):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            fn()
+        times.append((time.perf_counter() - t0) / n)
+    return statistics.median(times)
+
+
+def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
+    def obs() -> dict[str, torch.Tensor]:
+        return {
+            "observation": torch.randn(n, obs_dim),
+            "achieved_goal": torch.rand(n, 2) * 2 - 1,
+            "desired_goal": torch.rand(n, 2) * 2 - 1,
+        }
+
+    nxt = obs()
+    nxt["reward"] = -torch.ones(n, 1)
+    nxt["terminated"] = torch.rand(n, 1) < 0.05
+    action = {"action_type": torch.randint(k, (n,)), "action_params": torch.rand(n, 2) * 2 - 1}
+    return TensorDict({**obs(), "action": action, "next": nxt}, [n])
+
+
+class _OrigMLP(nn.Module):
+    def __init__(self, n_in: int, n_out: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        sizes = (n_in, *hidden)
+        self.layers = nn.ModuleList(
+            nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
+        )
+        self.out = nn.Linear(sizes[-1], n_out)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = F.leaky_relu(layer(x), 0.01)
+        return self.out(x)
+
+
+class OriginalStyleUpdate:
+    """An update written the way the original (cycraig/MP-DQN-derived) code writes it."""
+
+    def __init__(
+        self, obs_dim: int, slots: tuple[tuple[int, ...], ...], hidden, lrs, multipass: bool
+    ):
+        self.k = len(slots)
+        self.in_dim = obs_dim + 4  # observation + goal as in the original (no extra features)
+        self.actor = _OrigMLP(self.in_dim, 2, hidden)
+        self.q = _OrigMLP(self.in_dim + 2, self.k, hidden)
+        self.actor_t, self.q_t = copy.deepcopy(self.actor), copy.deepcopy(self.q)
+        self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=lrs[0])
+        self.opt_q = torch.optim.Adam(self.q.parameters(), lr=lrs[1])
+        self.slots, self.multipass = slots, multipass
+
+    def qvalues(self, net: nn.Module, s: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
+        if not self.multipass:
+            return net(torch.cat([s, p], 1))
+        b = s.shape[0]
+        x = torch.cat([s, torch.zeros(b, 2)], 1).repeat(self.k, 1)
+        for k, sl in enumerate(self.slots):
+            for i in sl:
+                x[k * b : (k + 1) * b, self.in_dim + i] = p[:, i]
+        out = net(x)
+        return torch.stack([out[k * b : (k + 1) * b, k] for k in range(self.k)], 1)
+
+    def step(self, s, a, p, r, s2, term) -> None:
+        with torch.no_grad():
+            p2 = self.actor_t(s2)
+            q2 = self.qvalues(self.q_t, s2, p2).max(1)[0]
+            y = (r + (1 - term) * 0.99 * q2).clamp(-100, 0)
+        q = self.qvalues(self.q, s, p).gather(1, a.view(-1, 1)).squeeze(1)
+        loss_q = F.mse_loss(q, y)
+        self.opt_q.zero_grad()
+        loss_q.backward()
+        nn.utils.clip_grad_norm_(self.q.parameters(), 1.0)
+        self.opt_q.step()
+        # actor step through the updated, frozen Q with inverted gradients (Hausknecht & Stone)
+        with torch.no_grad():
+            x = self.actor(s)
+        x.requires_grad = True
+        qa = self.qvalues(self.q, s, x).sum()
+        self.q.zero_grad()
+        qa.backward()
+        delta = x.grad.data
+        inc = delta > 0
+        delta[inc] *= (1 - x.data[inc]) / 2
+        delta[~inc] *= (x.data[~inc] + 1) / 2
+        out = self.actor(s)
+        self.opt_a.zero_grad()
+        out.backward(-delta)
+        nn.utils.clip_grad_norm_(self.actor.parameters(), 1.0)
+        self.opt_a.step()
+        for net, tgt in ((self.actor, self.actor_t), (self.q, self.q_t)):
+            for pt, ps in zip(tgt.parameters(), net.parameters(), strict=True):
+                pt.data.copy_(0.001 * ps.data + 0.999 * pt.data)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--quick", action="store_true", help="short run (fewer repeats)")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    n, repeats = (30, 3) if args.quick else (200, 7)
+
+    rows = []
+    fwd_rows = []
+    for task, cfg in SETUPS.items():
+        slots, obs_dim, hidden, (lr_a, lr_q) = (
+            cfg["slots"],
+            cfg["obs_dim"],
+            cfg["hidden"],
+            cfg["lr"],
+        )
+        k = len(slots)
+        batch = make_batch(BATCH, obs_dim, k)
+        s = torch.cat([batch["observation"], batch["achieved_goal"], batch["desired_goal"]], 1)
+        s2 = torch.cat(
+            [
+                batch["next", "observation"],
+                batch["next", "achieved_goal"],
+                batch["next", "desired_goal"],
+            ],
+            1,
+        )
+        args_orig = (
+            s,
+            batch["action", "action_type"],
+            batch["action", "action_params"],
+            batch["next", "reward"].squeeze(1),
+            s2,
+            batch["next", "terminated"].squeeze(1).float(),
+        )
+        for kind in ("multipass", "singlepass"):
+            agent = make_agent(
+                obs_dim=obs_dim,
+                num_actions=k,
+                action_param_slots=slots,
+                hidden_sizes=hidden,
+                qnet_kind=kind,
+            )
+            updater = PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q)
+            base = OriginalStyleUpdate(
+                obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
+            )
+            t_ours = timeit(lambda u=updater: u.step(batch), n, repeats)
+            t_base = timeit(lambda b=base: b.step(*args_orig), n, repeats)
+            rows.append((task, kind, t_ours, t_base))
+
+        net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
+        f = torch.randn(BATCH, obs_dim + 5)
+        p = torch.rand(BATCH, 2) * 2 - 1
+        masks = [net.param_mask[j] for j in range(k)]
+
+        def separate(net=net, f=f, p=p, masks=masks) -> torch.Tensor:
+            return torch.stack(
+                [
+                    net.out(net.hidden_with(net.weights(), torch.cat([f, p * m], 1)))[:, j]
+                    for j, m in enumerate(masks)
+                ],
+                1,
+            )
+
+        with torch.no_grad():
+            t_mp = timeit(lambda net=net, f=f, p=p: net(f, p), n, repeats)
+            t_sep = timeit(separate, n, repeats)
+        fwd_rows.append((task, t_mp, t_sep))
+
+    lines = [
+        "Batch 128, one thread; ms per gradient step (Q + actor-parameter net + soft updates), "
+        "median of repeats; ratio = baseline / ours (higher is better for ours).",
+        "",
+        "| task | Q-net | ours (ms) | original-style (ms) | speed-up | goal |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task, kind, t_ours, t_base in rows:
+        goal = "<= 1 ms" if task == "direct" else "<= 2.5 ms"
+        lines.append(
+            f"| {task} | {kind} | {t_ours * 1e3:.3f} | {t_base * 1e3:.3f} | {t_base / t_ours:.2f}x | {goal} |"
+        )
+    lines += [
+        "",
+        "One Q forward (no grad), batch 128: the batched multi-pass forward vs K separate passes.",
+        "",
+        "| task | multi-pass (ms) | K separate passes (ms) | ratio |",
+        "|---|---|---|---|",
+    ]
+    for task, t_mp, t_sep in fwd_rows:
+        lines.append(f"| {task} | {t_mp * 1e3:.3f} | {t_sep * 1e3:.3f} | {t_sep / t_mp:.2f}x |")
+    body = "\n".join(lines)
+    print(body)
+    update_section("update_throughput", "P-DQN / MP-DQN update throughput", body)
+
+
+if __name__ == "__main__":
+    main()
