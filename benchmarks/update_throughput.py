@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import itertools
 import statistics
 import time
 from collections.abc import Callable
@@ -72,9 +73,7 @@ class _OrigMLP(nn.Module):
     def __init__(self, n_in: int, n_out: int, hidden: tuple[int, ...]) -> None:
         super().__init__()
         sizes = (n_in, *hidden)
-        self.layers = nn.ModuleList(
-            nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:], strict=True)
-        )
+        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
         self.out = nn.Linear(sizes[-1], n_out)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -189,8 +188,8 @@ def main() -> None:
             base = OriginalStyleUpdate(
                 obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
             )
-            t_ours = timeit(lambda u=updater: u.step(batch), n, repeats)
-            t_base = timeit(lambda b=base: b.step(*args_orig), n, repeats)
+            t_ours = timeit(lambda u=updater, bt=batch: u.step(bt), n, repeats)
+            t_base = timeit(lambda b=base, a=args_orig: b.step(*a), n, repeats)
             rows.append((task, kind, t_ours, t_base))
 
         net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
