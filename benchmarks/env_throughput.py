@@ -1,0 +1,277 @@
+"""Environment steps per second: the batched TorchRL env against two bare baselines.
+
+Measures, in one run and on one thread (``torch.set_num_threads(1)``):
+
+- ``env``: :class:`hermpdqn.envs.DirectNavigationEnv` (or the relay env with ``--task relay``)
+  driven through the public ``EnvBase.step_and_maybe_reset`` API, auto-reset included, with
+  actions written into the TensorDict each step as a policy would;
+- (a) ``python``: a tight single-UAV loop of the same dynamics in plain Python floats (``math``
+  and ``random``), auto-reset included — already far faster than the original's gym env;
+- (b) ``torch``: the same batched dynamics as bare torch ops with no TensorDict or TorchRL
+  around them: the same state layout, action handling, reward/done logic, observation and goal
+  outputs and partial auto-reset as the env.
+
+Actions are uniformly random and drawn before timing (a pool of 16 batches cycled), so every
+variant times only the environment. Each timing is the median over ``--repeats`` blocks.
+Before timing, the bare-torch baseline is checked to reproduce the env's trajectory step for
+step (same actions, no resets), so the ratios compare the same dynamics.
+
+Run ``python benchmarks/env_throughput.py`` (``--quick`` for a fast smoke run); it rewrites its
+section of ``benchmarks/RESULTS.md`` unless ``--no-write``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import random
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from hermpdqn.envs import DirectNavigationEnv
+from hermpdqn.envs.base import (
+    ACCEL_SCALE,
+    ARENA_HALF_WIDTH,
+    DT,
+    TARGET_HALF_WIDTH,
+    TURN_SCALE,
+    TWO_PI,
+)
+
+RADIUS = DirectNavigationEnv.goal_radius
+POOL = 16
+
+
+# ----------------------------------------------------------------------------- (a) Python floats
+def python_loop(steps: int, max_steps: int = 100, seed: int = 0) -> float:
+    """Seconds for ``steps`` steps of one UAV in plain Python floats (auto-reset included)."""
+    rng = random.Random(seed)
+    actions = [(rng.randrange(2), rng.uniform(-1, 1), rng.uniform(-1, 1)) for _ in range(1024)]
+    r2 = RADIUS * RADIUS
+
+    def new_episode() -> tuple[float, ...]:
+        return (
+            rng.uniform(-1, 1),
+            rng.uniform(-1, 1),
+            0.0,
+            rng.uniform(0, TWO_PI),
+            rng.uniform(-TARGET_HALF_WIDTH, TARGET_HALF_WIDTH),
+            rng.uniform(-TARGET_HALF_WIDTH, TARGET_HALF_WIDTH),
+            0,
+        )
+
+    x, y, v, h, tx, ty, t = new_episode()
+    start = time.perf_counter()
+    for i in range(steps):
+        k, c0, c1 = actions[i & 1023]
+        if k == 0:
+            v += ACCEL_SCALE * min(max(c0, -1.0), 1.0)
+        else:
+            h = (h + TURN_SCALE * min(max(c1, -1.0), 1.0)) % TWO_PI
+        cos_h, sin_h = math.cos(h), math.sin(h)
+        x += DT * v * cos_h
+        y += DT * v * sin_h
+        t += 1
+        success = (x - tx) ** 2 + (y - ty) ** 2 < r2
+        reward = 0.0 if success else -1.0
+        observation = (x, y, v, cos_h, sin_h, t / max_steps)
+        terminated = success or abs(x) > ARENA_HALF_WIDTH or abs(y) > ARENA_HALF_WIDTH
+        if terminated or t >= max_steps:
+            x, y, v, h, tx, ty, t = new_episode()
+    del reward, observation
+    return time.perf_counter() - start
+
+
+# ----------------------------------------------------------------------------- (b) bare torch
+class BareTorchDirect:
+    """The direct task as bare torch ops: the env's state layout and outputs, no framework."""
+
+    def __init__(self, n: int, max_steps: int = 100, oob: bool = True, seed: int = 0) -> None:
+        self.n, self.max_steps, self.oob = n, max_steps, oob
+        self.g = torch.Generator().manual_seed(seed)
+        self.s = self.draw(n)
+
+    def uniform(self, shape: tuple[int, ...], low: float, high: float) -> torch.Tensor:
+        return torch.rand(shape, generator=self.g).mul_(high - low).add_(low)
+
+    def draw(self, k: int) -> dict[str, torch.Tensor]:
+        target = self.uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
+        position = self.uniform((2, k), -1.0, 1.0)
+        h = torch.remainder(self.uniform((k,), 0.0, TWO_PI), TWO_PI)
+        z = torch.zeros(k)
+        return {
+            "tx": target[0],
+            "ty": target[1],
+            "x": position[0],
+            "y": position[1],
+            "h": h,
+            "cos": torch.cos(h),
+            "sin": torch.sin(h),
+            "v": z,
+            "t": z.clone(),
+        }
+
+    @staticmethod
+    def columns(cols: list[torch.Tensor]) -> torch.Tensor:
+        out = torch.empty((cols[0].shape[0], len(cols)))
+        for i, c in enumerate(cols):
+            out[:, i] = c
+        return out
+
+    def outputs(self, s: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
+        obs = self.columns([s["x"], s["y"], s["v"], s["cos"], s["sin"], s["t"] / self.max_steps])
+        return obs, self.columns([s["x"], s["y"]]), self.columns([s["tx"], s["ty"]])
+
+    def step(self, action_type: torch.Tensor, params: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        s = self.s
+        accel = params[:, 0].clamp(-1.0, 1.0) * (action_type == 0) * ACCEL_SCALE
+        turn = params[:, 1].clamp(-1.0, 1.0) * (action_type == 1) * TURN_SCALE
+        h = torch.remainder(s["h"] + turn, TWO_PI)
+        v = s["v"] + accel
+        cos_h, sin_h = torch.cos(h), torch.sin(h)
+        x = s["x"] + DT * v * cos_h
+        y = s["y"] + DT * v * sin_h
+        t = s["t"] + 1.0
+        s.update(x=x, y=y, v=v, h=h, cos=cos_h, sin=sin_h, t=t)
+        ex, ey = x - s["tx"], y - s["ty"]
+        success = ex * ex + ey * ey < RADIUS * RADIUS
+        terminated = success
+        if self.oob:
+            terminated = success | (x.abs() > 1.0) | (y.abs() > 1.0)
+        truncated = (t >= self.max_steps) & ~terminated
+        done = terminated | truncated
+        reward = success.to(torch.float32) - 1.0
+        next_outputs = self.outputs(s)
+        index = done.nonzero().squeeze(-1)
+        if index.numel():  # auto-reset of the finished envs only, as the env does
+            fresh = self.draw(index.numel())
+            self.s = {k: val.index_copy(0, index, fresh[k]) for k, val in s.items()}
+            reset_outputs = self.outputs(self.s)
+        else:
+            reset_outputs = next_outputs
+        return next_outputs, reward, terminated, truncated, reset_outputs
+
+
+def check_same_dynamics(n: int = 8, steps: int = 50) -> None:
+    """The bare-torch baseline reproduces the env's trajectory (same start, same actions)."""
+    env = DirectNavigationEnv(n, max_steps=10_000, out_of_bounds_terminates=False, seed=0)
+    bare = BareTorchDirect(n, max_steps=10_000, oob=False)
+    bare.s = {k: v.clone() for k, v in env._s.items()}
+    td = env.reset()
+    bare.s = {k: v.clone() for k, v in env._s.items()}
+    g = torch.Generator().manual_seed(1)
+    for _ in range(steps):
+        a, p = torch.randint(0, 2, (n,), generator=g), torch.rand(n, 2, generator=g) * 2 - 1
+        td["action"] = {"action_type": a, "action_params": p}
+        out, td = env.step_and_maybe_reset(td)
+        (obs, _, _), reward, _, _, _ = bare.step(a, p)
+        if not (
+            torch.allclose(obs, out["next", "observation"])
+            and torch.equal(reward, out["next", "reward"].squeeze(-1))
+        ):
+            raise AssertionError("bare-torch baseline diverged from the env")
+
+
+def time_bare_torch(n: int, steps: int, repeats: int) -> float:
+    bare = BareTorchDirect(n)
+    pool = [(torch.randint(0, 2, (n,)), torch.rand(n, 2) * 2 - 1) for _ in range(POOL)]
+    for i in range(10):
+        bare.step(*pool[i % POOL])
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for i in range(steps):
+            bare.step(*pool[i % POOL])
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def time_env(env_cls: type, n: int, steps: int, repeats: int) -> float:
+    env = env_cls(n, seed=0)
+    k = env.num_actions
+    pool = [(torch.randint(0, k, (n,)), torch.rand(n, 2) * 2 - 1) for _ in range(POOL)]
+    td = env.reset()
+
+    def run(count: int) -> None:
+        nonlocal td
+        for i in range(count):
+            action_type, params = pool[i % POOL]
+            td.set("action", {"action_type": action_type, "action_params": params})
+            _, td = env.step_and_maybe_reset(td)
+
+    run(10)
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run(steps)
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="few steps, for a smoke run")
+    parser.add_argument("--task", choices=["direct", "relay"], default="direct")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--no-write", action="store_true", help="do not update RESULTS.md")
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    check_same_dynamics()
+
+    sizes = [1, 64, 1024, 16384]
+    # total UAV-steps per timed block, so each block takes a similar time at every size
+    budget = 20_000 if args.quick else 400_000
+    repeats = 3 if args.quick else args.repeats
+    if args.task == "direct":
+        env_cls: type = DirectNavigationEnv
+    else:
+        from hermpdqn.envs import RelayNavigationEnv
+
+        env_cls = RelayNavigationEnv
+
+    py_steps = budget
+    py_rate = py_steps / statistics.median(python_loop(py_steps, seed=r) for r in range(repeats))
+    rows = []
+    for n in sizes:
+        steps = max(20, budget // n)
+        env_rate = n * steps / time_env(env_cls, n, steps, repeats)
+        torch_rate = n * steps / time_bare_torch(n, steps, repeats)
+        rows.append((n, env_rate, torch_rate))
+        print(
+            f"num_envs={n:6d}  env {env_rate / 1e6:8.3f} M/s  bare torch {torch_rate / 1e6:8.3f} M/s  "
+            f"python {py_rate / 1e6:6.3f} M/s  env/python {env_rate / py_rate:7.2f}x  "
+            f"bare-torch/env {torch_rate / env_rate:5.2f}x",
+            flush=True,
+        )
+
+    body = [
+        f"Task: {args.task}. UAV steps per second (median of {repeats} blocks), one thread; "
+        "env = `step_and_maybe_reset` with auto-reset; (a) single-UAV plain-Python-floats loop "
+        "(direct dynamics); (b) the same batched dynamics as bare torch ops. Goals at 16384: "
+        "env/python >= 10, bare-torch/env <= 2.",
+        "",
+        "| num_envs | env (M steps/s) | (b) bare torch (M/s) | (a) Python loop (M/s) | env / (a) | (b) / env |",
+        "|---:|---:|---:|---:|---:|---:|",
+    ]
+    for n, env_rate, torch_rate in rows:
+        body.append(
+            f"| {n} | {env_rate / 1e6:.3f} | {torch_rate / 1e6:.3f} | {py_rate / 1e6:.3f} | "
+            f"{env_rate / py_rate:.2f} | {torch_rate / env_rate:.2f} |"
+        )
+    if args.quick:
+        body.append("\n(`--quick` run: short blocks, noisy.)")
+    if not args.no_write:
+        from benchmarks._results import update_section
+
+        name = "env_throughput" if args.task == "direct" else "env_throughput_relay"
+        update_section(name, f"Environment throughput ({args.task})", "\n".join(body))
+
+
+if __name__ == "__main__":
+    main()

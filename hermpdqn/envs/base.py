@@ -1,0 +1,495 @@
+"""Shared machinery of the two UAV navigation tasks: constants, eq. 5 kinematics, specs, resets.
+
+The paper (§3.1, eq. 5) models the UAV as a point in the plane with speed ``v`` and heading
+``θ``; an action first changes ``v`` (MOVE) or ``θ`` (TURN) and then the UAV advances one time
+step. The original implementation fills in the constants the paper leaves out (time step,
+scales, radii, sampling); they are the module constants below.
+
+Everything is a batch of ``num_envs`` independent UAVs held in torch tensors on the env; a step
+is a fixed handful of elementwise torch ops over the batch, with no Python loop over
+environments. The state is kept as one contiguous ``[N]`` tensor per scalar (x, y, v, θ, ...)
+because elementwise ops and masked selects over ``[N, 2]`` column pairs are several times
+slower on CPU; the ``[N, k]`` outputs are assembled once per step. Subclasses
+(:class:`~hermpdqn.envs.DirectNavigationEnv`, :class:`~hermpdqn.envs.RelayNavigationEnv`) add
+their task state, goal rule and observation.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from hermpdqn import keys
+
+__all__ = [
+    "ACCEL_SCALE",
+    "ARENA_HALF_WIDTH",
+    "DT",
+    "TARGET_HALF_WIDTH",
+    "TURN_SCALE",
+    "NavigationEnvBase",
+    "reached_xy",
+    "uav_kinematics",
+]
+
+DT: float = 0.005
+"""Time step Δt of eq. 5 (original implementation)."""
+ACCEL_SCALE: float = 0.5
+"""Speed change of a MOVE with parameter c = 1."""
+TURN_SCALE: float = math.pi / 2
+"""Heading change (rad) of a TURN with parameter c = 1."""
+ARENA_HALF_WIDTH: float = 1.0
+"""The arena is the square [-1, 1]² (1 unit = 1 km; the paper's 2 km × 2 km)."""
+TARGET_HALF_WIDTH: float = 0.9
+"""Target centres (and relay supplies) are drawn from U([-0.9, 0.9]²)."""
+TWO_PI: float = 2.0 * math.pi
+
+
+def reached_xy(
+    ax: torch.Tensor, ay: torch.Tensor, dx: torch.Tensor, dy: torch.Tensor, radius: float
+) -> torch.Tensor:
+    """``‖(ax, ay) − (dx, dy)‖ < radius``, elementwise, bool.
+
+    The single goal-reaching test of the package: the env's success flag (eqs. 6, 7) and
+    ``compute_reward`` (which the hindsight replay calls) both use it, so a stored reward and a
+    recomputed one agree bit for bit. Squared distances avoid a square root.
+    """
+    ex = ax - dx
+    ey = ay - dy
+    return ex * ex + ey * ey < radius * radius
+
+
+def uav_kinematics(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    speed: torch.Tensor,
+    heading: torch.Tensor,
+    accel: torch.Tensor,
+    turn: torch.Tensor,
+    advances: torch.Tensor | None = None,
+) -> tuple[torch.Tensor, ...]:
+    """One step of the paper's eq. 5 with the original's explicit time step, elementwise.
+
+    ``θ' = (θ + Δθ) mod 2π``, ``v' = v + Δa``, ``x' = x + Δt·v'·cos θ'``, ``y' = y + Δt·v'·sin θ'``.
+
+    Args:
+        x, y: UAV positions.
+        speed: speeds (no maximum speed exists in the original).
+        heading: headings in radians.
+        accel: speed change Δa (already scaled and masked to MOVE steps).
+        turn: heading change Δθ in radians (already scaled and masked to TURN steps).
+        advances: optional bool mask; where False the UAV keeps its position (a hovering CATCH
+            in the relay task). ``None`` means every UAV advances.
+
+    Returns:
+        ``(x', y', v', θ', cos θ', sin θ')``, new tensors (the cosines are returned because the
+        observation needs them too); the inputs are not modified.
+    """
+    new_heading = torch.remainder(heading + turn, TWO_PI)
+    new_speed = speed + accel
+    step = new_speed * DT
+    if advances is not None:
+        step = step * advances
+    cos_h = torch.cos(new_heading)
+    sin_h = torch.sin(new_heading)
+    return x + step * cos_h, y + step * sin_h, new_speed, new_heading, cos_h, sin_h
+
+
+def _columns(cols: Sequence[torch.Tensor]) -> torch.Tensor:
+    """Assemble ``k`` ``[N]`` tensors into a new contiguous ``[N, k]`` float32 tensor.
+
+    Column-wise copies into one empty tensor beat ``torch.stack(dim=1)``/``cat`` by 2-3x here.
+    """
+    out = torch.empty((cols[0].shape[0], len(cols)), dtype=torch.float32, device=cols[0].device)
+    for i, col in enumerate(cols):
+        out[:, i] = col
+    return out
+
+
+class NavigationEnvBase(EnvBase):
+    """Batched parameterized-action UAV navigation (paper §3), base of the direct and relay tasks.
+
+    Action (composite under ``"action"``): ``("action", "action_type")`` an int64 Categorical
+    over ``num_actions`` (MOVE = 0, TURN = 1, CATCH = 2 in the relay task) and
+    ``("action", "action_params")`` a float ``[N, 2]`` tensor in [-1, 1] (slot 0 = MOVE's
+    acceleration, slot 1 = TURN's angle; only the chosen action's slot is read). Parameters
+    outside [-1, 1] (±inf included) are clipped to it; a NaN parameter, a wrong shape or dtype,
+    or an action type out of range raises :class:`ValueError` before any state changes.
+
+    Output: ``"observation"`` (goal-independent features), ``"achieved_goal"``,
+    ``"desired_goal"``, raw physical ``("state", ...)`` entries, ``"reward"`` (eqs. 6, 7),
+    ``"success"``, ``"terminated"`` (success or, where enabled, leaving the arena),
+    ``"truncated"`` (step limit, never together with ``terminated``) and ``"done"``.
+
+    The env counts its own steps (``t / max_steps`` is an observation feature), so no
+    ``StepCounter`` transform is needed. Output tensors are never modified by the env after
+    they are returned (every step builds new ones).
+    """
+
+    # Interface of CONTRACT.md; subclasses fill in the task-specific values.
+    num_actions: ClassVar[int]
+    param_dim: ClassVar[int] = 2
+    obs_dim: ClassVar[int]
+    goal_dim: ClassVar[int] = 2
+    action_param_slots: ClassVar[tuple[tuple[int, ...], ...]]
+    goal_radius: ClassVar[float]
+    successes_terminate: ClassVar[bool] = True
+    max_steps: int = 100
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        device: torch.device | str = "cpu",
+        *,
+        negative_acceleration: bool = True,
+        out_of_bounds_terminates: bool = True,
+        max_steps: int = 100,
+        seed: int | None = None,
+    ) -> None:
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        super().__init__(device=torch.device(device), batch_size=torch.Size([num_envs]))
+        self.num_envs = num_envs
+        self.negative_acceleration = bool(negative_acceleration)
+        self.out_of_bounds_terminates = bool(out_of_bounds_terminates)
+        self.max_steps = max_steps
+        # Lower clip of MOVE's parameter: -1 (paper: c scaled to [-1, 1], so the UAV may brake
+        # and reverse) or 0 (original direct task: v += 0.5·clip(c, 0, 1), speed only grows).
+        self._accel_low = -1.0 if self.negative_acceleration else 0.0
+        self._generator = torch.Generator(device=self.device)
+        self._set_seed(seed)
+        self._make_specs()
+        # The state: name -> [N] tensor (x, y, v, h, cos, sin, tx, ty, t, + the relay's entries).
+        self._s: dict[str, torch.Tensor] = {}
+        self._reset_state(None)
+
+    def _extra_repr_options(self) -> str:
+        return (
+            f"negative_acceleration={self.negative_acceleration}, "
+            f"out_of_bounds_terminates={self.out_of_bounds_terminates}, max_steps={self.max_steps}"
+        )
+
+    def __repr__(self) -> str:
+        return (
+            f"{type(self).__name__}(num_envs={self.num_envs}, device={self.device}, "
+            f"{self._extra_repr_options()})"
+        )
+
+    # ------------------------------------------------------------------ specs
+    def _state_specs(self, n: int) -> dict[str, Any]:
+        """Specs of the raw physical entries under ``"state"`` (subclasses add theirs)."""
+        device = self.device
+        return {
+            "position": Unbounded(shape=(n, 2), dtype=torch.float32, device=device),
+            "speed": Unbounded(shape=(n, 1), dtype=torch.float32, device=device),
+            "heading": Bounded(0.0, TWO_PI, shape=(n, 1), dtype=torch.float32, device=device),
+            "target": Bounded(
+                -TARGET_HALF_WIDTH,
+                TARGET_HALF_WIDTH,
+                shape=(n, 2),
+                dtype=torch.float32,
+                device=device,
+            ),
+        }
+
+    def _make_specs(self) -> None:
+        n, device = self.num_envs, self.device
+        flag = {"n": 1, "shape": (n, 1), "dtype": torch.bool, "device": device}
+        self.action_spec = Composite(
+            action=Composite(
+                action_type=Categorical(
+                    self.num_actions, shape=(n,), dtype=torch.int64, device=device
+                ),
+                action_params=Bounded(
+                    -1.0, 1.0, shape=(n, self.param_dim), dtype=torch.float32, device=device
+                ),
+                shape=(n,),
+                device=device,
+            ),
+            shape=(n,),
+            device=device,
+        )
+        self.observation_spec = Composite(
+            observation=Unbounded(shape=(n, self.obs_dim), dtype=torch.float32, device=device),
+            achieved_goal=Unbounded(shape=(n, self.goal_dim), dtype=torch.float32, device=device),
+            desired_goal=Unbounded(shape=(n, self.goal_dim), dtype=torch.float32, device=device),
+            success=Binary(**flag),
+            state=Composite(self._state_specs(n), shape=(n,), device=device),
+            shape=(n,),
+            device=device,
+        )
+        self.reward_spec = Unbounded(shape=(n, 1), dtype=torch.float32, device=device)
+        self.done_spec = Composite(
+            done=Binary(**flag),
+            terminated=Binary(**flag),
+            truncated=Binary(**flag),
+            shape=(n,),
+            device=device,
+        )
+
+    # ------------------------------------------------------------------ seeding
+    def _set_seed(self, seed: int | None) -> None:
+        """Seed the env's own ``torch.Generator`` (the global RNG is never used)."""
+        if seed is None:
+            self._generator.seed()
+        else:
+            self._generator.manual_seed(int(seed))
+
+    # ------------------------------------------------------------------ reward
+    @classmethod
+    def compute_reward(
+        cls,
+        achieved_goal: torch.Tensor,
+        desired_goal: torch.Tensor,
+        radius: float | None = None,
+    ) -> torch.Tensor:
+        """Goal-reaching reward of eqs. 6–7: 0.0 where ``‖a − d‖ < radius`` else −1.0.
+
+        Vectorised over any (broadcastable) leading dims: ``[..., 2], [..., 2] -> [..., 1]``
+        float32. A classmethod, so it works on the class (``DirectNavigationEnv.compute_reward``)
+        as well as on an instance; ``radius`` defaults to the class's ``goal_radius``.
+        """
+        if achieved_goal.shape[-1] != cls.goal_dim or desired_goal.shape[-1] != cls.goal_dim:
+            raise ValueError(
+                f"goals must end in dim {cls.goal_dim}, got achieved {tuple(achieved_goal.shape)} "
+                f"and desired {tuple(desired_goal.shape)}"
+            )
+        r = cls.goal_radius if radius is None else float(radius)
+        hit = reached_xy(
+            achieved_goal[..., 0:1],
+            achieved_goal[..., 1:2],
+            desired_goal[..., 0:1],
+            desired_goal[..., 1:2],
+            r,
+        )
+        return hit.to(torch.float32) - 1.0
+
+    # ------------------------------------------------------------------ state
+    def _uniform(self, shape: tuple[int, ...], low: float, high: float) -> torch.Tensor:
+        out = torch.rand(shape, generator=self._generator, device=self.device, dtype=torch.float32)
+        return out.mul_(high - low).add_(low)
+
+    def _draw_initial_state(self, k: int) -> dict[str, torch.Tensor]:
+        """Fresh episode starts for ``k`` UAVs (original sampling rules): name -> ``[k]`` tensor.
+
+        Target centre ~ U([-0.9, 0.9]²), UAV position ~ U([-1, 1]²), heading ~ U[0, 2π),
+        speed 0, step counter 0 (no minimum start-to-target distance). ``cos``/``sin`` of the
+        heading are kept with the state (the step computes them anyway). Subclasses extend.
+        """
+        target = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
+        position = self._uniform((2, k), -ARENA_HALF_WIDTH, ARENA_HALF_WIDTH)
+        # remainder keeps a draw that rounds up to exactly 2π inside [0, 2π)
+        heading = torch.remainder(self._uniform((k,), 0.0, TWO_PI), TWO_PI)
+        zeros = torch.zeros((k,), dtype=torch.float32, device=self.device)
+        return {
+            "tx": target[0],
+            "ty": target[1],
+            "x": position[0],
+            "y": position[1],
+            "h": heading,
+            "cos": torch.cos(heading),
+            "sin": torch.sin(heading),
+            "v": zeros,
+            "t": zeros.clone(),
+        }
+
+    def _reset_state(
+        self, mask: torch.Tensor | None
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]] | None:
+        """Start new episodes where the ``[N]`` bool ``mask`` is True (all envs if None).
+
+        Only the reset envs draw random numbers, so a partial reset costs in proportion to the
+        number of envs reset, not to ``num_envs``. State tensors are replaced, never written in
+        place, because earlier outputs may still reference them. Returns the reset indices and
+        their fresh ``[k]`` state for a partial reset (None for a full one or an empty mask).
+        """
+        if mask is None:
+            self._s = self._draw_initial_state(self.num_envs)
+            return None
+        index = mask.nonzero().squeeze(-1)
+        if index.numel() == 0:
+            return None
+        fresh = self._draw_initial_state(index.numel())
+        self._s = {name: value.index_copy(0, index, fresh[name]) for name, value in self._s.items()}
+        return index, fresh
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        """Start new episodes where ``tensordict["_reset"]`` is True (everywhere if absent)."""
+        reset = None if tensordict is None else tensordict.get("_reset", None)
+        self._reset_state(None if reset is None else reset.reshape(self.num_envs).to(torch.bool))
+        return TensorDict._new_unsafe(
+            self._reset_entries(self._s, self.num_envs),
+            batch_size=self.batch_size,
+            device=self.device,
+        )
+
+    def _reset_entries(self, state: dict[str, torch.Tensor], n: int) -> dict[str, Any]:
+        """Output entries of ``n`` UAVs at the start of an episode (done flags all False)."""
+
+        def false() -> torch.Tensor:
+            # a separate tensor per entry, so an in-place write to one never shows in another
+            return torch.zeros((n, 1), dtype=torch.bool, device=self.device)
+
+        out = self._output(state, false())
+        out["done"] = false()
+        out["terminated"] = false()
+        out["truncated"] = false()
+        return out
+
+    def maybe_reset(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """Auto-reset of :meth:`step_and_maybe_reset`: new episodes where ``"done"`` is set.
+
+        Same result as ``EnvBase.maybe_reset`` for this env's entries, without its generic
+        masked merge of every entry over the whole batch (about a millisecond per call at 16k
+        envs): only the ``k`` reset rows are computed and copied in (``index_copy``, out of
+        place, so the previous step's ``"next"`` data stay intact). Entries the env does not
+        write are left as they are.
+        """
+        done = tensordict.get(keys.DONE, None)
+        if done is None or done.shape != (self.num_envs, 1):
+            return super().maybe_reset(tensordict)
+        if not bool(done.any()):
+            return tensordict
+        index, fresh = self._reset_state(done.reshape(self.num_envs))
+        rows = self._reset_entries(fresh, index.numel())
+        for key, value in rows.items():
+            old = tensordict.get(key, None)
+            if isinstance(value, dict):
+                merged = {
+                    name: (
+                        self._full_entry(key, name)
+                        if old is None or name not in old
+                        else old.get(name).index_copy(0, index, row)
+                    )
+                    for name, row in value.items()
+                }
+                tensordict.set(key, self._state_td(merged))
+            elif old is None:
+                tensordict.set(key, self._full_entry(key))
+            else:
+                tensordict.set(key, old.index_copy(0, index, value))
+        return tensordict
+
+    def _full_entry(self, key: str, name: str | None = None) -> torch.Tensor:
+        """One entry of the current reset-time output, for inputs that lack it (rare path)."""
+        entry = self._reset_entries(self._s, self.num_envs)[key]
+        return entry if name is None else entry[name]
+
+    # ------------------------------------------------------------------ step
+    def _validate_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:
+        """Read and check the action; raise ValueError (state untouched) if it is invalid."""
+        action_type = tensordict.get(keys.ACTION_TYPE, None)
+        params = tensordict.get(keys.ACTION_PARAMS, None)
+        n = self.num_envs
+        if action_type is None or params is None:
+            raise ValueError(
+                f"the step input needs {keys.ACTION_TYPE} and {keys.ACTION_PARAMS}; "
+                f"got keys {list(tensordict.keys(True, True))}"
+            )
+        if (
+            action_type.shape != (n,)
+            or action_type.dtype.is_floating_point
+            or action_type.dtype.is_complex
+            or action_type.dtype == torch.bool
+        ):
+            raise ValueError(
+                f"{keys.ACTION_TYPE} must be an integer tensor of shape ({n},), got dtype "
+                f"{action_type.dtype} and shape {tuple(action_type.shape)}"
+            )
+        if params.shape != (n, self.param_dim) or not params.dtype.is_floating_point:
+            raise ValueError(
+                f"{keys.ACTION_PARAMS} must be a float tensor of shape ({n}, {self.param_dim}), "
+                f"got dtype {params.dtype} and shape {tuple(params.shape)}"
+            )
+        # One host sync for all value checks. A NaN makes the sum NaN (so does inf - inf,
+        # which the exact check below then lets through: infinities are clipped).
+        low, high = torch.aminmax(action_type)
+        suspicious = torch.isnan(params.sum()) | (low < 0) | (high >= self.num_actions)
+        if bool(suspicious):
+            self._raise_if_invalid(action_type, params)
+        return action_type, params.to(torch.float32)
+
+    def _raise_if_invalid(self, action_type: torch.Tensor, params: torch.Tensor) -> None:
+        bad_type = (action_type < 0) | (action_type >= self.num_actions)
+        if bool(bad_type.any()):
+            idx = int(bad_type.nonzero()[0, 0])
+            names = ", ".join(
+                f"{i}={name}"
+                for i, name in enumerate(("MOVE", "TURN", "CATCH")[: self.num_actions])
+            )
+            raise ValueError(
+                f"{keys.ACTION_TYPE} out of range at env {idx}: {int(action_type[idx])}; "
+                f"allowed 0..{self.num_actions - 1} ({names})"
+            )
+        nan_rows = torch.isnan(params).any(-1)
+        if bool(nan_rows.any()):
+            idx = int(nan_rows.nonzero()[0, 0])
+            raise ValueError(
+                f"{keys.ACTION_PARAMS} contains NaN at env {idx}: {params[idx].tolist()}; "
+                "parameters must be numbers (values outside [-1, 1] are clipped)"
+            )
+
+    def _move_and_turn(
+        self, action_type: torch.Tensor, params: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Δa and Δθ of eq. 5 for MOVE / TURN steps (zero elsewhere), parameters clipped."""
+        # Multiplying by the action mask instead of torch.where: where over a random mask is
+        # several times slower on CPU, and c·1 / c·0 are exact.
+        accel = params[:, 0].clamp(self._accel_low, 1.0) * (action_type == keys.MOVE)
+        turn = params[:, 1].clamp(-1.0, 1.0) * (action_type == keys.TURN)
+        return accel.mul_(ACCEL_SCALE), turn.mul_(TURN_SCALE)
+
+    def _left_arena(self) -> torch.Tensor | None:
+        """``[N]`` True where the UAV is outside the square, or None where that never ends."""
+        if not self.out_of_bounds_terminates:
+            return None
+        s = self._s
+        return (s["x"].abs() > ARENA_HALF_WIDTH) | (s["y"].abs() > ARENA_HALF_WIDTH)
+
+    def _finish_step(
+        self, success: torch.Tensor, left_arena: torch.Tensor | None
+    ) -> TensorDictBase:
+        """Advance the step counter and build the step output from the (updated) state."""
+        t = self._s["t"] = self._s["t"] + 1.0
+        terminated = success if left_arena is None else success | left_arena
+        # The step limit is a time-out (truncated), never a terminal state.
+        truncated = (t >= self.max_steps) & ~terminated
+        success = success.unsqueeze(-1)
+        out = self._output(self._s, success)
+        out["reward"] = success.to(torch.float32) - 1.0
+        out["terminated"] = terminated.unsqueeze(-1)
+        out["truncated"] = truncated.unsqueeze(-1)
+        out["done"] = (terminated | truncated).unsqueeze(-1)
+        # _new_unsafe skips per-entry validation: every tensor above is built here with the
+        # right batch size and device, and this runs once per step of the whole batch.
+        return TensorDict._new_unsafe(out, batch_size=self.batch_size, device=self.device)
+
+    @staticmethod
+    def _base_state(s: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The raw physical entries common to both tasks (``"state"`` sub-dict) of state ``s``."""
+        return {
+            "position": _columns((s["x"], s["y"])),
+            "speed": s["v"].unsqueeze(-1),
+            "heading": s["h"].unsqueeze(-1),
+            "target": _columns((s["tx"], s["ty"])),
+        }
+
+    def _state_td(self, entries: dict[str, torch.Tensor]) -> TensorDictBase:
+        n = next(iter(entries.values())).shape[0]
+        return TensorDict._new_unsafe(entries, batch_size=torch.Size([n]), device=self.device)
+
+    def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
+        """Observation, goals, success and raw ``"state"`` of the UAVs in state dict ``s``.
+
+        ``s`` maps names to ``[n]`` tensors (the whole batch, or the rows being reset); the
+        ``"state"`` entry is a plain dict here and becomes a TensorDict in the output.
+        """
+        raise NotImplementedError
