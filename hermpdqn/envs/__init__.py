@@ -12,5 +12,12 @@ from __future__ import annotations
 
 from hermpdqn.envs.base import NavigationEnvBase, reached_xy, uav_kinematics
 from hermpdqn.envs.direct import DirectNavigationEnv
+from hermpdqn.envs.relay import RelayNavigationEnv
 
-__all__ = ["DirectNavigationEnv", "NavigationEnvBase", "reached_xy", "uav_kinematics"]
+__all__ = [
+    "DirectNavigationEnv",
+    "NavigationEnvBase",
+    "RelayNavigationEnv",
+    "reached_xy",
+    "uav_kinematics",
+]

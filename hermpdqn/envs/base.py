@@ -170,6 +170,9 @@ class NavigationEnvBase(EnvBase):
         # The state: name -> [N] tensor (x, y, v, h, cos, sin, tx, ty, t, + the relay's entries).
         self._s: dict[str, torch.Tensor] = {}
         self._reset_state(None)
+        if seed is not None:
+            # the first reset() then starts from the same draws as a set_seed(seed); reset()
+            self._set_seed(seed)
 
     def _extra_repr_options(self) -> str:
         return (

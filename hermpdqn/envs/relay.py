@@ -1,0 +1,168 @@
+"""The relay navigation task (paper §3.3, §5.2, Figure 2): catch the supply, carry it to the target."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Binary, Unbounded
+
+from hermpdqn import keys
+from hermpdqn.envs.base import (
+    TARGET_HALF_WIDTH,
+    NavigationEnvBase,
+    _columns,
+    reached_xy,
+    uav_kinematics,
+)
+
+__all__ = ["CATCH_RADIUS", "RelayNavigationEnv"]
+
+CATCH_RADIUS: float = 0.09
+"""A CATCH attaches the supply when the UAV is within this distance of it (original code)."""
+
+
+def _blend(on: torch.Tensor, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``a`` where the float 0/1 mask ``on`` is 1, else ``b`` — exactly (a·1 + b·0 = a).
+
+    Arithmetic instead of ``torch.where``, which is several times slower over random masks on
+    CPU. Exact for finite values, which all state values are.
+    """
+    return a * on + b * (1.0 - on)
+
+
+class RelayNavigationEnv(NavigationEnvBase):
+    """Batched relay navigation: catch the supply, then bring it within 0.06 of the target centre.
+
+    Actions (paper §3.3): MOVE = 0 (slot 0, acceleration), TURN = 1 (slot 1, angle), CATCH = 2
+    (no parameter). A CATCH within ``CATCH_RADIUS`` = 0.09 of the supply attaches it (the UAV
+    hovers on that step); from then on the supply moves with the UAV (its position *is* the
+    UAV's). A CATCH far from the supply leaves it alone and the UAV advances one step with its
+    current speed and heading (paper §3.3), or hovers with ``catch_far_hovers=True`` (original
+    code). A CATCH while carrying is a no-op hover. Reward (eq. 7): 0 when the supply ends the
+    step within ``goal_radius`` = 0.06 of the target centre (success; terminates), −1
+    otherwise; picking the supply up gives no reward.
+
+    Observation ``[x, y, v, cos θ, sin θ, carrying, t / max_steps]`` (goal-independent; the
+    supply and target positions reach the agent through the goal keys).
+
+    Goals (paper §4.2): with ``goal_switching=True`` (GSM), before the catch achieved = UAV
+    position and desired = supply; after it achieved = supply (= UAV position) and desired =
+    target. With ``goal_switching=False`` (conventional HER) achieved = supply, desired =
+    target throughout. The stage of a transition is ``("state", "carrying")`` at t and t+1.
+
+    Args:
+        num_envs: number of UAVs simulated in parallel (the env's batch size).
+        device: torch device of all state and outputs.
+        goal_switching: the goal rule above (the paper's GSM; ``False`` for plain HER).
+        catch_far_hovers: a CATCH far from the supply hovers (original code) instead of
+            advancing (paper text, default).
+        negative_acceleration: MOVE maps c ∈ [-1, 1] to Δa = 0.5·c (paper and original relay
+            code) or to 0.5·clip(c, 0, 1) (``False``; the original direct task's rule).
+        out_of_bounds_terminates: leaving the square [-1, 1]² ends the episode (paper §5,
+            default) or is allowed (``False``: the original relay code has no boundary).
+        max_steps: episode length limit; reaching it sets ``truncated``.
+        seed: seed of the env's ``torch.Generator`` (``None``: non-deterministic).
+    """
+
+    num_actions: ClassVar[int] = 3
+    obs_dim: ClassVar[int] = 7
+    action_param_slots: ClassVar[tuple[tuple[int, ...], ...]] = ((0,), (1,), ())
+    goal_radius: ClassVar[float] = 0.06
+    catch_radius: ClassVar[float] = CATCH_RADIUS
+
+    def __init__(
+        self,
+        num_envs: int = 1,
+        device: torch.device | str = "cpu",
+        *,
+        goal_switching: bool = True,
+        catch_far_hovers: bool = False,
+        negative_acceleration: bool = True,
+        out_of_bounds_terminates: bool = True,
+        max_steps: int = 100,
+        seed: int | None = None,
+    ) -> None:
+        self.goal_switching = bool(goal_switching)
+        self.catch_far_hovers = bool(catch_far_hovers)
+        super().__init__(
+            num_envs,
+            device,
+            negative_acceleration=negative_acceleration,
+            out_of_bounds_terminates=out_of_bounds_terminates,
+            max_steps=max_steps,
+            seed=seed,
+        )
+
+    def _extra_repr_options(self) -> str:
+        return (
+            f"goal_switching={self.goal_switching}, catch_far_hovers={self.catch_far_hovers}, "
+            + super()._extra_repr_options()
+        )
+
+    def _state_specs(self, n: int) -> dict[str, Any]:
+        specs = super()._state_specs(n)
+        # A carried supply leaves [-0.9, 0.9]² with the UAV, hence unbounded.
+        specs["supply"] = Unbounded(shape=(n, 2), dtype=torch.float32, device=self.device)
+        specs["carrying"] = Binary(n=1, shape=(n, 1), dtype=torch.bool, device=self.device)
+        return specs
+
+    def _draw_initial_state(self, k: int) -> dict[str, torch.Tensor]:
+        """Base draws plus a supply ~ U([-0.9, 0.9]²), re-drawn while within 0.06 of the target."""
+        s = super()._draw_initial_state(k)
+        supply = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
+        too_close = reached_xy(supply[0], supply[1], s["tx"], s["ty"], self.goal_radius)
+        while bool(too_close.any()):  # rejection sampling: exact uniform on the allowed set
+            redraw = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
+            supply = torch.where(too_close, redraw, supply)
+            too_close = too_close & reached_xy(
+                supply[0], supply[1], s["tx"], s["ty"], self.goal_radius
+            )
+        s["sx"], s["sy"] = supply[0], supply[1]
+        s["carry"] = torch.zeros((k,), dtype=torch.float32, device=self.device)
+        return s
+
+    def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
+        state = self._base_state(s)
+        carry = s["carry"]
+        supply = _columns((s["sx"], s["sy"]))
+        state["supply"] = supply
+        state["carrying"] = (carry > 0.5).unsqueeze(-1)
+        observation = _columns(
+            (s["x"], s["y"], s["v"], s["cos"], s["sin"], carry, s["t"] * (1.0 / self.max_steps))
+        )
+        if self.goal_switching:
+            # A carried supply sits exactly on the UAV, so the achieved goal is the UAV
+            # position in both stages; the desired goal switches from supply to target.
+            achieved = state["position"]
+            desired = _columns((_blend(carry, s["tx"], s["sx"]), _blend(carry, s["ty"], s["sy"])))
+        else:
+            achieved, desired = supply, state["target"]
+        return {
+            "observation": observation,
+            "achieved_goal": achieved,
+            "desired_goal": desired,
+            "success": success,
+            "state": state,
+        }
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action_type, params = self._validate_action(tensordict)
+        accel, turn = self._move_and_turn(action_type, params)
+        s = self._s
+        is_catch = action_type == keys.CATCH
+        # "Near" is judged before the move, where the UAV performs the CATCH.
+        near = reached_xy(s["x"], s["y"], s["sx"], s["sy"], self.catch_radius)
+        catches = is_catch & near
+        hovers = is_catch if self.catch_far_hovers else catches
+        s["x"], s["y"], s["v"], s["h"], s["cos"], s["sin"] = uav_kinematics(
+            s["x"], s["y"], s["v"], s["h"], accel, turn, advances=~hovers
+        )
+        carry = torch.maximum(s["carry"], catches.to(torch.float32))
+        s["carry"] = carry
+        # The carried supply moves with the UAV (snapped onto it at the catch).
+        s["sx"] = _blend(carry, s["x"], s["sx"])
+        s["sy"] = _blend(carry, s["y"], s["sy"])
+        success = reached_xy(s["sx"], s["sy"], s["tx"], s["ty"], self.goal_radius)
+        return self._finish_step(success, self._left_arena())
