@@ -68,9 +68,11 @@ def load_checkpoint(
     except pickle.UnpicklingError as err:
         # weights_only refuses anything that would construct arbitrary objects: report it as an
         # unsafe or foreign file rather than printing the unpickler's traceback.
+        lines = [ln.strip() for ln in str(err).splitlines()]
+        detail = next((ln for ln in lines if "Unsupported" in ln), lines[0] if lines else "")
         raise CheckpointError(
             f"checkpoint {str(path)!r} is not a safe hermpdqn checkpoint: loading it would need "
-            f"to run code (weights_only=True refused it: {str(err).splitlines()[0]})"
+            f"to run code, which weights_only=True refuses ({detail})"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
         raise CheckpointError(

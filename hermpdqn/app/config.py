@@ -284,6 +284,8 @@ class TrainConfig:
     """Checkpoint to resume from (a file, or a run directory holding checkpoints/last.pt)."""
     progress: bool | None = None
     """Progress bar: None shows it only on a terminal."""
+    log_interval_episodes: int = 10
+    """Training episodes between metric records (metrics.jsonl and W&B)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -308,6 +310,12 @@ class TrainConfig:
             self.steps_per_batch > 0,
             "steps_per_batch",
             self.steps_per_batch,
+            "must be a positive integer",
+        )
+        _check(
+            self.log_interval_episodes > 0,
+            "log_interval_episodes",
+            self.log_interval_episodes,
             "must be a positive integer",
         )
         _check_choice("device", self.device, DEVICES)

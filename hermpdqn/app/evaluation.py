@@ -79,11 +79,11 @@ def evaluate_policy(
                 trajectories.extend(
                     _trajectories(rollout, before, return_trajectories - len(trajectories))
                 )
-    success_t = torch.cat(successes)[:episodes].float()
+    # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
     result: dict[str, Any] = {
-        "success_rate": float(success_t.mean()),
-        "mean_reward": float(torch.cat(returns)[:episodes].mean()),
-        "mean_length": float(torch.cat(lengths)[:episodes].float().mean()),
+        "success_rate": float(torch.cat(successes)[:episodes].double().mean()),
+        "mean_reward": float(torch.cat(returns)[:episodes].double().mean()),
+        "mean_length": float(torch.cat(lengths)[:episodes].double().mean()),
         "episodes": int(episodes),
     }
     if return_trajectories:

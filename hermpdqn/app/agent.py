@@ -1,0 +1,160 @@
+"""The agent of a training run: networks, acting policies, loss, update step and their state.
+
+This is glue between the config and the building blocks of :mod:`hermpdqn.modules` and
+:mod:`hermpdqn.objectives`; each part is instantiated from the class its ``_target_`` names, so a
+user's own Q-network, actor or loss plugs in from their own module. What each receives:
+
+- ``agent.qnet._target_``: ``cls(in_features, param_dim, action_param_slots, hidden_sizes)``,
+  an ``nn.Module`` mapping (goal features [*, F], all parameters [*, P]) to Q values [*, K];
+- ``agent.actor._target_``: ``cls(in_features, param_dim, hidden_sizes, bound=...)``, an
+  ``nn.Module`` mapping goal features to all parameters [*, P];
+- ``loss._target_``: ``cls(actor, qnet, gamma=..., loss_function=..., clamp_target=...)``, a
+  :class:`~hermpdqn.objectives.PDQNLoss`-compatible ``LossModule`` (the update step optimises
+  its ``actor_network_params`` and ``qvalue_network_params`` and soft-updates their targets).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from hydra.utils import get_class
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl.envs import EnvBase
+
+from hermpdqn import keys
+from hermpdqn.app.config import TrainConfig
+from hermpdqn.modules import PDQNExploration, goal_features_dim, make_policy
+from hermpdqn.objectives import PDQNUpdater
+
+# The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
+_LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
+
+
+class Agent:
+    """Networks, greedy and exploring policies, loss and optimisers of one run.
+
+    Args:
+        actor, qnet: the two networks as TensorDictModules.
+        exploration: the ε-greedy module (its generator is part of the agent's state).
+        loss: the loss module (holds the target networks).
+        updater: one gradient step of a sampled batch.
+    """
+
+    def __init__(
+        self,
+        actor: TensorDictModule,
+        qnet: TensorDictModule,
+        exploration: PDQNExploration,
+        loss: Any,
+        updater: PDQNUpdater,
+    ) -> None:
+        self.actor, self.qnet, self.exploration = actor, qnet, exploration
+        self.loss, self.updater = loss, updater
+        #: greedy policy (evaluation): goal features -> params -> Q -> argmax
+        self.policy: TensorDictSequential = make_policy(actor, qnet)
+        #: acting policy of training: the greedy one followed by ε-greedy exploration
+        self.exploration_policy: TensorDictSequential = make_policy(
+            actor, qnet, exploration=exploration
+        )
+
+    @classmethod
+    def from_config(cls, cfg: TrainConfig, env: EnvBase) -> Agent:
+        """Build every part from ``cfg`` for ``env``'s dimensions (seed the global RNG first)."""
+        in_features = goal_features_dim(env.obs_dim, env.goal_dim)
+        hidden = list(cfg.agent.hidden_sizes)
+        qnet_kwargs = {k: v for k, v in cfg.agent.qnet.items() if k != "_target_"}
+        actor_kwargs = {k: v for k, v in cfg.agent.actor.items() if k != "_target_"}
+        qnet_module = get_class(cfg.agent.qnet["_target_"])(
+            in_features, env.param_dim, env.action_param_slots, hidden, **qnet_kwargs
+        )
+        actor_module = get_class(cfg.agent.actor["_target_"])(
+            in_features, env.param_dim, hidden, bound=cfg.agent.param_bounds, **actor_kwargs
+        )
+        actor = TensorDictModule(
+            actor_module, in_keys=[keys.GOAL_FEATURES], out_keys=[keys.ACTION_PARAMS]
+        )
+        qnet = TensorDictModule(
+            qnet_module,
+            in_keys=[keys.GOAL_FEATURES, keys.ACTION_PARAMS],
+            out_keys=[keys.ACTION_VALUE],
+        )
+        ex = cfg.exploration
+        exploration = PDQNExploration(
+            env.num_actions,
+            param_dim=env.param_dim,
+            eps_init=ex.eps_initial,
+            eps_end=ex.eps_final,
+            eps_decay_episodes=ex.eps_decay_episodes,
+            param_noise=ex.param_noise,
+            noise_sigma=ex.noise_sigma,
+            seed=cfg.seed + 2,
+        )
+        loss = get_class(cfg.loss._target_)(
+            actor,
+            qnet,
+            gamma=cfg.loss.gamma,
+            loss_function=_LOSS_FUNCTIONS[cfg.loss.loss_function],
+            clamp_target=cfg.loss.clamp_target,
+        )
+        clip = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else None
+        updater = PDQNUpdater(
+            loss,
+            actor_lr=cfg.optim.lr_actor,
+            qvalue_lr=cfg.optim.lr_qvalue,
+            actor_max_grad_norm=clip,
+            qvalue_max_grad_norm=clip,
+            tau=cfg.optim.tau,
+        )
+        agent = cls(actor, qnet, exploration, loss, updater)
+        agent.to(torch.device(cfg.device))
+        return agent
+
+    def to(self, device: torch.device) -> Agent:
+        if device.type != "cpu":
+            self.loss.to(device)
+            self.policy.to(device)
+            self.exploration_policy.to(device)
+        return self
+
+    # ------------------------------------------------------------------ training hooks
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One gradient step (Q loss, actor loss, both optimisers, soft target updates)."""
+        return self.updater.step(batch)
+
+    def set_episode(self, episode: int) -> None:
+        """Move the per-episode ε schedule to ``episode`` finished episodes."""
+        self.exploration.set_episode(episode)
+
+    @property
+    def epsilon(self) -> float:
+        return float(self.exploration.eps)
+
+    # ------------------------------------------------------------------ state
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, targets (inside the loss), both optimisers and the exploration state."""
+        ex = self.exploration
+        return {
+            "loss": self.loss.state_dict(),
+            "actor_optim": self.updater.actor_optim.state_dict(),
+            "qvalue_optim": self.updater.qvalue_optim.state_dict(),
+            "exploration": {
+                "episode": ex.episode,
+                "generator": ex.generator.get_state(),
+                "ou_state": ex._ou_state,
+            },
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.loss.load_state_dict(state["loss"])
+        self.updater.actor_optim.load_state_dict(state["actor_optim"])
+        self.updater.qvalue_optim.load_state_dict(state["qvalue_optim"])
+        ex = state["exploration"]
+        self.exploration.set_episode(int(ex["episode"]))
+        self.exploration.generator.set_state(ex["generator"])
+        self.exploration._ou_state = ex["ou_state"]
+
+    def policy_state_dict(self) -> dict[str, Any]:
+        """The acting networks only (for a small exported policy)."""
+        return {"actor": self.actor.state_dict(), "qnet": self.qnet.state_dict()}

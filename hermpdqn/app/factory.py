@@ -1,0 +1,91 @@
+"""``make_*`` factories: one line of ``main`` each (TorchRL's sota-implementations style).
+
+Research users swap a part by naming their own class with ``_target_`` in a config file of their
+own (``loss._target_``, ``replay._target_``, ``agent.qnet._target_``, ``agent.actor._target_``):
+the factories instantiate whatever class is named with the keyword arguments below, so nothing
+in hermpdqn needs editing. What each part receives is listed in its factory's docstring.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+from typing import Any
+
+import torch
+from hydra.utils import get_class
+from torchrl.collectors import Collector
+from torchrl.envs import EnvBase
+from torchrl.envs.utils import ExplorationType
+
+from hermpdqn.app.agent import Agent
+from hermpdqn.app.config import TrainConfig
+from hermpdqn.envs import DirectNavigationEnv
+
+
+def make_env(cfg: TrainConfig, *, num_envs: int, training: bool) -> EnvBase:
+    """The batched navigation env of ``cfg.env``; the evaluation horizon when ``training`` is False."""
+    common: dict[str, Any] = {
+        "num_envs": num_envs,
+        "device": cfg.device,
+        "negative_acceleration": cfg.env.negative_acceleration,
+        "out_of_bounds_terminates": cfg.env.out_of_bounds_terminates,
+        "max_steps": cfg.env.max_steps if training else cfg.env.eval_max_steps,
+    }
+    if cfg.env.name == "direct":
+        return DirectNavigationEnv(**common)
+    from hermpdqn.envs import RelayNavigationEnv
+
+    return RelayNavigationEnv(
+        **common, goal_switching=cfg.env.goal_switching, catch_far_hovers=cfg.env.catch_far_hovers
+    )
+
+
+def make_agent(cfg: TrainConfig, env: EnvBase) -> Agent:
+    """Networks, policy, exploration, loss and optimisers (see :class:`hermpdqn.app.agent.Agent`)."""
+    return Agent.from_config(cfg, env)
+
+
+def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
+    """The replay buffer named by ``replay._target_``.
+
+    It receives ``capacity, strategy, k, batch_size, seed`` from the config and
+    ``compute_reward, successes_terminate, goal_switching`` from the environment, and must offer
+    ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
+    ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`.
+    """
+    cls = get_class(cfg.replay._target_)
+    return cls(
+        capacity=cfg.replay.capacity,
+        compute_reward=env.compute_reward,
+        strategy=cfg.replay.strategy,
+        k=cfg.replay.k,
+        successes_terminate=env.successes_terminate,
+        goal_switching=bool(getattr(env, "goal_switching", False)),
+        batch_size=cfg.optim.batch_size,
+        seed=cfg.seed + 1,
+    )
+
+
+def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
+    """A TorchRL Collector over the batched env, ``steps_per_batch`` steps of every env per batch."""
+    return Collector(
+        env,
+        policy,
+        frames_per_batch=cfg.num_envs * cfg.steps_per_batch,
+        total_frames=-1,
+        exploration_type=ExplorationType.RANDOM,
+        # The policy writes exactly the env's action keys; nothing to register.
+        auto_register_policy_transforms=False,
+        trust_policy=True,
+    )
+
+
+def package_versions() -> dict[str, str]:
+    """Versions of the packages that determine a run's numbers (stored in checkpoints)."""
+    out = {"torch": str(torch.__version__)}
+    for name in ("hermpdqn", "torchrl", "tensordict", "hydra-core", "gymnasium", "numpy"):
+        try:
+            out[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out

@@ -1,0 +1,479 @@
+"""The training loop of HER-MPDQN and its baselines (paper Algorithm 1), resumable exactly.
+
+One run, read top to bottom in :meth:`Trainer.train`:
+
+1. a TorchRL :class:`~torchrl.collectors.Collector` steps the batched environment with the
+   ε-greedy policy (``num_envs`` UAVs side by side, ``steps_per_batch`` steps each per batch);
+2. the batch goes to the hindsight replay buffer, which keeps per-environment partial episodes
+   and stores complete ones only (so hindsight goals can come from the whole episode);
+3. for every episode completed in the batch, in order: U gradient steps (U = 40 direct,
+   ⌊0.1·(T − 1)⌋ + 1 relay), each a sampled, relabelled minibatch → Q loss + actor loss → two
+   optimisers → soft target updates; then ε moves on by one episode;
+4. at episode boundaries: metrics, periodic greedy evaluation on fixed seeds, checkpoints.
+
+Everything random draws from generators that the checkpoint stores (networks via torch's global
+RNG, the environment's, the exploration module's and the replay buffer's own generators), and the
+checkpoint also stores the environment's physical state and the collector's pending step, so
+training 2K episodes straight equals training K, stopping, resuming and training K more.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+from tensordict import TensorDict
+
+from hermpdqn.app import factory
+from hermpdqn.app.checkpoint import (
+    CheckpointError,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
+from hermpdqn.app.config import TrainConfig, validate
+from hermpdqn.app.evaluation import evaluate_policy
+from hermpdqn.app.metrics import RunLogger
+from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
+
+log = logging.getLogger(__name__)
+
+# Keys of a resumed run that come from the current command line rather than the checkpoint:
+# they change how long to train and how to report, never what is being trained.
+RESUME_OVERRIDABLE = (
+    "episodes",
+    "eval_episodes",
+    "resume",
+    "progress",
+    "logger",
+    "eval",
+    "checkpoint",
+)
+
+
+class TrainingInterrupted(Exception):
+    """Raised inside the loop on SIGINT / SIGTERM; the run saves a checkpoint and stops."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@dataclass
+class TrainResult:
+    """What a finished (or interrupted) run reports back to the CLI."""
+
+    run_dir: Path
+    episodes: int
+    final_eval: dict[str, Any] | None = None
+    wandb_dir: str | None = None
+    interrupted: str | None = None
+    checkpoint: Path | None = None
+
+
+def updates_for_episode(cfg: TrainConfig, length: int) -> int:
+    """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for an episode of T steps (relay)."""
+    if cfg.optim.updates_from_length:
+        return int(0.1 * (length - 1)) + 1
+    return cfg.optim.updates_per_episode
+
+
+@dataclass
+class _Counters:
+    episodes: int = 0
+    env_steps: int = 0
+    updates: int = 0
+    successes: int = 0
+    next_eval: int = 0
+    next_checkpoint: int = 0
+    next_log: int = 0
+    recent_success: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
+    recent_return: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
+    recent_length: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
+
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "episodes": self.episodes,
+            "env_steps": self.env_steps,
+            "updates": self.updates,
+            "successes": self.successes,
+            "next_eval": self.next_eval,
+            "next_checkpoint": self.next_checkpoint,
+            "next_log": self.next_log,
+            "recent_success": list(self.recent_success),
+            "recent_return": list(self.recent_return),
+            "recent_length": list(self.recent_length),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        for name in (
+            "episodes",
+            "env_steps",
+            "updates",
+            "successes",
+            "next_eval",
+            "next_checkpoint",
+            "next_log",
+        ):
+            setattr(self, name, int(state[name]))
+        for name in ("recent_success", "recent_return", "recent_length"):
+            getattr(self, name).extend(state[name])
+
+
+class Trainer:
+    """Builds every part of a run from its config and trains it (see the module docstring).
+
+    Args:
+        cfg: the validated configuration.
+        run_dir: where ``metrics.jsonl``, ``eval.json`` and ``checkpoints/`` go.
+        resolved_config: the resolved config as plain containers (stored in checkpoints).
+    """
+
+    def __init__(
+        self, cfg: TrainConfig, run_dir: str | os.PathLike[str], resolved_config: dict[str, Any]
+    ) -> None:
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        self.resolved_config = resolved_config
+        self.device = torch.device(cfg.device)
+        seed_everything(cfg.seed)
+        self.env = factory.make_env(cfg, num_envs=cfg.num_envs, training=True)
+        self.env.set_seed(cfg.seed)
+        self.agent = factory.make_agent(cfg, self.env)
+        self.replay = factory.make_replay(cfg, self.env)
+        self.collector = factory.make_collector(cfg, self.env, self.agent.exploration_policy)
+        self.counters = _Counters(
+            next_eval=cfg.eval.interval_episodes,
+            next_checkpoint=cfg.checkpoint.interval_episodes,
+        )
+        self.wandb_id: str | None = None
+        self._pending_signal: int | None = None
+
+    # ------------------------------------------------------------------ checkpoint state
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly: networks, targets, optimisers, buffer, RNGs, counters."""
+        state = {
+            "agent": self.agent.state_dict(),
+            "counters": self.counters.state_dict(),
+            "global_rng": capture_global_rng(),
+            "env": env_state(self.env),
+            "collector": {
+                "carrier": self.collector._carrier.to_dict(),  # the pending step: see _restore_collector
+                "state": _tensors_only(self.collector.state_dict()),
+            },
+            "config": self.resolved_config,
+            "versions": factory.package_versions(),
+            "wandb_id": self.wandb_id,
+        }
+        if self.cfg.checkpoint.keep_buffer:
+            state["replay"] = self.replay.state_dict()
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`state_dict` (the config must match the checkpoint's)."""
+        self.agent.load_state_dict(state["agent"])
+        self.counters.load_state_dict(state["counters"])
+        load_env_state(self.env, state["env"])
+        if "replay" in state:
+            self.replay.load_state_dict(state["replay"])
+        # The collector made its first step input when it was built (a reset of a fresh env);
+        # a resumed run continues from the stored one instead. torchrl's Collector.state_dict
+        # does not hold this pending step ("runtime environment state is not generally
+        # serializable"), ours is, so it is restored into the collector's carrier here.
+        self.collector._carrier.update(
+            TensorDict(state["collector"]["carrier"], batch_size=self.env.batch_size)
+        )
+        restore_global_rng(state["global_rng"])
+        self.wandb_id = state.get("wandb_id")
+
+    def save(self, name: str = "last.pt") -> Path:
+        """Write ``checkpoints/<name>`` atomically."""
+        return save_checkpoint(self.state_dict(), self.run_dir / "checkpoints" / name)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:
+        """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000)."""
+        return evaluate_policy(
+            self.agent.policy,
+            lambda n: factory.make_env(self.cfg, num_envs=n, training=False),
+            episodes=episodes,
+            seed=self.cfg.eval.seed,
+            num_envs=self.cfg.eval.num_envs,
+            return_trajectories=trajectories,
+        )
+
+    # ------------------------------------------------------------------ training
+    def _signal(self, signum: int, frame: Any) -> None:
+        self._pending_signal = signum
+
+    def train(self, logger: RunLogger) -> None:
+        """Train until ``cfg.episodes`` episodes are complete; raise TrainingInterrupted on a signal."""
+        cfg, c = self.cfg, self.counters
+        if c.episodes >= cfg.episodes:
+            return
+        progress = _Progress(cfg, c.episodes)
+        t_start, steps_start, updates_start, t_update = (
+            time.perf_counter(),
+            c.env_steps,
+            c.updates,
+            0.0,
+        )
+        losses: dict[str, list[float]] = collections.defaultdict(list)
+        try:
+            for batch in self.collector:
+                c.env_steps += batch.numel()
+                finished = self.replay.extend_trajectories(batch)
+                for length, ret, success in zip(
+                    finished.lengths.tolist(),
+                    finished.returns.tolist(),
+                    finished.successes.tolist(),
+                    strict=True,
+                ):
+                    c.episodes += 1
+                    c.successes += int(success)
+                    c.recent_success.append(float(success))
+                    c.recent_return.append(float(ret))
+                    c.recent_length.append(int(length))
+                    if len(self.replay) >= max(cfg.optim.learning_starts, cfg.optim.batch_size):
+                        t0 = time.perf_counter()
+                        for _ in range(updates_for_episode(cfg, int(length))):
+                            metrics = self.agent.update(self.replay.sample(cfg.optim.batch_size))
+                            c.updates += 1
+                        t_update += time.perf_counter() - t0
+                        for k, v in metrics.items():
+                            losses[k].append(float(v))
+                    self.agent.set_episode(c.episodes)
+                if finished.num_episodes == 0:
+                    continue
+                progress.update(c)
+                if c.episodes >= c.next_log or c.episodes >= cfg.episodes:
+                    elapsed = time.perf_counter() - t_start
+                    record = self._train_metrics(losses)
+                    record["perf/env_steps_per_s"] = (c.env_steps - steps_start) / max(
+                        elapsed, 1e-9
+                    )
+                    record["perf/updates_per_s"] = (c.updates - updates_start) / max(t_update, 1e-9)
+                    record["perf/update_time_fraction"] = t_update / max(elapsed, 1e-9)
+                    logger.log(record, step=c.episodes)
+                    losses.clear()
+                    c.next_log = c.episodes + cfg.log_interval_episodes
+                if cfg.eval.interval_episodes and c.episodes >= c.next_eval:
+                    ev = self.evaluate(cfg.eval.episodes)
+                    logger.log(
+                        {
+                            "eval/success_rate": ev["success_rate"],
+                            "eval/mean_reward": ev["mean_reward"],
+                            "eval/mean_length": ev["mean_length"],
+                        },
+                        step=c.episodes,
+                    )
+                    c.next_eval = (
+                        c.episodes // cfg.eval.interval_episodes + 1
+                    ) * cfg.eval.interval_episodes
+                if cfg.checkpoint.interval_episodes and c.episodes >= c.next_checkpoint:
+                    c.next_checkpoint = (
+                        c.episodes // cfg.checkpoint.interval_episodes + 1
+                    ) * cfg.checkpoint.interval_episodes
+                    self.save()
+                if c.episodes >= cfg.episodes:
+                    break
+                if self._pending_signal is not None:
+                    raise TrainingInterrupted(self._pending_signal)
+        finally:
+            progress.close()
+
+    def _train_metrics(self, losses: dict[str, list[float]]) -> dict[str, Any]:
+        c = self.counters
+        s = list(c.recent_success)
+        record: dict[str, Any] = {
+            "train/success_rate_10": sum(s[-10:]) / max(len(s[-10:]), 1),
+            "train/success_rate_100": sum(s) / max(len(s), 1),
+            "train/return_100": sum(c.recent_return) / max(len(c.recent_return), 1),
+            "train/length_100": sum(c.recent_length) / max(len(c.recent_length), 1),
+            "train/success_rate_total": c.successes / max(c.episodes, 1),
+            "train/epsilon": self.agent.epsilon,
+            "counters/env_steps": c.env_steps,
+            "counters/updates": c.updates,
+            "counters/replay_size": len(self.replay),
+        }
+        for k, v in losses.items():
+            record[f"losses/{k}"] = sum(v) / len(v)
+        return record
+
+
+class _Progress:
+    """tqdm bar of episodes, success rate and speed; on a terminal only unless forced."""
+
+    def __init__(self, cfg: TrainConfig, initial: int) -> None:
+        show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
+        self.bar = None
+        if show:
+            from tqdm import tqdm
+
+            self.bar = tqdm(
+                total=cfg.episodes,
+                initial=initial,
+                unit="ep",
+                desc=f"{cfg.algo} {cfg.env.name} s{cfg.seed}",
+                dynamic_ncols=True,
+            )
+
+    def update(self, c: _Counters) -> None:
+        if self.bar is None:
+            return
+        self.bar.n = min(c.episodes, self.bar.total)
+        s = list(c.recent_success)
+        self.bar.set_postfix(
+            sr10=f"{sum(s[-10:]) / max(len(s[-10:]), 1):.2f}",
+            sr100=f"{sum(s) / max(len(s), 1):.2f}",
+            refresh=False,
+        )
+        self.bar.refresh()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def env_state(env: Any) -> dict[str, Any]:
+    """The physical state of a navigation env and its generator (for exact resume)."""
+    return {
+        "tensors": {
+            k: ({n: t.clone() for n, t in v.items()} if isinstance(v, dict) else v.clone())
+            for k, v in vars(env).items()
+            if k.startswith("_")
+            and (
+                isinstance(v, torch.Tensor)
+                or (
+                    isinstance(v, dict)
+                    and v
+                    and all(isinstance(t, torch.Tensor) for t in v.values())
+                )
+            )
+        },
+        "generator": env._generator.get_state(),
+    }
+
+
+def load_env_state(env: Any, state: dict[str, Any]) -> None:
+    """Inverse of :func:`env_state`."""
+    for k, v in state["tensors"].items():
+        setattr(
+            env,
+            k,
+            {n: t.to(env.device) for n, t in v.items()}
+            if isinstance(v, dict)
+            else v.to(env.device),
+        )
+    env._generator.set_state(state["generator"])
+
+
+def _tensors_only(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {k: _tensors_only(v) for k, v in obj.items()}
+    if isinstance(obj, torch.Tensor | int | float | str | bool) or obj is None:
+        return obj
+    if isinstance(obj, list | tuple):
+        return [_tensors_only(v) for v in obj]
+    return None
+
+
+def _merge_for_resume(current: DictConfig, stored: dict[str, Any]) -> DictConfig:
+    """The stored config, with the keys in RESUME_OVERRIDABLE taken from the current command line."""
+    merged = OmegaConf.merge(current, stored)
+    for key in RESUME_OVERRIDABLE:
+        merged[key] = current[key]
+    return merged
+
+
+def run_training(
+    cfg: DictConfig, run_dir: str | os.PathLike[str], sweep_dir: str | None = None
+) -> TrainResult:
+    """Validate ``cfg``, build a run (or resume one), train, evaluate and record it."""
+    validate(cfg)  # every range check, before anything is built
+    run_dir = Path(run_dir)
+    checkpoint: Path | None = None
+    if cfg.resume:
+        checkpoint = resolve_checkpoint(cfg.resume)
+    elif (run_dir / "checkpoints" / "last.pt").is_file():
+        checkpoint = run_dir / "checkpoints" / "last.pt"  # re-running into the same run directory
+    payload = None
+    if checkpoint is not None:
+        payload = load_checkpoint(checkpoint)
+        cfg = _merge_for_resume(cfg, payload["config"])
+        log.info("resuming from %s at episode %d", checkpoint, payload["counters"]["episodes"])
+    schema = validate(cfg)
+    resolved = OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(resolved, dict)
+    trainer = Trainer(schema, run_dir, resolved)
+    if payload is not None:
+        trainer.load_state_dict(payload)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    group = schema.logger.group or (Path(sweep_dir).name if sweep_dir else None)
+    name = schema.logger.name or f"{schema.algo}-{schema.env.name}-seed{schema.seed}"
+    logger = RunLogger(
+        run_dir,
+        backend=schema.logger.backend,
+        mode=schema.logger.mode,
+        project=schema.logger.project,
+        group=group,
+        name=name,
+        config=resolved,
+        resume_id=trainer.wandb_id,
+    )
+    trainer.wandb_id = logger.wandb_id
+    result = TrainResult(
+        run_dir=run_dir, episodes=trainer.counters.episodes, wandb_dir=logger.wandb_dir
+    )
+    previous = {s: signal.signal(s, trainer._signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        trainer.train(logger)
+        result.checkpoint = trainer.save()
+        if schema.eval_episodes > 0:
+            final = trainer.evaluate(schema.eval_episodes)
+            logger.log({f"final/{k}": v for k, v in final.items()}, step=trainer.counters.episodes)
+            _write_json_atomic(run_dir / "eval.json", final)
+            result.final_eval = final
+    except TrainingInterrupted as stop:
+        result.checkpoint = trainer.save()
+        result.interrupted = stop.args[0]
+        log.warning(
+            "%s received at episode %d: checkpoint written to %s; resume with "
+            "`python -m hermpdqn.train resume=%s` (plus the same overrides)",
+            stop.args[0],
+            trainer.counters.episodes,
+            result.checkpoint,
+            run_dir,
+        )
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        logger.close()
+    result.episodes = trainer.counters.episodes
+    return result
+
+
+def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+__all__ = [
+    "CheckpointError",
+    "TrainResult",
+    "Trainer",
+    "TrainingInterrupted",
+    "run_training",
+    "updates_for_episode",
+]
