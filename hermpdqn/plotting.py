@@ -1,0 +1,244 @@
+"""Pictures of the navigation tasks: arena, target area, supply and UAV trajectories.
+
+The paper's Figures 1 and 2 (top views of the direct and relay tasks) and Figure 7 (flight
+paths of the trained UAV: a red dotted path with a red arrow for the final heading). Drawing
+uses matplotlib's object API with the Agg canvas, so nothing here touches pyplot's global
+backend or needs a display.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from matplotlib.axes import Axes
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Circle, FancyArrow, Rectangle
+
+from hermpdqn import keys
+
+__all__ = [
+    "Episode",
+    "draw_arena",
+    "draw_trajectory",
+    "episode_from_rollout",
+    "plot_episodes",
+    "render_frame",
+]
+
+ArrayLike = np.ndarray | torch.Tensor | Sequence[float] | Sequence[Sequence[float]]
+
+
+def _np(x: ArrayLike | None) -> np.ndarray | None:
+    if x is None:
+        return None
+    if isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return np.asarray(x, dtype=np.float64)
+
+
+@dataclass
+class Episode:
+    """One UAV flight, as drawn: positions ``[T + 1, 2]`` from the start to the last state.
+
+    ``headings`` ``[T + 1]`` (rad) optional; ``target`` ``[2]``; ``supply`` ``[2]`` the supply's
+    starting place (relay task) or None; ``catch_step`` the index into ``positions`` where the
+    supply was picked up, or None; ``success`` whether the episode ended in the goal.
+    """
+
+    positions: np.ndarray
+    target: np.ndarray
+    headings: np.ndarray | None = None
+    supply: np.ndarray | None = None
+    catch_step: int | None = None
+    success: bool = False
+
+
+def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Episode:
+    """Cut one episode of one env out of a ``[N, T]`` (or ``[T]``) env rollout TensorDict.
+
+    Works on the output of ``env.rollout(...)`` or a collector batch of
+    :class:`~hermpdqn.envs.DirectNavigationEnv` / :class:`~hermpdqn.envs.RelayNavigationEnv`:
+    it reads ``("state", ...)`` at t and ``("next", "state", ...)``, and splits at ``"done"``.
+    """
+    if data.batch_dims == 2:
+        data = data[env_index]
+    elif data.batch_dims != 1:
+        raise ValueError(f"expected a [N, T] or [T] rollout, got batch size {tuple(data.shape)}")
+    done = data["next", keys.DONE].reshape(-1).cpu()
+    ends = done.nonzero().reshape(-1).tolist()
+    starts = [0] + [e + 1 for e in ends]
+    if episode >= len(starts) or starts[episode] >= done.numel():
+        raise ValueError(f"episode {episode} not in this rollout ({len(ends)} finished)")
+    start = starts[episode]
+    stop = ends[episode] + 1 if episode < len(ends) else done.numel()
+    part = data[start:stop]
+    positions = torch.cat((part[keys.STATE_POSITION][:1], part["next", *keys.STATE_POSITION]), 0)
+    headings = torch.cat(
+        (part[keys.STATE_HEADING][:1], part["next", *keys.STATE_HEADING]), 0
+    ).reshape(-1)
+    supply = catch_step = None
+    if ("state", "supply") in part.keys(True):
+        supply = _np(part[keys.STATE_SUPPLY][0])
+        carrying = part["next", *keys.STATE_CARRYING].reshape(-1)
+        if bool(carrying.any()):
+            catch_step = int(carrying.nonzero()[0, 0]) + 1
+    success = (
+        bool(part["next", keys.SUCCESS].reshape(-1)[-1])
+        if keys.SUCCESS in part["next"]
+        else False
+    )
+    return Episode(
+        positions=_np(positions),
+        target=_np(part[keys.STATE_TARGET][0]),
+        headings=_np(headings),
+        supply=supply,
+        catch_step=catch_step,
+        success=success,
+    )
+
+
+def draw_arena(
+    ax: Axes,
+    target: ArrayLike,
+    *,
+    target_radius: float = 0.1,
+    supply: ArrayLike | None = None,
+    catch_radius: float = 0.09,
+    half_width: float = 1.0,
+    margin: float = 0.1,
+) -> None:
+    """The square arena ``[-half_width, half_width]²``, the target area and (relay) the supply."""
+    ax.add_patch(
+        Rectangle(
+            (-half_width, -half_width),
+            2 * half_width,
+            2 * half_width,
+            fill=False,
+            lw=1.5,
+            ec="black",
+        )
+    )
+    t = _np(target)
+    ax.add_patch(
+        Circle((t[0], t[1]), target_radius, color="tab:green", alpha=0.35, label="target area")
+    )
+    ax.plot([t[0]], [t[1]], marker="x", color="tab:green")
+    if supply is not None:
+        s = _np(supply)
+        ax.add_patch(Circle((s[0], s[1]), catch_radius, color="tab:orange", alpha=0.25))
+        ax.plot([s[0]], [s[1]], marker="s", color="tab:orange", ls="none", label="supply")
+    lim = half_width + margin
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (km)")
+    ax.set_ylabel("y (km)")
+
+
+def draw_trajectory(
+    ax: Axes,
+    positions: ArrayLike,
+    *,
+    headings: ArrayLike | None = None,
+    color: str = "red",
+    label: str | None = None,
+    catch_step: int | None = None,
+    arrow_length: float = 0.08,
+) -> None:
+    """A flight path (dotted, as in the paper's Fig. 7), its start, and an arrow for the heading."""
+    p = _np(positions)
+    ax.plot(p[:, 0], p[:, 1], ls=":", lw=1.5, color=color, label=label)
+    ax.plot([p[0, 0]], [p[0, 1]], marker="o", color=color, ms=4)
+    if catch_step is not None and 0 <= catch_step < len(p):
+        ax.plot([p[catch_step, 0]], [p[catch_step, 1]], marker="*", color="tab:orange", ms=10)
+    if headings is not None:
+        h = float(_np(headings).reshape(-1)[-1])
+        ax.add_patch(
+            FancyArrow(
+                p[-1, 0],
+                p[-1, 1],
+                arrow_length * math.cos(h),
+                arrow_length * math.sin(h),
+                width=0.008,
+                head_width=0.04,
+                color=color,
+                length_includes_head=True,
+            )
+        )
+
+
+def _figure(size_px: int = 480, dpi: int = 100) -> tuple[Figure, Axes]:
+    fig = Figure(figsize=(size_px / dpi, size_px / dpi), dpi=dpi)
+    FigureCanvasAgg(fig)
+    return fig, fig.add_subplot(1, 1, 1)
+
+
+def plot_episodes(
+    path: str | Path,
+    episodes: Episode | Sequence[Episode],
+    *,
+    target_radius: float | None = None,
+    title: str | None = None,
+    size_px: int = 600,
+) -> Path:
+    """Draw one or more episodes (sharing the first one's target and supply) to a PNG file.
+
+    The paper's Figures 1 and 2 (one episode) and 7 (trained flights). ``target_radius``
+    defaults to the task's goal radius (0.06 when a supply is present, else 0.1).
+    """
+    eps = [episodes] if isinstance(episodes, Episode) else list(episodes)
+    if not eps:
+        raise ValueError("plot_episodes needs at least one episode")
+    first = eps[0]
+    radius = (
+        target_radius if target_radius is not None else (0.06 if first.supply is not None else 0.1)
+    )
+    fig, ax = _figure(size_px)
+    draw_arena(ax, first.target, target_radius=radius, supply=first.supply)
+    colors = ["red", "tab:blue", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
+    for i, ep in enumerate(eps):
+        draw_trajectory(
+            ax,
+            ep.positions,
+            headings=ep.headings,
+            color=colors[i % len(colors)],
+            label=f"UAV {i}" + (" (success)" if ep.success else ""),
+            catch_step=ep.catch_step,
+        )
+    if title:
+        ax.set_title(title)
+    ax.legend(loc="upper right", fontsize="small")
+    fig.tight_layout()
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, format="png")
+    return out
+
+
+def render_frame(
+    target: ArrayLike,
+    position: ArrayLike,
+    heading: float,
+    *,
+    target_radius: float = 0.1,
+    supply: ArrayLike | None = None,
+    trail: ArrayLike | None = None,
+    size_px: int = 320,
+) -> np.ndarray:
+    """The current scene as an ``[H, W, 3]`` uint8 RGB array (gymnasium ``rgb_array``)."""
+    fig, ax = _figure(size_px)
+    draw_arena(ax, target, target_radius=target_radius, supply=supply)
+    p = _np(position).reshape(1, 2)
+    positions = p if trail is None else np.concatenate((_np(trail).reshape(-1, 2), p), 0)
+    draw_trajectory(ax, positions, headings=[heading])
+    fig.tight_layout()
+    canvas = fig.canvas
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()

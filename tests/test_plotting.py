@@ -1,0 +1,45 @@
+"""Pictures: arena / target / supply / trajectories to PNG (paper Figs 1, 2, 7)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hermpdqn.envs import DirectNavigationEnv, RelayNavigationEnv
+from hermpdqn.plotting import Episode, episode_from_rollout, plot_episodes, render_frame
+
+
+@pytest.mark.parametrize("env_cls", [DirectNavigationEnv, RelayNavigationEnv])
+def test_rollout_to_png(env_cls: type, tmp_path: Path) -> None:
+    env = env_cls(3, max_steps=40, seed=0)
+    data = env.rollout(60, break_when_any_done=False)
+    episodes = [episode_from_rollout(data, env_index=i) for i in range(3)]
+    ep = episodes[0]
+    length = int(data[0]["next", "done"].reshape(-1).nonzero()[0, 0]) + 1
+    assert ep.positions.shape == (length + 1, 2)
+    np.testing.assert_array_equal(ep.positions[0], data[0, 0]["state", "position"].numpy())
+    assert (ep.supply is not None) == (env_cls is RelayNavigationEnv)
+    out = plot_episodes(tmp_path / "fig" / "traj.png", episodes, title="test")
+    assert (
+        out.exists() and out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and out.stat().st_size > 5000
+    )
+
+
+def test_second_episode_and_errors(tmp_path: Path) -> None:
+    env = DirectNavigationEnv(1, max_steps=5, seed=0)
+    data = env.rollout(12, break_when_any_done=False)
+    second = episode_from_rollout(data, episode=1)
+    np.testing.assert_array_equal(second.positions[0], data[0, 5]["state", "position"].numpy())
+    with pytest.raises(ValueError, match="episode 9"):
+        episode_from_rollout(data, episode=9)
+    with pytest.raises(ValueError, match="at least one"):
+        plot_episodes(tmp_path / "x.png", [])
+
+
+def test_render_frame_is_rgb() -> None:
+    frame = render_frame([0.2, 0.3], [-0.5, 0.1], 0.7, supply=[0.0, 0.0], trail=[[-0.6, 0.0]])
+    assert frame.shape == (320, 320, 3) and frame.dtype == np.uint8 and frame.std() > 0
+    ep = Episode(positions=np.zeros((2, 2)), target=np.zeros(2))
+    assert ep.success is False
