@@ -35,6 +35,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from hermpdqn import keys
 from hermpdqn.modules.goal_features import GoalFeatures
+from hermpdqn.objectives._fused import FusedPDQNStep, fused_supported
 
 
 def _tuple_key(name: str) -> tuple[str, ...]:
@@ -242,6 +243,13 @@ class PDQNUpdater:
         actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds, ``None`` disables.
         tau: soft-update rate of both targets.
         fused: fused Adam kernels (fewer ops per step; falls back to foreach if unsupported).
+        fast: for the built-in networks (:class:`~hermpdqn.modules.ActorParamNet` with
+            :class:`~hermpdqn.modules.MultiPassQNet` / :class:`~hermpdqn.modules.SinglePassQNet`),
+            run the hand-differentiated fused update of :mod:`hermpdqn.objectives._fused`: the
+            same losses, gradients, clipping, Adam and soft updates as the autograd path (to float
+            rounding), in a fraction of the ops. Any other network uses the autograd path. It
+            moves the weights into flat buffers (in place: modules, ``state_dict`` and the
+            policy keep seeing the same tensors) and leaves ``.grad`` unset.
     """
 
     def __init__(
@@ -254,6 +262,7 @@ class PDQNUpdater:
         qvalue_max_grad_norm: float | None = 1.0,
         tau: float = 0.001,
         fused: bool = True,
+        fast: bool = True,
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
@@ -283,11 +292,33 @@ class PDQNUpdater:
             tgt = getattr(loss, f"target_{name}_params")
             for key, p in src.items(True, True):
                 if p.requires_grad:
-                    self._sources.append(p.data)
-                    self._targets.append(tgt.get(key).data)
+                    self._sources.append(p)
+                    self._targets.append(tgt.get(key))
+        self._fused: FusedPDQNStep | None = None
+        if fast and fused_supported(loss.actor_network.module, loss.qvalue_network.module):
+            self._fused = FusedPDQNStep(
+                loss,
+                self.actor_optim,
+                self.qvalue_optim,
+                actor_max_grad_norm,
+                qvalue_max_grad_norm,
+                tau,
+            )
+
+    @property
+    def is_fast(self) -> bool:
+        """Whether :meth:`step` runs the fused, hand-differentiated update."""
+        return self._fused is not None
 
     def step(self, batch: TensorDictBase) -> TensorDict:
-        """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics."""
+        """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics.
+
+        Metrics (0-dim tensors, no host sync): ``loss_qvalue``, ``loss_actor``, ``pred_value``,
+        ``target_value``, ``td_error`` and, where clipping is on, ``grad_norm_qvalue`` /
+        ``grad_norm_actor`` (the norms before clipping).
+        """
+        if self._fused is not None:
+            return self._fused.step(batch)
         out = self.loss(batch)
         self.actor_optim.zero_grad(set_to_none=True)
         self.qvalue_optim.zero_grad(set_to_none=True)
@@ -304,5 +335,7 @@ class PDQNUpdater:
         self.qvalue_optim.step()
         self.actor_optim.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self._targets, self._sources, self._tau)
+            torch._foreach_lerp_(
+                [t.data for t in self._targets], [p.data for p in self._sources], self._tau
+            )
         return TensorDict(metrics, batch_size=[])

@@ -1,0 +1,363 @@
+"""A fused, hand-differentiated update step for the built-in P-DQN / MP-DQN networks.
+
+:class:`~hermpdqn.objectives.PDQNUpdater` uses this when both networks are the ones of
+:mod:`hermpdqn.modules` (:class:`~hermpdqn.modules.ActorParamNet` with
+:class:`~hermpdqn.modules.MultiPassQNet` or :class:`~hermpdqn.modules.SinglePassQNet`). It computes
+the same gradients as autograd through :meth:`PDQNLoss.forward` (eqs. 13-15, inverting gradients,
+gradient-norm clipping, Adam, soft target updates) but
+
+- differentiates the small MLPs by hand (``dW = dzᵀ·a``, ``da = dz·W``, leaky-ReLU masks), so no
+  autograd graph is built and every gradient is written once, straight into a flat buffer;
+- runs the Q-loss rows (stored action) and the actor-loss rows (the K multi-pass copies of the
+  actor's parameters, or one single-pass copy) through the Q-network as *one* batch: both read the
+  same online weights, the first layer's feature part ``W_f·f + b`` is computed once for all rows,
+  and the weight gradients are taken from the Q-loss rows only, which is exactly what the frozen
+  Q-network of eq. 15 means (the actor loss gives no Q weight a gradient);
+- keeps all weights, gradients, Adam moments and target weights as views into flat buffers, so
+  clipping, Adam and the soft update are a handful of ops instead of one per tensor.
+
+For networks this small the update is bound by per-op overhead (about 100 ops remain, from about
+300 with autograd and ``torch.optim``), which is why this exists; any other network goes through
+the autograd path, which is also the reference the tests compare this one against.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase
+from torch import Tensor, nn
+
+from hermpdqn.modules.networks import ActorParamNet
+from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
+
+_leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
+
+
+def fused_supported(actor: nn.Module, qnet: nn.Module) -> bool:
+    """Whether :class:`FusedPDQNStep` can run these networks (exact built-in classes only)."""
+    return type(actor) is ActorParamNet and type(qnet) in (MultiPassQNet, SinglePassQNet)
+
+
+def _flatten(tensors: Sequence[Tensor]) -> Tensor:
+    """Move ``tensors`` (in place, keeping their identity) into views of one new flat buffer."""
+    total = sum(t.numel() for t in tensors)
+    flat = torch.empty(total, dtype=tensors[0].dtype, device=tensors[0].device)
+    offset = 0
+    for t in tensors:
+        n = t.numel()
+        view = flat[offset : offset + n].view_as(t)
+        view.copy_(t.data)
+        t.data = view
+        offset += n
+    return flat
+
+
+def _views(flat: Tensor, like: Sequence[Tensor]) -> list[Tensor]:
+    out, offset = [], 0
+    for t in like:
+        n = t.numel()
+        out.append(flat[offset : offset + n].view_as(t))
+        offset += n
+    return out
+
+
+class FusedPDQNStep:
+    """Owns the flat buffers of one :class:`PDQNUpdater` and runs its update (see module doc).
+
+    Args:
+        loss: the :class:`~hermpdqn.objectives.PDQNLoss` (built-in networks, see
+            :func:`fused_supported`).
+        actor_optim, qvalue_optim: the updater's Adam optimisers. They keep their
+            ``param_groups`` (learning rates are read from them every step, so schedulers work)
+            and their ``state_dict``/``load_state_dict`` behaviour: their per-parameter state is
+            written from the flat buffers before ``state_dict()`` and read back after
+            ``load_state_dict()``.
+        actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds (``None``: no clipping).
+        tau: soft-update rate.
+    """
+
+    def __init__(
+        self,
+        loss: nn.Module,
+        actor_optim: torch.optim.Adam,
+        qvalue_optim: torch.optim.Adam,
+        actor_max_grad_norm: float | None,
+        qvalue_max_grad_norm: float | None,
+        tau: float,
+    ) -> None:
+        self.loss = loss
+        self.actor_net: ActorParamNet = loss.actor_network.module
+        self.qnet: MultiPassQNet | SinglePassQNet = loss.qvalue_network.module
+        self.actor_optim, self.qvalue_optim = actor_optim, qvalue_optim
+        self.actor_max_grad_norm = actor_max_grad_norm
+        self.qvalue_max_grad_norm = qvalue_max_grad_norm
+        self.tau = float(tau)
+        self.multipass = type(self.qnet) is MultiPassQNet
+        self._layout()
+        actor_optim.register_state_dict_pre_hook(self._write_optim_state)
+        qvalue_optim.register_state_dict_pre_hook(self._write_optim_state)
+        actor_optim.register_load_state_dict_post_hook(self._read_optim_state)
+        qvalue_optim.register_load_state_dict_post_hook(self._read_optim_state)
+        self._dout_cache: dict[tuple[int, torch.device], Tensor] = {}
+
+    # ------------------------------------------------------------------ buffers
+    def _layout(self) -> None:
+        """Lay out weights, targets, grads and Adam moments as views of flat buffers."""
+        loss = self.loss
+        self._params = [loss.actor_network_params.get(k) for k in loss._actor_wkeys] + [
+            loss.qvalue_network_params.get(k) for k in loss._q_wkeys
+        ]
+        if not all(p.requires_grad for p in self._params):
+            raise ValueError("the fused update needs every network weight to require grad")
+        targets = [loss.target_actor_network_params.get(k) for k in loss._actor_wkeys] + [
+            loss.target_qvalue_network_params.get(k) for k in loss._q_wkeys
+        ]
+        n_actor = len(loss._actor_wkeys)
+        self.flat = _flatten(self._params)
+        self.target_flat = _flatten(targets)
+        self.grad_flat = torch.zeros_like(self.flat)
+        self.exp_avg = torch.zeros_like(self.flat)
+        self.exp_avg_sq = torch.zeros_like(self.flat)
+        n_a = sum(p.numel() for p in self._params[:n_actor])
+        self._segments = {
+            id(self.actor_optim): (slice(0, n_a), self._params[:n_actor]),
+            id(self.qvalue_optim): (slice(n_a, self.flat.numel()), self._params[n_actor:]),
+        }
+        self.steps = [torch.zeros((), dtype=torch.float32) for _ in range(2)]
+        # Weight lists as forward_with takes them: plain (non-Parameter) views, so nothing here
+        # is recorded by autograd.
+        weights = _views(self.flat, self._params)
+        tweights = _views(self.target_flat, targets)
+        grads = _views(self.grad_flat, self._params)
+        self.wa, self.wq = weights[:n_actor], weights[n_actor:]
+        self.ta, self.tq = tweights[:n_actor], tweights[n_actor:]
+        self.ga, self.gq = grads[:n_actor], grads[n_actor:]
+        self.g_actor, self.g_q = self.grad_flat[:n_a], self.grad_flat[n_a:]
+        self.p_actor, self.p_q = self.flat[:n_a], self.flat[n_a:]
+        self.m_actor, self.m_q = self.exp_avg[:n_a], self.exp_avg[n_a:]
+        self.v_actor, self.v_q = self.exp_avg_sq[:n_a], self.exp_avg_sq[n_a:]
+        self._ptrs = [p.data_ptr() for p in self._params] + [t.data_ptr() for t in targets]
+        self._targets = targets
+
+    def _layout_intact(self) -> bool:
+        """False if a weight's storage moved (``module.to(...)`` and the like)."""
+        return [t.data_ptr() for t in (*self._params, *self._targets)] == self._ptrs
+
+    def relayout(self) -> None:
+        """Rebuild the flat buffers after weights were replaced; Adam moments are carried over."""
+        m, v, steps = self.exp_avg.clone(), self.exp_avg_sq.clone(), [s.clone() for s in self.steps]
+        self._layout()
+        self.exp_avg.copy_(m)
+        self.exp_avg_sq.copy_(v)
+        self.steps = steps
+
+    def _write_optim_state(self, optim: torch.optim.Optimizer) -> None:
+        seg, params = self._segments[id(optim)]
+        step = self.steps[0 if optim is self.actor_optim else 1]
+        optim.state.clear()
+        if float(step) == 0:
+            return  # as torch's Adam before its first step: no state
+        m, v = _views(self.exp_avg[seg], params), _views(self.exp_avg_sq[seg], params)
+        for p, mp, vp in zip(params, m, v, strict=True):
+            optim.state[p] = {"step": step.clone(), "exp_avg": mp, "exp_avg_sq": vp}
+
+    def _read_optim_state(self, optim: torch.optim.Optimizer) -> None:
+        seg, params = self._segments[id(optim)]
+        step = self.steps[0 if optim is self.actor_optim else 1]
+        m, v = _views(self.exp_avg[seg], params), _views(self.exp_avg_sq[seg], params)
+        states = [optim.state.get(p, {}) for p in params]
+        if not any(states):
+            step.zero_()
+            self.exp_avg[seg].zero_()
+            self.exp_avg_sq[seg].zero_()
+            return
+        for st, mp, vp in zip(states, m, v, strict=True):
+            mp.copy_(st["exp_avg"])
+            vp.copy_(st["exp_avg_sq"])
+        step.fill_(float(states[0]["step"]))
+        self._write_optim_state(optim)
+
+    # ------------------------------------------------------------------ the step
+    def _dout_rows(self, b: int, device: torch.device) -> Tensor:
+        """∂(loss_actor)/∂(Q-net output) of the actor rows: -1/B at the outputs eq. 15 sums."""
+        key = (b, device)
+        if key not in self._dout_cache:
+            k = self.qnet.num_actions
+            if self.multipass:  # copy j contributes its own output j
+                d = torch.eye(k, device=device)[:, None, :].expand(k, b, k)
+            else:  # one copy, every output
+                d = torch.ones(1, b, k, device=device)
+            self._dout_cache[key] = (-d / b).reshape(-1, k).contiguous()
+        return self._dout_cache[key]
+
+    def _actor_forward(self, features: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
+        """Actor MLP on the online weights: (pre-bound output z, activations, bounded x)."""
+        net, w = self.actor_net, self.wa
+        acts = [features]
+        x = features
+        for i in range(len(net.hidden)):
+            x = F.leaky_relu(torch.addmm(w[2 * i + 1], x, w[2 * i].t()), net.negative_slope)
+            acts.append(x)
+        z = torch.addmm(w[-1], x, w[-2].t())
+        if net.bound == "tanh":
+            t = torch.tanh(z)
+            return t, acts, net.low + (net.high - net.low) * (t + 1.0) * 0.5
+        return z, acts, z
+
+    def _actor_backward(self, dx: Tensor, z: Tensor, x: Tensor, acts: list[Tensor]) -> None:
+        """Gradients of the actor weights into ``self.ga`` from ∂L/∂x (bound rule included)."""
+        net, w, g = self.actor_net, self.wa, self.ga
+        if net.bound == "tanh":  # z holds tanh(pre-activation) here
+            dz = dx * ((net.high - net.low) * 0.5) * (1.0 - z * z)
+        else:
+            # InvertGradients (Hausknecht & Stone 2016), same rule as the autograd Function.
+            width = net.high - net.low
+            dz = dx * torch.where(dx < 0, (net.high - x) / width, (x - net.low) / width)
+        torch.mm(dz.t(), acts[-1], out=g[-2])
+        torch.sum(dz, 0, out=g[-1])
+        da = dz.mm(w[-2])
+        for i in range(len(net.hidden) - 1, -1, -1):
+            dz = _leaky_relu_backward(da, acts[i + 1], net.negative_slope, True)
+            torch.mm(dz.t(), acts[i], out=g[2 * i])
+            torch.sum(dz, 0, out=g[2 * i + 1])
+            if i > 0:
+                da = dz.mm(w[2 * i])
+
+    @torch.no_grad()
+    def step(self, batch: TensorDictBase) -> TensorDict:
+        """One update (see :meth:`PDQNUpdater.step`); returns the same metrics."""
+        if not self._layout_intact():
+            self.relayout()
+        loss, qnet = self.loss, self.qnet
+        k = loss.tensor_keys
+        nxt = batch.get("next")
+        reward = nxt.get(k.reward, None)
+        if reward is None:
+            reward = batch.get(k.reward)
+        b = batch.batch_size[0]
+        reward = reward.reshape(b)
+        terminated = nxt.get(k.terminated).reshape(b)
+        action_type = batch.get(k.action_type).reshape(b)
+        stored_params = batch.get(k.action_params).reshape(b, -1)
+        feats = loss._features(batch)
+        next_feats = loss._features(nxt)
+
+        # eq. 14 with the target networks (their forward_with, on the target views)
+        next_x = self.actor_net.forward_with(self.ta, next_feats)
+        next_q = qnet.forward_with(self.tq, next_feats, next_x)
+        target = torch.addcmul(
+            reward, (~terminated).to(reward.dtype), next_q.amax(-1), value=loss.gamma
+        )
+        if loss.target_bounds is not None:
+            target = target.clamp_(*loss.target_bounds)
+
+        # Forward: rows [0, B) are the Q-loss copy (stored action, eq. 13), rows [B, (C+1)B) the
+        # C actor copies (eq. 15; C = K multi-pass copies, or 1 single-pass copy).
+        z_a, acts_a, x = self._actor_forward(feats)
+        wq, f_dim, slope = self.wq, qnet.in_features, qnet.negative_slope
+        w0 = wq[0]
+        w0p = w0[:, f_dim:]
+        if self.multipass:
+            mask = qnet.param_mask
+            taken = stored_params * mask[action_type]
+            copies = (x.unsqueeze(0) * mask.unsqueeze(1)).reshape(-1, x.shape[-1])
+        else:
+            taken, copies = stored_params, x
+        p_rows = torch.cat([taken, copies], 0)
+        n_copies = p_rows.shape[0] // b
+        shared = torch.addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
+        z1 = torch.mm(p_rows, w0p.t()).view(n_copies, b, -1).add_(shared).view(n_copies * b, -1)
+        h = F.leaky_relu(z1, slope)
+        acts = [h]
+        n_hidden = len(qnet.hidden)
+        for i in range(1, n_hidden):
+            h = F.leaky_relu(torch.addmm(wq[2 * i + 1], h, wq[2 * i].t()), slope)
+            acts.append(h)
+        out = torch.addmm(wq[-1], h, wq[-2].t())  # [(C+1)B, K]
+        pred = out[:b].gather(1, action_type.unsqueeze(1)).squeeze(1)
+        dout_actor = self._dout_rows(b, out.device)
+        loss_actor = torch.dot(out[b:].reshape(-1), dout_actor.reshape(-1))
+        diff = pred - target
+        if loss.loss_function == "l2":
+            loss_q = diff.square().mean()
+            dpred = diff * (2.0 / b)
+        else:
+            loss_q = F.smooth_l1_loss(pred, target)
+            dpred = diff.clamp(-1.0, 1.0) / b
+
+        # Backward through the Q-network: all rows for ∂/∂inputs, Q-loss rows for ∂/∂weights.
+        gq = self.gq
+        dout = torch.cat(
+            [
+                torch.zeros_like(out[:b]).scatter_(1, action_type.unsqueeze(1), dpred[:, None]),
+                dout_actor,
+            ]
+        )
+        torch.mm(dout[:b].t(), acts[-1][:b], out=gq[-2])
+        torch.sum(dout[:b], 0, out=gq[-1])
+        da = dout.mm(wq[-2])
+        for i in range(n_hidden - 1, 0, -1):
+            dz = _leaky_relu_backward(da, acts[i], slope, True)
+            torch.mm(dz[:b].t(), acts[i - 1][:b], out=gq[2 * i])
+            torch.sum(dz[:b], 0, out=gq[2 * i + 1])
+            da = dz.mm(wq[2 * i])
+        dz1 = _leaky_relu_backward(da, acts[0], slope, True)
+        torch.mm(dz1[:b].t(), torch.cat([feats, taken], 1), out=gq[0])
+        torch.sum(dz1[:b], 0, out=gq[1])
+        dx = torch.mm(dz1[b:], w0p).view(n_copies - 1, b, -1)
+        dx = (dx * qnet.param_mask.unsqueeze(1)).sum(0) if self.multipass else dx[0]
+        self._actor_backward(dx, z_a, x, acts_a)
+
+        metrics = {
+            "loss_qvalue": loss_q,
+            "loss_actor": loss_actor,
+            "pred_value": pred.mean(),
+            "target_value": target.mean(),
+            "td_error": diff.abs().mean(),
+        }
+        # Gradient-norm clipping, as clip_grad_norm_ (coefficient max/(norm + 1e-6), at most 1),
+        # kept as tensors: no host sync.
+        norms = torch._foreach_norm([self.g_actor, self.g_q])
+        if self.qvalue_max_grad_norm is not None:
+            metrics["grad_norm_qvalue"] = norms[1]
+            self.g_q.mul_((self.qvalue_max_grad_norm / (norms[1] + 1e-6)).clamp_(max=1.0))
+        if self.actor_max_grad_norm is not None:
+            metrics["grad_norm_actor"] = norms[0]
+            self.g_actor.mul_((self.actor_max_grad_norm / (norms[0] + 1e-6)).clamp_(max=1.0))
+
+        # Adam (torch's fused kernel, as Adam(fused=True) runs it) on each network's flat slice.
+        torch._foreach_add_(self.steps, 1)
+        for optim, p, g, m, v, s in (
+            (self.qvalue_optim, self.p_q, self.g_q, self.m_q, self.v_q, self.steps[1]),
+            (
+                self.actor_optim,
+                self.p_actor,
+                self.g_actor,
+                self.m_actor,
+                self.v_actor,
+                self.steps[0],
+            ),
+        ):
+            group = optim.param_groups[0]
+            beta1, beta2 = group["betas"]
+            torch._fused_adam_(
+                [p],
+                [g],
+                [m],
+                [v],
+                [],
+                [s],
+                amsgrad=False,
+                lr=float(group["lr"]),
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=group["weight_decay"],
+                eps=group["eps"],
+                maximize=group["maximize"],
+            )
+        # Soft update of both targets (SoftUpdate's rule) in one op.
+        self.target_flat.lerp_(self.flat, self.tau)
+        return TensorDict(metrics, batch_size=[])
