@@ -25,6 +25,8 @@ def set_state(env: DirectNavigationEnv | RelayNavigationEnv, **values: float | l
         env._s[name] = t
         if name == "h":
             env._s["cos"], env._s["sin"] = torch.cos(t), torch.sin(t)
+    if "tx" in values or "ty" in values:  # the env keeps an [N, 2] copy for its outputs
+        env._s["target"] = torch.stack((env._s["tx"], env._s["ty"]), -1)
 
 
 def act(env: EnvBase, action_type: int | list[int], c0: float = 0.0, c1: float = 0.0) -> TensorDict:

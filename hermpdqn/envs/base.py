@@ -62,7 +62,9 @@ def reached_xy(
     """
     ex = ax - dx
     ey = ay - dy
-    return ex * ex + ey * ey < radius * radius
+    # separate multiply and add kernels (in place on the temporaries): never fused into an
+    # FMA, so every caller gets the same rounding whatever the memory layout
+    return ex.mul_(ex).add_(ey.mul_(ey)) < radius * radius
 
 
 def uav_kinematics(
@@ -91,14 +93,32 @@ def uav_kinematics(
         ``(x', y', v', θ', cos θ', sin θ')``, new tensors (the cosines are returned because the
         observation needs them too); the inputs are not modified.
     """
-    new_heading = torch.remainder(heading + turn, TWO_PI)
+    # In-place ops on fresh temporaries: the step is bound by memory traffic, not arithmetic.
+    new_heading = heading + turn
+    # θ mod 2π as θ − 2π·floor(θ / 2π): the same formula as torch.remainder, 3x faster here
+    new_heading.sub_(torch.floor(new_heading * (1.0 / TWO_PI)).mul_(TWO_PI))
     new_speed = speed + accel
     step = new_speed * DT
     if advances is not None:
-        step = step * advances
+        step.mul_(as_float(advances))
     cos_h = torch.cos(new_heading)
     sin_h = torch.sin(new_heading)
-    return x + step * cos_h, y + step * sin_h, new_speed, new_heading, cos_h, sin_h
+    new_x = (cos_h * step).add_(x)
+    new_y = (sin_h * step).add_(y)
+    return new_x, new_y, new_speed, new_heading, cos_h, sin_h
+
+
+_DONE_KEYS = frozenset({"done", "terminated", "truncated"})
+
+
+def as_float(mask: torch.Tensor) -> torch.Tensor:
+    """A bool tensor as float32 0/1, through a uint8 view (``bool.to(float)`` is ~8x slower on CPU)."""
+    return mask.view(torch.uint8).to(torch.float32)
+
+
+def any_true(mask: torch.Tensor) -> bool:
+    """``bool(mask.any())`` through a uint8 view (the bool ``any`` kernel is ~8x slower on CPU)."""
+    return bool(mask.view(torch.uint8).max())
 
 
 def _columns(cols: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -295,6 +315,8 @@ class NavigationEnvBase(EnvBase):
         return {
             "tx": target[0],
             "ty": target[1],
+            # [k, 2] copy of the target for the outputs: it only changes at a reset
+            "target": target.t().contiguous(),
             "x": position[0],
             "y": position[1],
             "h": heading,
@@ -359,26 +381,34 @@ class NavigationEnvBase(EnvBase):
         done = tensordict.get(keys.DONE, None)
         if done is None or done.shape != (self.num_envs, 1):
             return super().maybe_reset(tensordict)
-        if not bool(done.any()):
+        if not any_true(done):
             return tensordict
         index, fresh = self._reset_state(done.reshape(self.num_envs))
         rows = self._reset_entries(fresh, index.numel())
+        copies: dict[int, torch.Tensor] = {}  # entries that share a tensor keep sharing it
+
+        def merge(
+            old: torch.Tensor | None, row: torch.Tensor, key: str, name: str | None = None
+        ) -> torch.Tensor:
+            if old is None:
+                return self._full_entry(key, name)
+            if key in _DONE_KEYS:
+                # every done row is being reset, and no other row is done
+                return torch.zeros_like(old)
+            if id(old) not in copies:
+                copies[id(old)] = old.index_copy(0, index, row)
+            return copies[id(old)]
+
         for key, value in rows.items():
             old = tensordict.get(key, None)
             if isinstance(value, dict):
                 merged = {
-                    name: (
-                        self._full_entry(key, name)
-                        if old is None or name not in old
-                        else old.get(name).index_copy(0, index, row)
-                    )
+                    name: merge(None if old is None else old.get(name, None), row, key, name)
                     for name, row in value.items()
                 }
                 tensordict.set(key, self._state_td(merged))
-            elif old is None:
-                tensordict.set(key, self._full_entry(key))
             else:
-                tensordict.set(key, old.index_copy(0, index, value))
+                tensordict.set(key, merge(old, value, key))
         return tensordict
 
     def _full_entry(self, key: str, name: str | None = None) -> torch.Tensor:
@@ -444,18 +474,24 @@ class NavigationEnvBase(EnvBase):
         self, action_type: torch.Tensor, params: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """Δa and Δθ of eq. 5 for MOVE / TURN steps (zero elsewhere), parameters clipped."""
-        # Multiplying by the action mask instead of torch.where: where over a random mask is
-        # several times slower on CPU, and c·1 / c·0 are exact.
-        accel = params[:, 0].clamp(self._accel_low, 1.0) * (action_type == keys.MOVE)
-        turn = params[:, 1].clamp(-1.0, 1.0) * (action_type == keys.TURN)
-        return accel.mul_(ACCEL_SCALE), turn.mul_(TURN_SCALE)
+        # Float weights (scale or 0) multiplied in, instead of torch.where or bool masks: over
+        # a random mask both are several times slower on CPU. The weights are polynomials in
+        # the action code that are exactly the indicator on the codes 0..K-1 (K <= 3).
+        a = action_type.to(torch.float32)
+        if self.num_actions == 2:
+            move, turn = (1.0 - a) * ACCEL_SCALE, a * TURN_SCALE
+        else:
+            move = (a - 1.0).mul_(a - 2.0).mul_(0.5 * ACCEL_SCALE)
+            turn = (2.0 - a).mul_(a).mul_(TURN_SCALE)
+        accel = params[:, 0].clamp(self._accel_low, 1.0).mul_(move)
+        return accel, params[:, 1].clamp(-1.0, 1.0).mul_(turn)
 
     def _left_arena(self) -> torch.Tensor | None:
         """``[N]`` True where the UAV is outside the square, or None where that never ends."""
         if not self.out_of_bounds_terminates:
             return None
         s = self._s
-        return (s["x"].abs() > ARENA_HALF_WIDTH) | (s["y"].abs() > ARENA_HALF_WIDTH)
+        return torch.maximum(s["x"].abs(), s["y"].abs()) > ARENA_HALF_WIDTH
 
     def _finish_step(
         self, success: torch.Tensor, left_arena: torch.Tensor | None
@@ -467,7 +503,7 @@ class NavigationEnvBase(EnvBase):
         truncated = (t >= self.max_steps) & ~terminated
         success = success.unsqueeze(-1)
         out = self._output(self._s, success)
-        out["reward"] = success.to(torch.float32) - 1.0
+        out["reward"] = as_float(success).sub_(1.0)
         out["terminated"] = terminated.unsqueeze(-1)
         out["truncated"] = truncated.unsqueeze(-1)
         out["done"] = (terminated | truncated).unsqueeze(-1)
@@ -482,7 +518,7 @@ class NavigationEnvBase(EnvBase):
             "position": _columns((s["x"], s["y"])),
             "speed": s["v"].unsqueeze(-1),
             "heading": s["h"].unsqueeze(-1),
-            "target": _columns((s["tx"], s["ty"])),
+            "target": s["target"],
         }
 
     def _state_td(self, entries: dict[str, torch.Tensor]) -> TensorDictBase:

@@ -13,6 +13,8 @@ from hermpdqn.envs.base import (
     TARGET_HALF_WIDTH,
     NavigationEnvBase,
     _columns,
+    any_true,
+    as_float,
     reached_xy,
     uav_kinematics,
 )
@@ -113,7 +115,7 @@ class RelayNavigationEnv(NavigationEnvBase):
         s = super()._draw_initial_state(k)
         supply = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
         too_close = reached_xy(supply[0], supply[1], s["tx"], s["ty"], self.goal_radius)
-        while bool(too_close.any()):  # rejection sampling: exact uniform on the allowed set
+        while any_true(too_close):  # rejection sampling: exact uniform on the allowed set
             redraw = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
             supply = torch.where(too_close, redraw, supply)
             too_close = too_close & reached_xy(
@@ -159,7 +161,7 @@ class RelayNavigationEnv(NavigationEnvBase):
         s["x"], s["y"], s["v"], s["h"], s["cos"], s["sin"] = uav_kinematics(
             s["x"], s["y"], s["v"], s["h"], accel, turn, advances=~hovers
         )
-        carry = torch.maximum(s["carry"], catches.to(torch.float32))
+        carry = torch.maximum(s["carry"], as_float(catches))
         s["carry"] = carry
         # The carried supply moves with the UAV (snapped onto it at the catch).
         s["sx"] = _blend(carry, s["x"], s["sx"])
