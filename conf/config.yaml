@@ -9,9 +9,9 @@ defaults:
 
 hydra:
   run:
-    dir: outputs/${algo}-${env.name}/seed${seed}-${now:%Y%m%d-%H%M%S}
+    dir: outputs/${algo}-${env.preset}/seed${seed}-${now:%Y%m%d-%H%M%S}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${algo}-${env.name}-seed${seed}
+    subdir: ${algo}-${env.preset}-seed${seed}
   job:
     chdir: false

@@ -14,6 +14,7 @@ to Hydra's ``range(A, B + 1)`` before Hydra parses the command line.
 from __future__ import annotations
 
 import re
+import signal
 import sys
 
 import hydra
@@ -25,9 +26,14 @@ _RANGE = re.compile(r"^(?P<key>[+~]?[\w./-]+)=(?P<lo>-?\d+)\.\.(?P<hi>-?\d+)$")
 
 
 def expand_ranges(argv: list[str]) -> list[str]:
-    """Rewrite every ``key=A..B`` override into Hydra's sweep ``key=range(A,B+1)`` (B inclusive)."""
-    out = []
-    for arg in argv:
+    """Rewrite every ``key=A..B`` override into Hydra's sweep ``key=range(A,B+1)`` (B inclusive).
+
+    Also moves ``-m`` / ``--multirun`` in front of the overrides: Hydra's argument parser
+    rejects overrides that follow it (``seed=0..6 -m episodes=10``).
+    """
+    flags = [a for a in argv if a in ("-m", "--multirun")]
+    out = list(flags)
+    for arg in (a for a in argv if a not in ("-m", "--multirun")):
         m = _RANGE.match(arg)
         if m is None:
             out.append(arg)
@@ -41,16 +47,36 @@ def expand_ranges(argv: list[str]) -> list[str]:
 
 register_configs()
 
+# Exit status of the process: 128 + signal number after an interruption (the shell convention),
+# 1 after an unreadable checkpoint; set by the task function, used by ``__main__``.
+_exit_code = 0
+
 
 @hydra.main(version_base="1.3", config_path="conf", config_name="config")
 def main(cfg: DictConfig) -> float:
     """Train one run (one job of a multirun) and return its final evaluation success rate."""
     from hydra.core.hydra_config import HydraConfig
 
+    from hermpdqn.app.checkpoint import CheckpointError
     from hermpdqn.app.trainer import run_training
 
+    global _exit_code
     hc = HydraConfig.get()
-    result = run_training(cfg, run_dir=hc.runtime.output_dir, sweep_dir=_sweep_dir(hc))
+    try:
+        result = run_training(cfg, run_dir=hc.runtime.output_dir, sweep_dir=_sweep_dir(hc))
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        _exit_code = 1
+        return float("nan")
+    if result.interrupted:
+        print(
+            f"interrupted by {result.interrupted} after {result.episodes} episodes; checkpoint: "
+            f"{result.checkpoint}\nresume with: python -m hermpdqn.train resume={result.run_dir} "
+            "(plus the same overrides)",
+            file=sys.stderr,
+        )
+        _exit_code = 128 + int(getattr(signal, result.interrupted))
+        return float("nan")
     final = result.final_eval
     if final is not None:
         print(
@@ -77,3 +103,4 @@ def _sweep_dir(hc: object) -> str | None:
 if __name__ == "__main__":
     sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
     main()
+    sys.exit(_exit_code)

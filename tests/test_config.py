@@ -26,6 +26,7 @@ def test_every_env_algo_pair_composes(env: str, algo: str) -> None:
     cfg = _compose(f"env={env}", f"algo={algo}")
     assert cfg.algo == algo
     assert cfg.env.name == env.split("_")[0]
+    assert cfg.env.preset == env
     assert cfg.replay.strategy == ("none" if algo in ("mpdqn", "pdqn") else "future")
     multi = algo in ("hermpdqn", "mpdqn")
     assert cfg.agent.qnet["_target_"].endswith("MultiPassQNet" if multi else "SinglePassQNet")
@@ -104,7 +105,12 @@ def test_unknown_env_lists_the_allowed_ones() -> None:
 
 
 def test_expand_ranges_is_inclusive() -> None:
-    assert expand_ranges(["seed=0..6", "-m"]) == ["seed=range(0,7)", "-m"]
+    assert expand_ranges(["seed=0..6", "-m"]) == ["-m", "seed=range(0,7)"]
+    assert expand_ranges(["seed=0..1", "-m", "episodes=3"]) == [
+        "-m",
+        "seed=range(0,2)",
+        "episodes=3",
+    ]
     assert expand_ranges(["seed=-2..1"]) == ["seed=range(-2,2)"]
     assert expand_ranges(["algo=hermpdqn,mpdqn", "episodes=5"]) == [
         "algo=hermpdqn,mpdqn",

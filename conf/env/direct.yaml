@@ -2,6 +2,7 @@
 # Direct navigation (paper §3, §5.1), with the paper text's behaviour, and its hyper-parameters.
 env:
   name: direct
+  preset: direct
   max_steps: 100
   eval_max_steps: 100
   out_of_bounds_terminates: true

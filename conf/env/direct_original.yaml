@@ -4,5 +4,6 @@
 defaults:
   - direct
 env:
+  preset: direct_original
   negative_acceleration: false
   eval_max_steps: 200

@@ -2,6 +2,7 @@
 # Relay navigation (paper §3.3, §5.2), with the paper text's behaviour, and its hyper-parameters.
 env:
   name: relay
+  preset: relay
   max_steps: 100
   eval_max_steps: 100
   out_of_bounds_terminates: true

@@ -4,6 +4,7 @@
 defaults:
   - relay
 env:
+  preset: relay_original
   catch_far_hovers: true
   out_of_bounds_terminates: false
   eval_max_steps: 200

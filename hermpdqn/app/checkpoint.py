@@ -69,10 +69,19 @@ def load_checkpoint(
         # weights_only refuses anything that would construct arbitrary objects: report it as an
         # unsafe or foreign file rather than printing the unpickler's traceback.
         lines = [ln.strip() for ln in str(err).splitlines()]
-        detail = next((ln for ln in lines if "Unsupported" in ln), lines[0] if lines else "")
+        # The unpickler names a refused global ("Unsupported global: GLOBAL x" or "unsupported
+        # GLOBAL x whose module x is blocked"); anything else is a broken byte stream.
+        unsafe = next(
+            (ln for ln in lines if "global" in ln.lower() and "unsupported" in ln.lower()), None
+        )
+        if unsafe is None:
+            raise CheckpointError(
+                f"checkpoint {str(path)!r} is truncated or corrupted and cannot be read "
+                f"(not a torch checkpoint: {lines[-1] if lines else 'unreadable pickle'})"
+            ) from None
         raise CheckpointError(
             f"checkpoint {str(path)!r} is not a safe hermpdqn checkpoint: loading it would need "
-            f"to run code, which weights_only=True refuses ({detail})"
+            f"to run code, which weights_only=True refuses ({unsafe.split('WeightsUnpickler error: ')[-1]})"
         ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as err:
         raise CheckpointError(

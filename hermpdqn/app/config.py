@@ -50,6 +50,8 @@ class EnvConfig:
 
     name: str = "direct"
     """Which task: direct or relay."""
+    preset: str = "direct"
+    """Name of the conf/env preset (direct, relay, direct_original, relay_original); names runs."""
     max_steps: int = 100
     """Training horizon in steps (paper: 100)."""
     eval_max_steps: int = 100

@@ -18,6 +18,7 @@ from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from hermpdqn import keys
+from hermpdqn.plotting import Episode, episode_from_rollout
 
 EVAL_KEYS = ("success_rate", "mean_reward", "mean_length", "episodes")
 
@@ -46,7 +47,7 @@ def evaluate_policy(
 
     Returns:
         ``{"success_rate", "mean_reward", "mean_length", "episodes"}`` and, if asked,
-        ``"trajectories"``: a list of dicts of position arrays.
+        ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
@@ -56,7 +57,7 @@ def evaluate_policy(
     successes: list[torch.Tensor] = []
     returns: list[torch.Tensor] = []
     lengths: list[torch.Tensor] = []
-    trajectories: list[dict[str, Any]] = []
+    trajectories: list[Episode] = []
     rounds = math.ceil(episodes / num_envs)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
         for _ in range(rounds):
@@ -76,9 +77,7 @@ def evaluate_policy(
             returns.append((reward * before).sum(-1))
             lengths.append(before.sum(-1))
             if len(trajectories) < return_trajectories:
-                trajectories.extend(
-                    _trajectories(rollout, before, return_trajectories - len(trajectories))
-                )
+                trajectories.extend(_trajectories(rollout, return_trajectories - len(trajectories)))
     # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
     result: dict[str, Any] = {
         "success_rate": float(torch.cat(successes)[:episodes].double().mean()),
@@ -91,34 +90,8 @@ def evaluate_policy(
     return result
 
 
-def _trajectories(rollout: TensorDictBase, before: torch.Tensor, n: int) -> list[dict[str, Any]]:
-    out = []
-    for i in range(min(n, rollout.shape[0])):
-        steps = int(before[i].sum())
-        pos = torch.cat(
-            [rollout[i, :1][keys.STATE_POSITION], rollout["next"][i, :steps][keys.STATE_POSITION]]
-        )
-        traj: dict[str, Any] = {
-            "position": pos.cpu().numpy(),
-            "heading": torch.cat(
-                [rollout[i, :1][keys.STATE_HEADING], rollout["next"][i, :steps][keys.STATE_HEADING]]
-            )
-            .squeeze(-1)
-            .cpu()
-            .numpy(),
-            "target": rollout[i, 0][keys.STATE_TARGET].cpu().numpy(),
-            "success": bool(rollout["next", keys.SUCCESS][i, :steps].any()),
-        }
-        if keys.STATE_SUPPLY in rollout.keys(include_nested=True):
-            traj["supply"] = (
-                torch.cat(
-                    [
-                        rollout[i, :1][keys.STATE_SUPPLY],
-                        rollout["next"][i, :steps][keys.STATE_SUPPLY],
-                    ]
-                )
-                .cpu()
-                .numpy()
-            )
-        out.append(traj)
-    return out
+def _trajectories(rollout: TensorDictBase, n: int) -> list[Episode]:
+    return [
+        episode_from_rollout(rollout, env_index=i, episode=0)
+        for i in range(min(n, rollout.shape[0]))
+    ]

@@ -100,6 +100,9 @@ class _Counters:
     recent_success: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
     recent_return: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
     recent_length: collections.deque = field(default_factory=lambda: collections.deque(maxlen=100))
+    # Last-update losses of the last 10 episodes, per metric: a window over episodes (not over
+    # log calls), so that a resumed run reports the same numbers as a straight one.
+    recent_losses: dict[str, collections.deque] = field(default_factory=dict)
 
     def state_dict(self) -> dict[str, Any]:
         return {
@@ -113,6 +116,7 @@ class _Counters:
             "recent_success": list(self.recent_success),
             "recent_return": list(self.recent_return),
             "recent_length": list(self.recent_length),
+            "recent_losses": {k: list(v) for k, v in self.recent_losses.items()},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -128,6 +132,8 @@ class _Counters:
             setattr(self, name, int(state[name]))
         for name in ("recent_success", "recent_return", "recent_length"):
             getattr(self, name).extend(state[name])
+        for k, v in state["recent_losses"].items():
+            self.recent_losses[k] = collections.deque(v, maxlen=10)
 
 
 class Trainer:
@@ -228,7 +234,6 @@ class Trainer:
             c.updates,
             0.0,
         )
-        losses: dict[str, list[float]] = collections.defaultdict(list)
         try:
             for batch in self.collector:
                 c.env_steps += batch.numel()
@@ -246,26 +251,29 @@ class Trainer:
                     c.recent_length.append(int(length))
                     if len(self.replay) >= max(cfg.optim.learning_starts, cfg.optim.batch_size):
                         t0 = time.perf_counter()
+                        metrics = None
                         for _ in range(updates_for_episode(cfg, int(length))):
                             metrics = self.agent.update(self.replay.sample(cfg.optim.batch_size))
                             c.updates += 1
                         t_update += time.perf_counter() - t0
-                        for k, v in metrics.items():
-                            losses[k].append(float(v))
+                        # The last update's losses stand for the episode's (no host sync per step).
+                        for k, v in ({} if metrics is None else metrics).items():
+                            c.recent_losses.setdefault(k, collections.deque(maxlen=10)).append(
+                                float(v)
+                            )
                     self.agent.set_episode(c.episodes)
                 if finished.num_episodes == 0:
                     continue
                 progress.update(c)
                 if c.episodes >= c.next_log or c.episodes >= cfg.episodes:
                     elapsed = time.perf_counter() - t_start
-                    record = self._train_metrics(losses)
+                    record = self._train_metrics()
                     record["perf/env_steps_per_s"] = (c.env_steps - steps_start) / max(
                         elapsed, 1e-9
                     )
                     record["perf/updates_per_s"] = (c.updates - updates_start) / max(t_update, 1e-9)
                     record["perf/update_time_fraction"] = t_update / max(elapsed, 1e-9)
                     logger.log(record, step=c.episodes)
-                    losses.clear()
                     c.next_log = c.episodes + cfg.log_interval_episodes
                 if cfg.eval.interval_episodes and c.episodes >= c.next_eval:
                     ev = self.evaluate(cfg.eval.episodes)
@@ -292,7 +300,7 @@ class Trainer:
         finally:
             progress.close()
 
-    def _train_metrics(self, losses: dict[str, list[float]]) -> dict[str, Any]:
+    def _train_metrics(self) -> dict[str, Any]:
         c = self.counters
         s = list(c.recent_success)
         record: dict[str, Any] = {
@@ -306,7 +314,7 @@ class Trainer:
             "counters/updates": c.updates,
             "counters/replay_size": len(self.replay),
         }
-        for k, v in losses.items():
+        for k, v in c.recent_losses.items():
             record[f"losses/{k}"] = sum(v) / len(v)
         return record
 
@@ -420,7 +428,7 @@ def run_training(
         trainer.load_state_dict(payload)
     run_dir.mkdir(parents=True, exist_ok=True)
     group = schema.logger.group or (Path(sweep_dir).name if sweep_dir else None)
-    name = schema.logger.name or f"{schema.algo}-{schema.env.name}-seed{schema.seed}"
+    name = schema.logger.name or f"{schema.algo}-{schema.env.preset}-seed{schema.seed}"
     logger = RunLogger(
         run_dir,
         backend=schema.logger.backend,

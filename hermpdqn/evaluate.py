@@ -1,0 +1,153 @@
+"""``python -m hermpdqn.evaluate checkpoint=PATH [episodes=1000] [output=FILE.json] [plot=true]``.
+
+Greedy evaluation of a trained policy with the paper's protocol (success rate eq. 18, mean
+reward, mean length), on a checkpoint alone: the environment and the networks are rebuilt from
+the resolved config stored in it, and it is loaded with ``weights_only=True``. ``plot=true``
+draws the first episodes' flight paths like the paper's Figure 7.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class EvaluateArgs:
+    """Command-line arguments (``key=value``)."""
+
+    checkpoint: str = "???"
+    """Checkpoint file, or a run directory (its checkpoints/last.pt)."""
+    episodes: int = 1000
+    """Greedy episodes (paper: 1000)."""
+    output: str | None = None
+    """Also write the results to this JSON file (the keys of eval.json)."""
+    plot: bool = False
+    """Draw the first episodes' trajectories to a PNG (paper Fig. 7)."""
+    plot_file: str | None = None
+    """Where the PNG goes (default: trajectories.png beside the checkpoint's run directory)."""
+    plot_episodes: int = 4
+    """How many episodes to draw."""
+    seed: int | None = None
+    """Evaluation seed (default: the run's eval.seed)."""
+    max_steps: int | None = None
+    """Episode horizon (default: the run's env.eval_max_steps)."""
+    num_envs: int | None = None
+    """Episodes run side by side (default: the run's eval.num_envs)."""
+
+
+def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
+    """Rebuild env and policy from a checkpoint and evaluate it; returns the eval.json dict."""
+    from hermpdqn.app import factory
+    from hermpdqn.app.agent import Agent
+    from hermpdqn.app.config import TrainConfig, register_configs, validate
+    from hermpdqn.app.evaluation import evaluate_policy
+
+    register_configs()
+    path = resolve_checkpoint(args.checkpoint)
+    state = load_checkpoint(path)
+    cfg_node = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
+    if args.max_steps is not None:
+        cfg_node.env.eval_max_steps = args.max_steps
+    cfg = validate(cfg_node)
+    env = factory.make_env(cfg, num_envs=1, training=True)
+    agent = Agent.from_config(cfg, env)
+    agent.load_state_dict(state["agent"])
+    n_plot = args.plot_episodes if args.plot else 0
+    result = evaluate_policy(
+        agent.policy,
+        lambda n: factory.make_env(cfg, num_envs=n, training=False),
+        episodes=args.episodes,
+        seed=cfg.eval.seed if args.seed is None else args.seed,
+        num_envs=args.num_envs or cfg.eval.num_envs,
+        return_trajectories=n_plot,
+    )
+    episodes = result.pop("trajectories", [])
+    if args.plot:
+        png = Path(args.plot_file) if args.plot_file else path.parent.parent / "trajectories.png"
+        _plot_grid(png, episodes, title=f"{cfg.algo} on {cfg.env.name} (seed {cfg.seed})")
+        result_png = str(png)
+    else:
+        result_png = None
+    return {"result": result, "png": result_png}
+
+
+def _plot_grid(path: Path, episodes: list[Any], title: str) -> None:
+    import math
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from hermpdqn.plotting import draw_arena, draw_trajectory
+
+    n = max(len(episodes), 1)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig = Figure(figsize=(4 * cols, 4 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    for i, ep in enumerate(episodes):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        radius = 0.06 if ep.supply is not None else 0.1
+        draw_arena(ax, ep.target, target_radius=radius, supply=ep.supply)
+        draw_trajectory(ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step)
+        ax.set_title(f"episode {i}: {'success' if ep.success else 'failure'}", fontsize="small")
+        ax.set_aspect("equal")
+    fig.suptitle(title)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, format="png")
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Parse ``key=value`` arguments, evaluate, print (and optionally write) the results."""
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__)
+        return 0
+    try:
+        node = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), OmegaConf.from_dotlist(argv))
+        args = OmegaConf.to_object(node)
+        assert isinstance(args, EvaluateArgs)
+        if args.episodes <= 0:
+            raise ValueError(f"episodes must be a positive integer, got {args.episodes}")
+    except (OmegaConfBaseException, ValueError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    try:
+        out = evaluate_checkpoint(args)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    result = out["result"]
+    print(
+        f"greedy evaluation over {result['episodes']} episodes: success rate "
+        f"{result['success_rate']:.3f}, mean reward {result['mean_reward']:.2f}, "
+        f"mean length {result['mean_length']:.1f}"
+    )
+    if args.output:
+        dest = Path(args.output)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        tmp = dest.with_name(f".{dest.name}.tmp")
+        tmp.write_text(json.dumps(result, indent=2) + "\n")
+        tmp.replace(dest)
+        print(f"results written to {dest}")
+    if out["png"]:
+        print(f"trajectories drawn to {out['png']}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,300 @@
+"""The training application end to end: real entry points, tiny budgets.
+
+Covers: every env x algo through ``python -m hermpdqn.train`` (one multirun), ``seed=0..2 -m``,
+determinism, exact resume, Ctrl-C / SIGTERM, safe checkpoint loading, a user's own loss by
+``_target_``, W&B offline without network, and the evaluation command.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint
+from hermpdqn.app.config import register_configs
+from hermpdqn.app.trainer import run_training
+
+ROOT = Path(__file__).resolve().parent.parent
+CONF = str(ROOT / "conf")
+# Small enough to finish in seconds, large enough that updates, relabelling and evaluation run.
+TINY = [
+    "logger=none",
+    "episodes=4",
+    "eval_episodes=20",
+    "eval.episodes=10",
+    "eval.interval_episodes=2",
+    "optim.updates_per_episode=3",
+    "optim.learning_starts=32",
+    "optim.batch_size=32",
+    "replay.capacity=1000",
+    "progress=false",
+]
+register_configs()
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env.update(
+        {
+            "OMP_NUM_THREADS": "1",
+            "WANDB_SILENT": "true",
+            # Any attempt to reach a W&B server would go to a closed local port and fail.
+            "WANDB_BASE_URL": "http://127.0.0.1:9",
+            "PYTHONPATH": os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]),
+        }
+    )
+    env.pop("WANDB_MODE", None)
+    return env
+
+
+def _cli(
+    *args: str, cwd: Path, module: str = "hermpdqn.train", timeout: float = 300
+) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", module, *args],
+        cwd=cwd,
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+
+
+def _run(run_dir: Path, *overrides: str):
+    with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+        cfg = compose("config", overrides=[*TINY, *overrides])
+    return run_training(cfg, run_dir=run_dir)
+
+
+def _records(run_dir: Path) -> list[dict]:
+    out = []
+    for line in (run_dir / "metrics.jsonl").read_text().splitlines():
+        rec = json.loads(line)
+        out.append({k: v for k, v in rec.items() if not k.startswith("perf/")})
+    return out
+
+
+def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
+    envs, algos = "direct,relay,direct_original,relay_original", "hermpdqn,herpdqn,mpdqn,pdqn"
+    proc = _cli(
+        "-m", f"env={envs}", f"algo={algos}", *TINY, "episodes=2", "eval_episodes=5",
+        f"hydra.sweep.dir={tmp_path}/sweep", cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = sorted((tmp_path / "sweep").glob("*-seed0"))
+    assert len(runs) == 16, [r.name for r in runs]
+    for run in runs:
+        ev = json.loads((run / "eval.json").read_text())
+        assert set(ev) == {"success_rate", "mean_reward", "mean_length", "episodes"}
+        assert ev["episodes"] == 5 and 0.0 <= ev["success_rate"] <= 1.0
+        assert (run / "metrics.jsonl").stat().st_size > 0
+        assert (run / "checkpoints" / "last.pt").is_file()
+    assert proc.stdout.count("final greedy evaluation over 5 episodes") == 16
+
+
+def test_inclusive_seed_range_multirun(tmp_path: Path) -> None:
+    proc = _cli(
+        "seed=0..2", "-m", *TINY, "episodes=2", f"hydra.sweep.dir={tmp_path}/s", cwd=tmp_path
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = sorted((tmp_path / "s").glob("hermpdqn-direct-seed*"))
+    assert [r.name for r in runs] == [f"hermpdqn-direct-seed{s}" for s in range(3)]
+    seeds = {load_checkpoint(r / "checkpoints" / "last.pt")["config"]["seed"] for r in runs}
+    assert seeds == {0, 1, 2}
+    records = [json.dumps(_records(r)) for r in runs]
+    assert len(set(records)) == 3, "different seeds should give different runs"
+
+
+def test_same_seed_gives_identical_metrics(tmp_path: Path) -> None:
+    _run(tmp_path / "a", "seed=3")
+    _run(tmp_path / "b", "seed=3")
+    _run(tmp_path / "c", "seed=4")
+    assert _records(tmp_path / "a") == _records(tmp_path / "b")
+    assert _records(tmp_path / "a") != _records(tmp_path / "c")
+
+
+@pytest.mark.parametrize(
+    "overrides", [("num_envs=1",), ("num_envs=3", "env=relay", "steps_per_batch=2")]
+)
+def test_resume_equals_training_straight(tmp_path: Path, overrides: tuple[str, ...]) -> None:
+    _run(tmp_path / "straight", "episodes=8", *overrides)
+    _run(tmp_path / "split", "episodes=4", *overrides)
+    _run(tmp_path / "split", "episodes=8", *overrides)  # re-running into the same run dir resumes
+    a = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")
+    assert a["counters"] == b["counters"]
+    for key, value in a["agent"]["loss"].items():
+        assert torch.equal(value, b["agent"]["loss"][key]), key
+    train = [r for r in _records(tmp_path / "straight") if "train/return_100" in r]
+    resumed = [r for r in _records(tmp_path / "split") if "train/return_100" in r]
+    assert train[-1] == resumed[-1]
+
+
+def test_resume_from_explicit_path_continues_the_budget(tmp_path: Path) -> None:
+    _run(tmp_path / "first", "episodes=3")
+    result = _run(tmp_path / "second", "episodes=5", f"resume={tmp_path / 'first'}")
+    assert result.episodes >= 5
+    assert (
+        load_checkpoint(tmp_path / "second" / "checkpoints" / "last.pt")["counters"]["episodes"]
+        == result.episodes
+    )
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_writes_a_usable_checkpoint(tmp_path: Path, sig: signal.Signals) -> None:
+    run_dir = tmp_path / "run"
+    args = [*TINY, "episodes=100000", "checkpoint.interval_episodes=0", f"hydra.run.dir={run_dir}"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "hermpdqn.train", *args],
+        cwd=tmp_path,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    deadline = time.time() + 120
+    while (
+        not (run_dir / "metrics.jsonl").exists() or (run_dir / "metrics.jsonl").stat().st_size == 0
+    ):
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        assert time.time() < deadline, "training never started"
+        time.sleep(0.2)
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-3000:]
+    assert "Traceback" not in err
+    assert "resume with" in err + out and str(run_dir) in err + out
+    state = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    assert 0 < state["counters"]["episodes"] < 100000
+    resumed = _run(run_dir, f"episodes={state['counters']['episodes'] + 2}")
+    assert resumed.episodes >= state["counters"]["episodes"] + 2
+
+
+class _Evil:
+    def __reduce__(self):
+        return (os.system, ("touch PWNED",))
+
+
+def test_malicious_and_broken_checkpoints_are_refused(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "hermpdqn-checkpoint", "x": _Evil()}, evil)
+    with pytest.raises(CheckpointError, match="evil.pt.*not a safe hermpdqn checkpoint"):
+        load_checkpoint(evil)
+    assert not (tmp_path / "PWNED").exists()
+    plain_pickle = tmp_path / "plain.pkl"
+    plain_pickle.write_bytes(pickle.dumps(_Evil()))
+    with pytest.raises(CheckpointError, match="plain.pkl"):
+        load_checkpoint(plain_pickle)
+    assert not (tmp_path / "PWNED").exists()
+
+    _run(tmp_path / "run", "episodes=2")
+    good = (tmp_path / "run" / "checkpoints" / "last.pt").read_bytes()
+    truncated = tmp_path / "truncated.pt"
+    truncated.write_bytes(good[: len(good) // 2])
+    with pytest.raises(CheckpointError, match="truncated.pt.*truncated or corrupted"):
+        load_checkpoint(truncated)
+    foreign = tmp_path / "foreign.pt"
+    torch.save({"weights": torch.zeros(3)}, foreign)
+    with pytest.raises(CheckpointError, match="foreign.pt.*not a hermpdqn checkpoint"):
+        load_checkpoint(foreign)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_cli_reports_a_bad_resume_file_without_traceback(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint at all")
+    proc = _cli(*TINY, f"resume={bad}", f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
+    assert proc.returncode != 0
+    assert "bad.pt" in proc.stderr and "truncated or corrupted" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("optim.lr_qvalue=-0.1", "optim.lr_qvalue=-0.1: must be a positive number"),
+        ("seed=zero", "seed"),
+        ("env=mars", "Could not find 'env/mars'"),
+        ("optim.batchsize=4", "optim.batchsize"),
+    ],
+)
+def test_bad_config_fails_before_training(tmp_path: Path, override: str, message: str) -> None:
+    proc = _cli(*TINY, override, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
+    assert proc.returncode != 0
+    assert message in proc.stderr
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
+    assert not (tmp_path / "run" / "checkpoints").exists()
+
+
+CUSTOM_LOSS = '''
+from hermpdqn.objectives import PDQNLoss
+
+class HalvedActorLoss(PDQNLoss):
+    """A research user's loss: the built-in one with the actor term scaled by a half."""
+    calls = 0
+
+    def forward(self, tensordict):
+        out = super().forward(tensordict)
+        type(self).calls += 1
+        out["loss_actor"] = 0.5 * out["loss_actor"]
+        out["custom_calls"] = out["loss_actor"].new_tensor(float(type(self).calls))
+        return out
+'''
+
+
+def test_user_loss_plugs_in_by_target(tmp_path: Path) -> None:
+    (tmp_path / "my_research.py").write_text(CUSTOM_LOSS)
+    proc = _cli(
+        *TINY, "episodes=3", "loss._target_=my_research.HalvedActorLoss", f"hydra.run.dir={tmp_path}/run",
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = _records(tmp_path / "run")
+    calls = [r["losses/custom_calls"] for r in records if "losses/custom_calls" in r]
+    assert calls and calls[-1] > 0
+
+
+def test_wandb_offline_leaves_a_run_directory_without_network(tmp_path: Path) -> None:
+    proc = _cli(
+        *TINY,
+        "logger=wandb",
+        "episodes=2",
+        f"hydra.run.dir={tmp_path}/run",
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    offline = list((tmp_path / "run" / "wandb").glob("offline-run-*"))
+    assert len(offline) == 1 and list(offline[0].glob("*.wandb"))
+    assert "wandb sync" in proc.stdout
+
+
+def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
+    _run(tmp_path / "run", "env=relay", "episodes=2")
+    ckpt = tmp_path / "run" / "checkpoints" / "last.pt"
+    out_json, png = tmp_path / "ev.json", tmp_path / "traj.png"
+    proc = _cli(
+        f"checkpoint={ckpt}", "episodes=30", f"output={out_json}", "plot=true", f"plot_file={png}",
+        cwd=tmp_path, module="hermpdqn.evaluate",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ev = json.loads(out_json.read_text())
+    assert (
+        set(ev) == {"success_rate", "mean_reward", "mean_length", "episodes"}
+        and ev["episodes"] == 30
+    )
+    assert "success rate" in proc.stdout
+    assert png.stat().st_size > 1000
