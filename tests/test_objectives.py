@@ -174,3 +174,117 @@ def test_bad_arguments():
         _loss(gamma=1.0)
     with pytest.raises(ValueError, match="loss_function"):
         _loss(loss_function="l3")
+
+
+def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
+    """Two updaters on identically initialised networks: fused (fast) and autograd."""
+    out = []
+    for fast in (True, False):
+        torch.manual_seed(1)
+        agent = make_agent(
+            obs_dim=5,
+            num_actions=len(slots),
+            action_param_slots=slots,
+            hidden_sizes=(16, 8),
+            qnet_kind=kind,
+            bound=kw.get("bound", "invert_gradients"),
+        )
+        # O(1) output weights, so that Q-values, actor outputs and their gradients are not ~0
+        torch.nn.init.normal_(agent.qnet.module.out.weight, std=1.0)
+        torch.nn.init.normal_(agent.actor.module.out.weight, std=1.0)
+        loss = PDQNLoss(agent.actor, agent.qnet, loss_function=kw.get("loss_function", "l2"))
+        out.append(
+            PDQNUpdater(
+                loss,
+                actor_lr=1e-2,
+                qvalue_lr=1e-2,
+                tau=0.1,
+                actor_max_grad_norm=kw.get("clip", 1.0),
+                qvalue_max_grad_norm=kw.get("clip", 1.0),
+                fast=fast,
+            )
+        )
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+@pytest.mark.parametrize("slots", [DIRECT, RELAY])
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},
+        {"clip": 0.05},
+        {"clip": None, "loss_function": "smooth_l1"},
+        {"bound": "tanh"},
+    ],
+)
+def test_fused_step_equals_autograd_step(kind, slots, kw):
+    fast, ref = _updater_pair(kind, slots, **kw)
+    assert fast.is_fast and not ref.is_fast
+    for i in range(15):
+        b = _batch(32, 5, len(slots), seed=i % 4)
+        mf, mr = fast.step(b), ref.step(b)
+        assert set(mf.keys()) == set(mr.keys())
+        for key in sorted(mr.keys()):
+            torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    sf, sr = fast.loss.state_dict(), ref.loss.state_dict()
+    assert set(sf) == set(sr)
+    for key in sr:  # online and target weights of both networks after 15 steps
+        torch.testing.assert_close(sf[key], sr[key], rtol=1e-4, atol=1e-5)
+
+
+def test_fused_step_updates_the_policy_weights_in_place():
+    torch.manual_seed(0)
+    agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
+    weight = agent.actor.module.out.weight
+    up = PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=1e-2)
+    before = weight.detach().clone()
+    up.step(_batch(16, 5, 3))
+    assert up.is_fast
+    assert agent.actor.module.out.weight is weight  # same Parameter, new values
+    assert not torch.equal(weight.detach(), before)
+    assert torch.equal(up.loss.actor_network_params.get(("module", "out", "weight")), weight)
+
+
+def test_fused_optimizer_state_dict_round_trip_and_torch_format():
+    fast, ref = _updater_pair("multipass", RELAY)
+    for i in range(5):
+        fast.step(_batch(32, 5, 3, seed=i))
+        ref.step(_batch(32, 5, 3, seed=i))
+    # the fused path's optimiser state has torch Adam's format and values
+    for o_fast, o_ref in (
+        (fast.actor_optim, ref.actor_optim),
+        (fast.qvalue_optim, ref.qvalue_optim),
+    ):
+        s_fast, s_ref = o_fast.state_dict(), o_ref.state_dict()
+        assert s_fast["state"].keys() == s_ref["state"].keys()
+        for idx, st in s_ref["state"].items():
+            for name in ("step", "exp_avg", "exp_avg_sq"):
+                torch.testing.assert_close(
+                    s_fast["state"][idx][name], st[name], rtol=1e-4, atol=1e-6
+                )
+    # a fresh fused updater loaded from the checkpoint continues exactly like the original
+    fresh, _ = _updater_pair("multipass", RELAY)
+    fresh.loss.load_state_dict(fast.loss.state_dict())
+    fresh.actor_optim.load_state_dict(fast.actor_optim.state_dict())
+    fresh.qvalue_optim.load_state_dict(fast.qvalue_optim.state_dict())
+    b = _batch(32, 5, 3, seed=9)
+    fast.step(b)
+    fresh.step(b)
+    for key, value in fast.loss.state_dict().items():
+        torch.testing.assert_close(fresh.loss.state_dict()[key], value)
+
+
+def test_custom_networks_use_the_autograd_path():
+    from hermpdqn.modules import ActorParamNet
+
+    class MyActor(ActorParamNet):
+        pass
+
+    torch.manual_seed(0)
+    agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
+    mine = MyActor(agent.actor.module.hidden[0].in_features, 2, (16, 8))
+    actor = type(agent.actor)(mine, in_keys=agent.actor.in_keys, out_keys=agent.actor.out_keys)
+    up = PDQNUpdater(PDQNLoss(actor, agent.qnet))
+    assert not up.is_fast
+    assert set(up.step(_batch(16, 5, 3)).keys()) >= {"loss_qvalue", "grad_norm_actor"}

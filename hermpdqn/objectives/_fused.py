@@ -102,6 +102,7 @@ class FusedPDQNStep:
         actor_optim.register_load_state_dict_post_hook(self._read_optim_state)
         qvalue_optim.register_load_state_dict_post_hook(self._read_optim_state)
         self._dout_cache: dict[tuple[int, torch.device], Tensor] = {}
+        self._compute_fn = self._compute
 
     # ------------------------------------------------------------------ buffers
     def _layout(self) -> None:
@@ -226,25 +227,18 @@ class FusedPDQNStep:
             if i > 0:
                 da = dz.mm(w[2 * i])
 
-    @torch.no_grad()
-    def step(self, batch: TensorDictBase) -> TensorDict:
-        """One update (see :meth:`PDQNUpdater.step`); returns the same metrics."""
-        if not self._layout_intact():
-            self.relayout()
+    def _compute(
+        self,
+        feats: Tensor,
+        next_feats: Tensor,
+        reward: Tensor,
+        terminated: Tensor,
+        action_type: Tensor,
+        stored_params: Tensor,
+    ) -> dict[str, Tensor]:
+        """Losses and diagnostics; writes the gradients of both networks into ``grad_flat``."""
         loss, qnet = self.loss, self.qnet
-        k = loss.tensor_keys
-        nxt = batch.get("next")
-        reward = nxt.get(k.reward, None)
-        if reward is None:
-            reward = batch.get(k.reward)
-        b = batch.batch_size[0]
-        reward = reward.reshape(b)
-        terminated = nxt.get(k.terminated).reshape(b)
-        action_type = batch.get(k.action_type).reshape(b)
-        stored_params = batch.get(k.action_params).reshape(b, -1)
-        feats = loss._features(batch)
-        next_feats = loss._features(nxt)
-
+        b = feats.shape[0]
         # eq. 14 with the target networks (their forward_with, on the target views)
         next_x = self.actor_net.forward_with(self.ta, next_feats)
         next_q = qnet.forward_with(self.tq, next_feats, next_x)
@@ -318,6 +312,35 @@ class FusedPDQNStep:
             "target_value": target.mean(),
             "td_error": diff.abs().mean(),
         }
+        return metrics
+
+    def compile(self, **kwargs: object) -> None:
+        """Run :meth:`_compute` through ``torch.compile`` (``kwargs`` go to it)."""
+        kwargs.setdefault("dynamic", False)
+        self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
+
+    @torch.no_grad()
+    def step(self, batch: TensorDictBase) -> TensorDict:
+        """One update (see :meth:`PDQNUpdater.step`); returns the same metrics."""
+        if not self._layout_intact():
+            self.relayout()
+        loss = self.loss
+        k = loss.tensor_keys
+        nxt = batch.get("next")
+        reward = nxt.get(k.reward, None)
+        if reward is None:
+            reward = batch.get(k.reward)
+        b = batch.batch_size[0]
+        reward = reward.reshape(b)
+        terminated = nxt.get(k.terminated).reshape(b)
+        action_type = batch.get(k.action_type).reshape(b)
+        stored_params = batch.get(k.action_params).reshape(b, -1)
+        feats = loss._features(batch)
+        next_feats = loss._features(nxt)
+
+        metrics = self._compute_fn(
+            feats, next_feats, reward, terminated, action_type, stored_params
+        )
         # Gradient-norm clipping, as clip_grad_norm_ (coefficient max/(norm + 1e-6), at most 1),
         # kept as tensors: no host sync.
         norms = torch._foreach_norm([self.g_actor, self.g_q])

@@ -250,6 +250,9 @@ class PDQNUpdater:
             rounding), in a fraction of the ops. Any other network uses the autograd path. It
             moves the weights into flat buffers (in place: modules, ``state_dict`` and the
             policy keep seeing the same tensors) and leaves ``.grad`` unset.
+        compile_step: ``torch.compile`` the fused update's arithmetic (fast path only). Off by
+            default: on this project's 2-core CPU machine it compiled for about a minute and
+            gained too little to repay that in a run (see benchmarks/RESULTS.md).
     """
 
     def __init__(
@@ -263,6 +266,7 @@ class PDQNUpdater:
         tau: float = 0.001,
         fused: bool = True,
         fast: bool = True,
+        compile_step: bool = False,
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
@@ -304,6 +308,8 @@ class PDQNUpdater:
                 qvalue_max_grad_norm,
                 tau,
             )
+            if compile_step:
+                self._fused.compile()
 
     @property
     def is_fast(self) -> bool:
