@@ -298,3 +298,35 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )
     assert "success rate" in proc.stdout
     assert png.stat().st_size > 1000
+
+
+def test_joblib_launcher_finishes_each_wandb_run(tmp_path: Path) -> None:
+    """Three seeds on two reused joblib workers: three separate, named W&B offline runs."""
+    proc = _cli(
+        "-m", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2", "seed=0,1,2", *TINY,
+        "logger=wandb", "episodes=2", "num_threads=1", f"hydra.sweep.dir={tmp_path}/s", cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    ids = set()
+    for seed in range(3):
+        (offline,) = (tmp_path / "s" / f"hermpdqn-direct-seed{seed}" / "wandb").glob(
+            "offline-run-*"
+        )
+        ids.add(offline.name.rsplit("-", 1)[-1])
+        blob = next(offline.glob("*.wandb")).read_bytes()
+        assert f"hermpdqn-direct-seed{seed}".encode() in blob
+        assert json.loads(
+            (tmp_path / "s" / f"hermpdqn-direct-seed{seed}" / "eval.json").read_text()
+        )
+    assert len(ids) == 3
+
+
+def test_submitit_local_launcher(tmp_path: Path) -> None:
+    proc = _cli(
+        "-m", "hydra/launcher=submitit_local", "seed=0,1", *TINY, "episodes=2", "num_threads=1",
+        f"hydra.sweep.dir={tmp_path}/s", cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    for seed in (0, 1):
+        ev = json.loads((tmp_path / "s" / f"hermpdqn-direct-seed{seed}" / "eval.json").read_text())
+        assert ev["episodes"] == 20

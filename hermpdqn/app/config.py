@@ -286,6 +286,9 @@ class TrainConfig:
     """Checkpoint to resume from (a file, or a run directory holding checkpoints/last.pt)."""
     progress: bool | None = None
     """Progress bar: None shows it only on a terminal."""
+    num_threads: int | None = None
+    """torch intra-op threads of this run (None: torch's default). Parallel jobs on few cores
+    want 1: two processes with torch's default threads stall each other badly."""
     log_interval_episodes: int = 10
     """Training episodes between metric records (metrics.jsonl and W&B)."""
     env: EnvConfig = field(default_factory=EnvConfig)
@@ -319,6 +322,12 @@ class TrainConfig:
             "log_interval_episodes",
             self.log_interval_episodes,
             "must be a positive integer",
+        )
+        _check(
+            self.num_threads is None or self.num_threads > 0,
+            "num_threads",
+            self.num_threads,
+            "must be a positive integer or null",
         )
         _check_choice("device", self.device, DEVICES)
         _check_choice("env.name", self.env.name, ENV_NAMES)

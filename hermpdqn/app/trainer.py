@@ -152,6 +152,8 @@ class Trainer:
         self.run_dir = Path(run_dir)
         self.resolved_config = resolved_config
         self.device = torch.device(cfg.device)
+        if cfg.num_threads is not None:
+            torch.set_num_threads(cfg.num_threads)
         seed_everything(cfg.seed)
         self.env = factory.make_env(cfg, num_envs=cfg.num_envs, training=True)
         self.env.set_seed(cfg.seed)
