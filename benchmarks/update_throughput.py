@@ -2,13 +2,20 @@
 
 Measured in the same run, one thread, batch 128, both networks (Q + actor-parameter) and soft
 target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
-- ours: ``PDQNUpdater.step`` on a replay-shaped TensorDict (the public LossModule path);
+- ours: ``PDQNUpdater.step`` on a replay-shaped TensorDict (default: the fused,
+  hand-differentiated update of ``hermpdqn.objectives._fused``), and the same updater with
+  ``fast=False`` (autograd through ``PDQNLoss.forward`` + ``torch.optim.Adam``, the previous path);
 - baseline: a plain-PyTorch update in the style of the original code (separate nn.Modules,
   Q forward on the K-fold repeated input, Q step, then a fresh actor forward and actor step
   through the updated Q, default Adam, per-parameter Python soft-update loop);
 - the cost of one multi-pass forward against K separate passes.
 
-Run: ``python benchmarks/update_throughput.py [--quick]``; writes its RESULTS.md section.
+Timings of the variants are interleaved (one block of each per repeat) so that load from other
+processes on the shared cores hits them alike. ``--compile`` adds the fused update with
+``compile_step=True`` (multi-pass only; about a minute of compilation per network size here).
+
+Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md
+section.
 """
 
 from __future__ import annotations
@@ -43,15 +50,22 @@ BATCH = 128
 
 def timeit(fn: Callable[[], object], n: int, repeats: int) -> float:
     """Median seconds per call over ``repeats`` blocks of ``n`` calls (after a warm-up block)."""
-    for _ in range(max(n // 4, 3)):
-        fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(n):
+    return timeit_many([fn], n, repeats)[0]
+
+
+def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[float]:
+    """Like :func:`timeit` for several functions, their blocks interleaved within each repeat."""
+    for fn in fns:
+        for _ in range(max(n // 4, 3)):
             fn()
-        times.append((time.perf_counter() - t0) / n)
-    return statistics.median(times)
+    times: list[list[float]] = [[] for _ in fns]
+    for _ in range(repeats):
+        for fn, ts in zip(fns, times, strict=True):
+            t0 = time.perf_counter()
+            for _ in range(n):
+                fn()
+            ts.append((time.perf_counter() - t0) / n)
+    return [statistics.median(ts) for ts in times]
 
 
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
@@ -143,6 +157,9 @@ class OriginalStyleUpdate:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short run (fewer repeats)")
+    parser.add_argument(
+        "--compile", action="store_true", help="also time compile_step=True (slow to compile)"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -177,20 +194,34 @@ def main() -> None:
             batch["next", "terminated"].squeeze(1).float(),
         )
         for kind in ("multipass", "singlepass"):
-            agent = make_agent(
-                obs_dim=obs_dim,
-                num_actions=k,
-                action_param_slots=slots,
-                hidden_sizes=hidden,
-                qnet_kind=kind,
-            )
-            updater = PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q)
+            variants = {"fast": {}, "autograd": {"fast": False}}
+            if args.compile and kind == "multipass":
+                variants["compiled"] = {"compile_step": True}
+            updaters = {}
+            for name, kw in variants.items():
+                torch.manual_seed(0)
+                agent = make_agent(
+                    obs_dim=obs_dim,
+                    num_actions=k,
+                    action_param_slots=slots,
+                    hidden_sizes=hidden,
+                    qnet_kind=kind,
+                )
+                updaters[name] = PDQNUpdater(
+                    PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kw
+                )
+            t_compile = float("nan")
+            if "compiled" in updaters:
+                t0 = time.perf_counter()
+                updaters["compiled"].step(batch)
+                t_compile = time.perf_counter() - t0
             base = OriginalStyleUpdate(
                 obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
             )
-            t_ours = timeit(lambda u=updater, bt=batch: u.step(bt), n, repeats)
-            t_base = timeit(lambda b=base, a=args_orig: b.step(*a), n, repeats)
-            rows.append((task, kind, t_ours, t_base))
+            fns = [lambda u=u, bt=batch: u.step(bt) for u in updaters.values()]
+            fns.append(lambda b=base, a=args_orig: b.step(*a))
+            ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
+            rows.append((task, kind, ts, t_compile))
 
         net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
         f = torch.randn(BATCH, obs_dim + 5)
@@ -213,16 +244,34 @@ def main() -> None:
 
     lines = [
         "Batch 128, one thread; ms per gradient step (Q + actor-parameter net + soft updates), "
-        "median of repeats; ratio = baseline / ours (higher is better for ours).",
+        "median of interleaved repeats; speed-up = original-style / ours (fused). "
+        "`autograd` is the same updater with `fast=False` (the path before the fused update).",
         "",
-        "| task | Q-net | ours (ms) | original-style (ms) | speed-up | goal |",
-        "|---|---|---|---|---|---|",
+        "| task | Q-net | ours, fused (ms) | ours, autograd (ms) | original-style (ms) "
+        "| speed-up vs original | fused vs autograd | goal |",
+        "|---|---|---|---|---|---|---|---|",
     ]
-    for task, kind, t_ours, t_base in rows:
+    for task, kind, ts, _ in rows:
         goal = "<= 1 ms" if task == "direct" else "<= 2.5 ms"
         lines.append(
-            f"| {task} | {kind} | {t_ours * 1e3:.3f} | {t_base * 1e3:.3f} | {t_base / t_ours:.2f}x | {goal} |"
+            f"| {task} | {kind} | {ts['fast'] * 1e3:.3f} | {ts['autograd'] * 1e3:.3f} "
+            f"| {ts['base'] * 1e3:.3f} | {ts['base'] / ts['fast']:.2f}x "
+            f"| {ts['autograd'] / ts['fast']:.2f}x | {goal} |"
         )
+    compiled = [(task, ts, tc) for task, _, ts, tc in rows if "compiled" in ts]
+    if compiled:
+        lines += [
+            "",
+            "`torch.compile` of the fused update's arithmetic (`compile_step=True`), multi-pass:",
+            "",
+            "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) |",
+            "|---|---|---|---|---|",
+        ]
+        for task, ts, tc in compiled:
+            lines.append(
+                f"| {task} | {ts['compiled'] * 1e3:.3f} | {ts['fast'] * 1e3:.3f} "
+                f"| {ts['fast'] / ts['compiled']:.2f}x | {tc:.0f} |"
+            )
     lines += [
         "",
         "One Q forward (no grad), batch 128: the batched multi-pass forward vs K separate passes.",
