@@ -20,12 +20,12 @@ from typing import Any
 import torch
 from hydra.utils import get_class
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
+from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from hermpdqn import keys
 from hermpdqn.app.config import TrainConfig
-from hermpdqn.modules import PDQNExploration, goal_features_dim, make_policy
+from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
 from hermpdqn.objectives import PDQNLoss, PDQNUpdater
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
@@ -52,12 +52,12 @@ class Agent:
     ) -> None:
         self.actor, self.qnet, self.exploration = actor, qnet, exploration
         self.loss, self.updater = loss, updater
+        # The fused form of make_policy(actor, qnet[, exploration]): same modules and actions,
+        # one module call per step (see FusedPDQNPolicy for why).
         #: greedy policy (evaluation): goal features -> params -> Q -> argmax
-        self.policy: TensorDictSequential = make_policy(actor, qnet)
+        self.policy = FusedPDQNPolicy(actor, qnet)
         #: acting policy of training: the greedy one followed by ε-greedy exploration
-        self.exploration_policy: TensorDictSequential = make_policy(
-            actor, qnet, exploration=exploration
-        )
+        self.exploration_policy = FusedPDQNPolicy(actor, qnet, exploration=exploration)
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: EnvBase) -> Agent:

@@ -12,6 +12,7 @@ from hermpdqn.modules.networks import (
     resolve_hidden_sizes,
 )
 from hermpdqn.modules.policy import (
+    FusedPDQNPolicy,
     GreedyAction,
     PDQNAgent,
     PDQNExploration,
@@ -26,6 +27,7 @@ __all__ = [
     "HIDDEN_PRESETS",
     "ActorParamNet",
     "FunctionalMLP",
+    "FusedPDQNPolicy",
     "GoalFeatures",
     "GreedyAction",
     "InvertGradients",

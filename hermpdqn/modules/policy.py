@@ -20,7 +20,7 @@ from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from hermpdqn import keys
-from hermpdqn.modules.goal_features import GoalFeatures, goal_features_dim
+from hermpdqn.modules.goal_features import GoalFeatures, goal_features, goal_features_dim
 from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
@@ -281,6 +281,59 @@ def make_policy(
     if exploration is not None:
         parts.append(exploration)
     return TensorDictSequential(*parts)
+
+
+class FusedPDQNPolicy(TensorDictModuleBase):
+    """The policy of :func:`make_policy` as one module call: the acting hot path.
+
+    Same maths and the same modules (weights shared) as ``make_policy(actor, qnet, ...)``:
+    goal features -> actor -> clamp -> Q -> argmax -> optional exploration. It reads the three
+    input keys once and writes only ``("action", "action_type")`` and ``("action",
+    "action_params")``. Why not a ``TensorDictSequential``: on this machine its per-module
+    bookkeeping (four TensorDict reads and writes per step, plus tensordict's per-call checks)
+    cost more than the networks themselves for small batches, and the collector calls the policy
+    at every environment step. Research code that composes its own policy uses
+    :func:`make_policy`; both give identical actions (tested).
+
+    Args:
+        actor, qnet: TensorDictModules whose ``.module`` maps features -> params and
+            (features, params) -> Q values.
+        low, high: parameter bounds used by the clamp.
+        exploration: optional :class:`PDQNExploration` applied after the greedy choice.
+    """
+
+    def __init__(
+        self,
+        actor: TensorDictModule,
+        qnet: TensorDictModule,
+        *,
+        low: float | Sequence[float] | Tensor = -1.0,
+        high: float | Sequence[float] | Tensor = 1.0,
+        exploration: PDQNExploration | None = None,
+    ) -> None:
+        super().__init__()
+        self.actor_net = actor.module
+        self.qnet_net = qnet.module
+        param_dim = int(getattr(actor.module, "param_dim", 1))
+        self.register_buffer("low", _as_bounds(low, param_dim))
+        self.register_buffer("high", _as_bounds(high, param_dim))
+        self.exploration = exploration
+        self.in_keys = [keys.OBSERVATION, keys.ACHIEVED_GOAL, keys.DESIRED_GOAL]
+        self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        features = goal_features(
+            tensordict.get(keys.OBSERVATION),
+            tensordict.get(keys.ACHIEVED_GOAL),
+            tensordict.get(keys.DESIRED_GOAL),
+        )
+        params = torch.maximum(torch.minimum(self.actor_net(features), self.high), self.low)
+        action_type = self.qnet_net(features, params).argmax(dim=-1)
+        tensordict.set(keys.ACTION_TYPE, action_type)
+        tensordict.set(keys.ACTION_PARAMS, params)
+        if self.exploration is not None:
+            tensordict = self.exploration(tensordict)
+        return tensordict
 
 
 @dataclass
