@@ -28,6 +28,7 @@ import random
 import statistics
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -42,6 +43,10 @@ from hermpdqn.envs.base import (
     TARGET_HALF_WIDTH,
     TURN_SCALE,
     TWO_PI,
+    any_true,
+    as_float,
+    reached_xy,
+    uav_kinematics,
 )
 
 RADIUS = DirectNavigationEnv.goal_radius
@@ -49,14 +54,14 @@ POOL = 16
 
 
 # ----------------------------------------------------------------------------- (a) Python floats
-def python_loop(steps: int, max_steps: int = 100, seed: int = 0) -> float:
-    """Seconds for ``steps`` steps of one UAV in plain Python floats (auto-reset included)."""
+def python_runner(max_steps: int = 100, seed: int = 0) -> Callable[[int], None]:
+    """A single UAV in plain Python floats (auto-reset included); ``run(steps)`` steps it."""
     rng = random.Random(seed)
     actions = [(rng.randrange(2), rng.uniform(-1, 1), rng.uniform(-1, 1)) for _ in range(1024)]
     r2 = RADIUS * RADIUS
 
-    def new_episode() -> tuple[float, ...]:
-        return (
+    def new_episode() -> list[float]:
+        return [
             rng.uniform(-1, 1),
             rng.uniform(-1, 1),
             0.0,
@@ -64,33 +69,42 @@ def python_loop(steps: int, max_steps: int = 100, seed: int = 0) -> float:
             rng.uniform(-TARGET_HALF_WIDTH, TARGET_HALF_WIDTH),
             rng.uniform(-TARGET_HALF_WIDTH, TARGET_HALF_WIDTH),
             0,
-        )
+        ]
 
-    x, y, v, h, tx, ty, t = new_episode()
-    start = time.perf_counter()
-    for i in range(steps):
-        k, c0, c1 = actions[i & 1023]
-        if k == 0:
-            v += ACCEL_SCALE * min(max(c0, -1.0), 1.0)
-        else:
-            h = (h + TURN_SCALE * min(max(c1, -1.0), 1.0)) % TWO_PI
-        cos_h, sin_h = math.cos(h), math.sin(h)
-        x += DT * v * cos_h
-        y += DT * v * sin_h
-        t += 1
-        success = (x - tx) ** 2 + (y - ty) ** 2 < r2
-        reward = 0.0 if success else -1.0
-        observation = (x, y, v, cos_h, sin_h, t / max_steps)
-        terminated = success or abs(x) > ARENA_HALF_WIDTH or abs(y) > ARENA_HALF_WIDTH
-        if terminated or t >= max_steps:
-            x, y, v, h, tx, ty, t = new_episode()
-    del reward, observation
-    return time.perf_counter() - start
+    state = new_episode()
+
+    def run(steps: int) -> None:
+        x, y, v, h, tx, ty, t = state
+        for i in range(steps):
+            k, c0, c1 = actions[i & 1023]
+            if k == 0:
+                v += ACCEL_SCALE * min(max(c0, -1.0), 1.0)
+            else:
+                h = (h + TURN_SCALE * min(max(c1, -1.0), 1.0)) % TWO_PI
+            cos_h, sin_h = math.cos(h), math.sin(h)
+            x += DT * v * cos_h
+            y += DT * v * sin_h
+            t += 1
+            success = (x - tx) ** 2 + (y - ty) ** 2 < r2
+            reward = 0.0 if success else -1.0
+            observation = (x, y, v, cos_h, sin_h, t / max_steps)
+            terminated = success or abs(x) > ARENA_HALF_WIDTH or abs(y) > ARENA_HALF_WIDTH
+            if terminated or t >= max_steps:
+                x, y, v, h, tx, ty, t = new_episode()
+        state[:] = [x, y, v, h, tx, ty, t]
+        del reward, observation
+
+    return run
 
 
 # ----------------------------------------------------------------------------- (b) bare torch
 class BareTorchDirect:
-    """The direct task as bare torch ops: the env's state layout and outputs, no framework."""
+    """The direct task as bare torch ops: the env's state layout, kernels and outputs, no framework.
+
+    Uses the same pure functions as the env (``uav_kinematics``, ``reached_xy``, the uint8
+    mask views) and the same partial auto-reset, so the difference to the env is the TorchRL /
+    TensorDict machinery around the step.
+    """
 
     def __init__(self, n: int, max_steps: int = 100, oob: bool = True, seed: int = 0) -> None:
         self.n, self.max_steps, self.oob = n, max_steps, oob
@@ -108,6 +122,7 @@ class BareTorchDirect:
         return {
             "tx": target[0],
             "ty": target[1],
+            "target": target.t().contiguous(),
             "x": position[0],
             "y": position[1],
             "h": h,
@@ -119,42 +134,44 @@ class BareTorchDirect:
 
     @staticmethod
     def columns(cols: list[torch.Tensor]) -> torch.Tensor:
-        out = torch.empty((cols[0].shape[0], len(cols)))
-        for i, c in enumerate(cols):
-            out[:, i] = c
-        return out
+        return torch.stack(cols, 0).t()  # the env's [N, k] layout (a transposed [k, N] block)
 
     def outputs(self, s: dict[str, torch.Tensor]) -> tuple[torch.Tensor, ...]:
-        obs = self.columns([s["x"], s["y"], s["v"], s["cos"], s["sin"], s["t"] / self.max_steps])
-        return obs, self.columns([s["x"], s["y"]]), self.columns([s["tx"], s["ty"]])
+        """observation [N, 6], achieved goal [N, 2], desired goal [N, 2]."""
+        obs = self.columns(
+            [s["x"], s["y"], s["v"], s["cos"], s["sin"], s["t"] * (1.0 / self.max_steps)]
+        )
+        return obs, self.columns([s["x"], s["y"]]), s["target"]
 
     def step(self, action_type: torch.Tensor, params: torch.Tensor) -> tuple[torch.Tensor, ...]:
         s = self.s
-        accel = params[:, 0].clamp(-1.0, 1.0) * (action_type == 0) * ACCEL_SCALE
-        turn = params[:, 1].clamp(-1.0, 1.0) * (action_type == 1) * TURN_SCALE
-        h = torch.remainder(s["h"] + turn, TWO_PI)
-        v = s["v"] + accel
-        cos_h, sin_h = torch.cos(h), torch.sin(h)
-        x = s["x"] + DT * v * cos_h
-        y = s["y"] + DT * v * sin_h
-        t = s["t"] + 1.0
-        s.update(x=x, y=y, v=v, h=h, cos=cos_h, sin=sin_h, t=t)
-        ex, ey = x - s["tx"], y - s["ty"]
-        success = ex * ex + ey * ey < RADIUS * RADIUS
+        a = action_type.to(torch.float32)
+        accel = params[:, 0].clamp(-1.0, 1.0).mul_((1.0 - a) * ACCEL_SCALE)
+        turn = params[:, 1].clamp(-1.0, 1.0).mul_(a * TURN_SCALE)
+        s["x"], s["y"], s["v"], s["h"], s["cos"], s["sin"] = uav_kinematics(
+            s["x"], s["y"], s["v"], s["h"], accel, turn
+        )
+        s["t"] = t = s["t"] + 1.0
+        success = reached_xy(s["x"], s["y"], s["tx"], s["ty"], RADIUS)
         terminated = success
         if self.oob:
-            terminated = success | (x.abs() > 1.0) | (y.abs() > 1.0)
+            terminated = success | (torch.maximum(s["x"].abs(), s["y"].abs()) > ARENA_HALF_WIDTH)
         truncated = (t >= self.max_steps) & ~terminated
         done = terminated | truncated
-        reward = success.to(torch.float32) - 1.0
+        reward = as_float(success).sub_(1.0)
         next_outputs = self.outputs(s)
-        index = done.nonzero().squeeze(-1)
-        if index.numel():  # auto-reset of the finished envs only, as the env does
+        reset_outputs = next_outputs
+        if any_true(done):  # auto-reset of the finished envs only, as the env does
+            index = done.nonzero().squeeze(-1)
             fresh = self.draw(index.numel())
-            self.s = {k: val.index_copy(0, index, fresh[k]) for k, val in s.items()}
-            reset_outputs = self.outputs(self.s)
-        else:
-            reset_outputs = next_outputs
+            for k, val in s.items():
+                val.index_copy_(0, index, fresh[k])
+            obs_rows, pos_rows, _ = self.outputs(fresh)
+            reset_outputs = (
+                next_outputs[0].index_copy(0, index, obs_rows),
+                next_outputs[1].index_copy(0, index, pos_rows),
+                s["target"],
+            )
         return next_outputs, reward, terminated, truncated, reset_outputs
 
 
@@ -162,7 +179,6 @@ def check_same_dynamics(n: int = 8, steps: int = 50) -> None:
     """The bare-torch baseline reproduces the env's trajectory (same start, same actions)."""
     env = DirectNavigationEnv(n, max_steps=10_000, out_of_bounds_terminates=False, seed=0)
     bare = BareTorchDirect(n, max_steps=10_000, oob=False)
-    bare.s = {k: v.clone() for k, v in env._s.items()}
     td = env.reset()
     bare.s = {k: v.clone() for k, v in env._s.items()}
     g = torch.Generator().manual_seed(1)
@@ -172,46 +188,52 @@ def check_same_dynamics(n: int = 8, steps: int = 50) -> None:
         out, td = env.step_and_maybe_reset(td)
         (obs, _, _), reward, _, _, _ = bare.step(a, p)
         if not (
-            torch.allclose(obs, out["next", "observation"])
+            torch.equal(obs, out["next", "observation"])
             and torch.equal(reward, out["next", "reward"].squeeze(-1))
         ):
             raise AssertionError("bare-torch baseline diverged from the env")
 
 
-def time_bare_torch(n: int, steps: int, repeats: int) -> float:
+def bare_torch_runner(n: int) -> Callable[[int], None]:
     bare = BareTorchDirect(n)
     pool = [(torch.randint(0, 2, (n,)), torch.rand(n, 2) * 2 - 1) for _ in range(POOL)]
-    for i in range(10):
-        bare.step(*pool[i % POOL])
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
+
+    def run(steps: int) -> None:
         for i in range(steps):
             bare.step(*pool[i % POOL])
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+
+    return run
 
 
-def time_env(env_cls: type, n: int, steps: int, repeats: int) -> float:
+def env_runner(env_cls: type, n: int) -> Callable[[int], None]:
     env = env_cls(n, seed=0)
     k = env.num_actions
     pool = [(torch.randint(0, k, (n,)), torch.rand(n, 2) * 2 - 1) for _ in range(POOL)]
     td = env.reset()
 
-    def run(count: int) -> None:
+    def run(steps: int) -> None:
         nonlocal td
-        for i in range(count):
+        for i in range(steps):
             action_type, params = pool[i % POOL]
             td.set("action", {"action_type": action_type, "action_params": params})
             _, td = env.step_and_maybe_reset(td)
 
-    run(10)
-    times = []
+    return run
+
+
+def time_interleaved(
+    runners: dict[str, Callable[[int], None]], steps: dict[str, int], repeats: int
+) -> dict[str, float]:
+    """Median seconds per block of each runner, blocks interleaved so load changes hit all alike."""
+    for name, run in runners.items():
+        run(max(1, steps[name] // 10))  # warm-up
+    times: dict[str, list[float]] = {name: [] for name in runners}
     for _ in range(repeats):
-        start = time.perf_counter()
-        run(steps)
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
+        for name, run in runners.items():
+            start = time.perf_counter()
+            run(steps[name])
+            times[name].append(time.perf_counter() - start)
+    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def main() -> None:
@@ -235,14 +257,20 @@ def main() -> None:
 
         env_cls = RelayNavigationEnv
 
-    py_steps = budget
-    py_rate = py_steps / statistics.median(python_loop(py_steps, seed=r) for r in range(repeats))
     rows = []
     for n in sizes:
         steps = max(20, budget // n)
-        env_rate = n * steps / time_env(env_cls, n, steps, repeats)
-        torch_rate = n * steps / time_bare_torch(n, steps, repeats)
-        rows.append((n, env_rate, torch_rate))
+        runners = {
+            "env": env_runner(env_cls, n),
+            "torch": bare_torch_runner(n),
+            "python": python_runner(seed=n),
+        }
+        counts = {"env": steps, "torch": steps, "python": min(budget, 200_000)}
+        t = time_interleaved(runners, counts, repeats)
+        env_rate = n * steps / t["env"]
+        torch_rate = n * steps / t["torch"]
+        py_rate = counts["python"] / t["python"]
+        rows.append((n, env_rate, torch_rate, py_rate))
         print(
             f"num_envs={n:6d}  env {env_rate / 1e6:8.3f} M/s  bare torch {torch_rate / 1e6:8.3f} M/s  "
             f"python {py_rate / 1e6:6.3f} M/s  env/python {env_rate / py_rate:7.2f}x  "
@@ -259,7 +287,7 @@ def main() -> None:
         "| num_envs | env (M steps/s) | (b) bare torch (M/s) | (a) Python loop (M/s) | env / (a) | (b) / env |",
         "|---:|---:|---:|---:|---:|---:|",
     ]
-    for n, env_rate, torch_rate in rows:
+    for n, env_rate, torch_rate, py_rate in rows:
         body.append(
             f"| {n} | {env_rate / 1e6:.3f} | {torch_rate / 1e6:.3f} | {py_rate / 1e6:.3f} | "
             f"{env_rate / py_rate:.2f} | {torch_rate / env_rate:.2f} |"

@@ -22,6 +22,7 @@ from typing import Any, ClassVar
 
 import torch
 from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
 from torchrl.data import Binary, Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
@@ -108,7 +109,7 @@ def uav_kinematics(
     return new_x, new_y, new_speed, new_heading, cos_h, sin_h
 
 
-_DONE_KEYS = frozenset({"done", "terminated", "truncated"})
+_FALSE_AFTER_RESET = frozenset({"done", "terminated", "truncated", "success"})
 
 
 def as_float(mask: torch.Tensor) -> torch.Tensor:
@@ -122,14 +123,26 @@ def any_true(mask: torch.Tensor) -> bool:
 
 
 def _columns(cols: Sequence[torch.Tensor]) -> torch.Tensor:
-    """Assemble ``k`` ``[N]`` tensors into a new contiguous ``[N, k]`` float32 tensor.
+    """``k`` ``[N]`` tensors as the columns of an ``[N, k]`` float32 tensor (a transposed view).
 
-    Column-wise copies into one empty tensor beat ``torch.stack(dim=1)``/``cat`` by 2-3x here.
+    The data lie row-major in a ``[k, N]`` block (one contiguous copy per column), and the
+    result is its transpose: an ``[N, k]`` tensor with strides ``(1, N)``. Making it
+    contiguous would cost 5-10x more on CPU (column-wise scatter), and every consumer (matmul,
+    ``torch.cat``, stacking in collectors and buffers) takes strided input; use ``reshape``
+    rather than ``view`` on these outputs.
     """
-    out = torch.empty((cols[0].shape[0], len(cols)), dtype=torch.float32, device=cols[0].device)
-    for i, col in enumerate(cols):
-        out[:, i] = col
-    return out
+    return torch.stack(tuple(cols), 0).t()
+
+
+def _index_copy_rows(old: torch.Tensor, index: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """``old`` with rows ``index`` replaced by ``rows``, out of place, keeping ``old``'s layout.
+
+    For the transposed ``[N, k]`` outputs of :func:`_columns` the copy is done on the
+    contiguous ``[k, N]`` block: ``index_copy`` along a strided dim is ~10x slower.
+    """
+    if old.dim() == 2 and not old.is_contiguous() and old.t().is_contiguous():
+        return old.t().index_copy(1, index, rows.t()).t()
+    return old.index_copy(0, index, rows)
 
 
 class NavigationEnvBase(EnvBase):
@@ -161,6 +174,9 @@ class NavigationEnvBase(EnvBase):
     goal_radius: ClassVar[float]
     successes_terminate: ClassVar[bool] = True
     max_steps: int = 100
+    # State entries that outputs reference directly (views), hence replaced on reset, not
+    # written in place; see _reset_state and _state_views.
+    _shared_state: ClassVar[frozenset[str]] = frozenset({"v", "h", "target"})
 
     def __init__(
         self,
@@ -331,10 +347,12 @@ class NavigationEnvBase(EnvBase):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]] | None:
         """Start new episodes where the ``[N]`` bool ``mask`` is True (all envs if None).
 
-        Only the reset envs draw random numbers, so a partial reset costs in proportion to the
-        number of envs reset, not to ``num_envs``. State tensors are replaced, never written in
-        place, because earlier outputs may still reference them. Returns the reset indices and
-        their fresh ``[k]`` state for a partial reset (None for a full one or an empty mask).
+        Only the reset envs draw random numbers and are written, so a partial reset costs in
+        proportion to the number of envs reset. State tensors that outputs share
+        (``_shared_state``) are replaced, never written in place, since earlier outputs still
+        reference them; the others are private to the env and written in place. Returns the
+        reset indices and their fresh ``[k]`` state for a partial reset (None for a full one
+        or an empty mask).
         """
         if mask is None:
             self._s = self._draw_initial_state(self.num_envs)
@@ -343,7 +361,11 @@ class NavigationEnvBase(EnvBase):
         if index.numel() == 0:
             return None
         fresh = self._draw_initial_state(index.numel())
-        self._s = {name: value.index_copy(0, index, fresh[name]) for name, value in self._s.items()}
+        for name, value in self._s.items():
+            if name in self._shared_state:
+                self._s[name] = value.index_copy(0, index, fresh[name])
+            else:
+                value.index_copy_(0, index, fresh[name])
         return index, fresh
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
@@ -385,36 +407,47 @@ class NavigationEnvBase(EnvBase):
             return tensordict
         index, fresh = self._reset_state(done.reshape(self.num_envs))
         rows = self._reset_entries(fresh, index.numel())
+        views = self._state_views(self._s)  # entries that are the (reset) state itself
         copies: dict[int, torch.Tensor] = {}  # entries that share a tensor keep sharing it
 
-        def merge(
-            old: torch.Tensor | None, row: torch.Tensor, key: str, name: str | None = None
-        ) -> torch.Tensor:
+        def merge(key: NestedKey, old: torch.Tensor | None, row: torch.Tensor) -> torch.Tensor:
+            if key in views:
+                return views[key]
             if old is None:
-                return self._full_entry(key, name)
-            if key in _DONE_KEYS:
-                # every done row is being reset, and no other row is done
+                return self._full_entry(key)
+            if key in _FALSE_AFTER_RESET:
+                # every done row is being reset and no other row is done (a success is done)
                 return torch.zeros_like(old)
             if id(old) not in copies:
-                copies[id(old)] = old.index_copy(0, index, row)
+                copies[id(old)] = _index_copy_rows(old, index, row)
             return copies[id(old)]
 
         for key, value in rows.items():
             old = tensordict.get(key, None)
             if isinstance(value, dict):
-                merged = {
-                    name: merge(None if old is None else old.get(name, None), row, key, name)
+                entries = {
+                    name: merge((key, name), None if old is None else old.get(name, None), row)
                     for name, row in value.items()
                 }
-                tensordict.set(key, self._state_td(merged))
+                tensordict.set(key, self._state_td(entries))
             else:
-                tensordict.set(key, merge(old, value, key))
+                tensordict.set(key, merge(key, old, value))
         return tensordict
 
-    def _full_entry(self, key: str, name: str | None = None) -> torch.Tensor:
+    def _state_views(self, s: dict[str, torch.Tensor]) -> dict[NestedKey, torch.Tensor]:
+        """Output entries that are (views of) state tensors, by output key (free to rebuild)."""
+        return {
+            ("state", "speed"): s["v"].unsqueeze(-1),
+            ("state", "heading"): s["h"].unsqueeze(-1),
+            ("state", "target"): s["target"],
+        }
+
+    def _full_entry(self, key: NestedKey) -> torch.Tensor:
         """One entry of the current reset-time output, for inputs that lack it (rare path)."""
-        entry = self._reset_entries(self._s, self.num_envs)[key]
-        return entry if name is None else entry[name]
+        entries = self._reset_entries(self._s, self.num_envs)
+        if isinstance(key, tuple):
+            return entries[key[0]][key[1]]
+        return entries[key]
 
     # ------------------------------------------------------------------ step
     def _validate_action(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, torch.Tensor]:

@@ -149,6 +149,12 @@ class RelayNavigationEnv(NavigationEnvBase):
             "state": state,
         }
 
+    def _state_views(self, s: dict[str, torch.Tensor]) -> dict[Any, torch.Tensor]:
+        views = super()._state_views(s)
+        if not self.goal_switching:
+            views["desired_goal"] = s["target"]
+        return views
+
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action_type, params = self._validate_action(tensordict)
         accel, turn = self._move_and_turn(action_type, params)
