@@ -58,12 +58,17 @@ def main(cfg: DictConfig) -> float:
     from hydra.core.hydra_config import HydraConfig
 
     from hermpdqn.app.checkpoint import CheckpointError
+    from hermpdqn.app.config import ConfigError
     from hermpdqn.app.trainer import run_training
 
     global _exit_code
     hc = HydraConfig.get()
     try:
         result = run_training(cfg, run_dir=hc.runtime.output_dir, sweep_dir=_sweep_dir(hc))
+    except ConfigError as err:
+        print(f"error: {err}", file=sys.stderr)
+        _exit_code = 2
+        return float("nan")
     except CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
         _exit_code = 1
