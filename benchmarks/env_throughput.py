@@ -2,8 +2,7 @@
 
 Measures, in one run and on one thread (``torch.set_num_threads(1)``):
 
-- ``env``: :class:`hermpdqn.envs.DirectNavigationEnv` (or the relay env with ``--task relay``)
-  driven through the public ``EnvBase.step_and_maybe_reset`` API, auto-reset included, with
+- ``env``: :class:`hermpdqn.envs.DirectNavigationEnv` driven through the public ``EnvBase.step_and_maybe_reset`` API, auto-reset included, with
   actions written into the TensorDict each step as a policy would;
 - (a) ``python``: a tight single-UAV loop of the same dynamics in plain Python floats (``math``
   and ``random``), auto-reset included — already far faster than the original's gym env;
@@ -17,7 +16,8 @@ Before timing, the bare-torch baseline is checked to reproduce the env's traject
 step (same actions, no resets), so the ratios compare the same dynamics.
 
 Run ``python benchmarks/env_throughput.py`` (``--quick`` for a fast smoke run); it rewrites its
-section of ``benchmarks/RESULTS.md`` unless ``--no-write``.
+section of ``benchmarks/RESULTS.md`` unless ``--no-write``. The relay env is timed alongside
+(same API, no baselines of its own).
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from hermpdqn.envs import DirectNavigationEnv
+from hermpdqn.envs import DirectNavigationEnv, RelayNavigationEnv
 from hermpdqn.envs.base import (
     ACCEL_SCALE,
     ARENA_HALF_WIDTH,
@@ -238,67 +238,61 @@ def time_interleaved(
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="few steps, for a smoke run")
-    parser.add_argument("--task", choices=["direct", "relay"], default="direct")
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--quick", action="store_true", help="short blocks, for a smoke run")
+    parser.add_argument("--repeats", type=int, default=7, help="timed blocks per variant")
     parser.add_argument("--no-write", action="store_true", help="do not update RESULTS.md")
     args = parser.parse_args()
     torch.set_num_threads(1)
     check_same_dynamics()
 
     sizes = [1, 64, 1024, 16384]
-    # total UAV-steps per timed block, so each block takes a similar time at every size
-    budget = 20_000 if args.quick else 400_000
+    # steps per timed block: about `budget` UAV-steps, clamped so that small batches do not
+    # take minutes and large ones are not over in a few milliseconds
+    budget, low, high = (20_000, 20, 200) if args.quick else (400_000, 200, 2000)
     repeats = 3 if args.quick else args.repeats
-    if args.task == "direct":
-        env_cls: type = DirectNavigationEnv
-    else:
-        from hermpdqn.envs import RelayNavigationEnv
-
-        env_cls = RelayNavigationEnv
-
     rows = []
     for n in sizes:
-        steps = max(20, budget // n)
+        steps = min(max(budget // n, low), high)
         runners = {
-            "env": env_runner(env_cls, n),
+            "env": env_runner(DirectNavigationEnv, n),
             "torch": bare_torch_runner(n),
             "python": python_runner(seed=n),
+            "relay": env_runner(RelayNavigationEnv, n),
         }
-        counts = {"env": steps, "torch": steps, "python": min(budget, 200_000)}
+        counts = {"env": steps, "torch": steps, "python": budget // 2, "relay": steps}
         t = time_interleaved(runners, counts, repeats)
-        env_rate = n * steps / t["env"]
-        torch_rate = n * steps / t["torch"]
-        py_rate = counts["python"] / t["python"]
-        rows.append((n, env_rate, torch_rate, py_rate))
+        rate = {name: (1 if name == "python" else n) * counts[name] / t[name] for name in t}
+        rows.append((n, rate))
         print(
-            f"num_envs={n:6d}  env {env_rate / 1e6:8.3f} M/s  bare torch {torch_rate / 1e6:8.3f} M/s  "
-            f"python {py_rate / 1e6:6.3f} M/s  env/python {env_rate / py_rate:7.2f}x  "
-            f"bare-torch/env {torch_rate / env_rate:5.2f}x",
+            f"num_envs={n:6d}  env {rate['env'] / 1e6:8.3f} M/s  bare torch {rate['torch'] / 1e6:8.3f} M/s  "
+            f"python {rate['python'] / 1e6:6.3f} M/s  env/python {rate['env'] / rate['python']:7.2f}x  "
+            f"bare-torch/env {rate['torch'] / rate['env']:5.2f}x  relay env {rate['relay'] / 1e6:8.3f} M/s",
             flush=True,
         )
 
     body = [
-        f"Task: {args.task}. UAV steps per second (median of {repeats} blocks), one thread; "
-        "env = `step_and_maybe_reset` with auto-reset; (a) single-UAV plain-Python-floats loop "
-        "(direct dynamics); (b) the same batched dynamics as bare torch ops. Goals at 16384: "
-        "env/python >= 10, bare-torch/env <= 2.",
+        f"UAV steps per second (median of {repeats} interleaved blocks), one thread. "
+        "env = `DirectNavigationEnv` through `step_and_maybe_reset` (auto-reset included, actions "
+        "written into the TensorDict each step); (a) one UAV of the same dynamics in a "
+        "plain-Python-floats loop; (b) the same batched dynamics as bare torch ops, no framework "
+        "(checked to reproduce the env's trajectory). Goals at 16384: env / (a) >= 10, "
+        "(b) / env <= 2. The relay column is `RelayNavigationEnv` through the same API (no "
+        "baseline of its own).",
         "",
-        "| num_envs | env (M steps/s) | (b) bare torch (M/s) | (a) Python loop (M/s) | env / (a) | (b) / env |",
-        "|---:|---:|---:|---:|---:|---:|",
+        "| num_envs | env (M steps/s) | (b) bare torch (M/s) | (a) Python loop (M/s) | env / (a) | (b) / env | relay env (M/s) |",
+        "|---:|---:|---:|---:|---:|---:|---:|",
     ]
-    for n, env_rate, torch_rate, py_rate in rows:
+    for n, rate in rows:
         body.append(
-            f"| {n} | {env_rate / 1e6:.3f} | {torch_rate / 1e6:.3f} | {py_rate / 1e6:.3f} | "
-            f"{env_rate / py_rate:.2f} | {torch_rate / env_rate:.2f} |"
+            f"| {n} | {rate['env'] / 1e6:.3f} | {rate['torch'] / 1e6:.3f} | {rate['python'] / 1e6:.3f} | "
+            f"{rate['env'] / rate['python']:.2f} | {rate['torch'] / rate['env']:.2f} | {rate['relay'] / 1e6:.3f} |"
         )
     if args.quick:
         body.append("\n(`--quick` run: short blocks, noisy.)")
     if not args.no_write:
         from benchmarks._results import update_section
 
-        name = "env_throughput" if args.task == "direct" else "env_throughput_relay"
-        update_section(name, f"Environment throughput ({args.task})", "\n".join(body))
+        update_section("env_throughput", "Environment throughput", "\n".join(body))
 
 
 if __name__ == "__main__":

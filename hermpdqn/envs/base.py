@@ -162,7 +162,12 @@ class NavigationEnvBase(EnvBase):
 
     The env counts its own steps (``t / max_steps`` is an observation feature), so no
     ``StepCounter`` transform is needed. Output tensors are never modified by the env after
-    they are returned (every step builds new ones).
+    they are returned; treat them as read-only (the target tensor, for one, is shared by all
+    steps of an episode). The ``[N, k]`` outputs are transposed views of ``[k, N]`` blocks
+    (strides ``(1, N)``, see :func:`_columns`): use ``reshape``, not ``view``, on them.
+
+    ``step_and_maybe_reset`` resets only the finished envs (see :meth:`maybe_reset`); the
+    returned ``("next", ...)`` entries keep the final state of a finished episode.
     """
 
     # Interface of CONTRACT.md; subclasses fill in the task-specific values.
@@ -207,7 +212,8 @@ class NavigationEnvBase(EnvBase):
         self._s: dict[str, torch.Tensor] = {}
         self._reset_state(None)
         if seed is not None:
-            # the first reset() then starts from the same draws as a set_seed(seed); reset()
+            # re-seed after drawing the placeholder state, so that the first reset() of an env
+            # built with seed=s equals set_seed(s) followed by reset()
             self._set_seed(seed)
 
     def _extra_repr_options(self) -> str:
