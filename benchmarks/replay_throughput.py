@@ -1,4 +1,4 @@
-"""Replay throughput: sampling with hindsight relabelling vs without, and write cost per episode.
+"""Replay throughput: sampling with hindsight relabelling vs without, and write costs.
 
 One buffer (capacity 150 000, relay-task keys) is filled through the collector write path
 (``extend_trajectories`` on [N, T] batches); then batches of 128 are sampled with the
@@ -6,7 +6,13 @@ relabeller set to ``future`` (k = 4), ``future`` + goal switching, and ``none`` 
 interleaved repeats (same storage, same data), reporting medians. Goal: relabelled sampling
 costs at most 2x plain sampling.
 
-    python benchmarks/replay_throughput.py [--quick]
+Write cost per collector call: ``extend_trajectories`` on [N, T] batches for N in (1, 8, 64) and
+T in (1, 10), once on a stream where no episode ends (the common call) and once on a stream of
+20-step episodes staggered across envs (every env ends one every 20 steps, so a call completes
+N T / 20 episodes on average). "µs / episode" is the extra cost of the completing stream over
+the no-completion call, per episode written.
+
+    python benchmarks/replay_throughput.py [--quick] [--write-only]
 """
 
 from __future__ import annotations
@@ -76,11 +82,82 @@ def collector_batch(n: int, t: int, g: torch.Generator, obs_dim: int = 10) -> Te
     )
 
 
+EPISODE_LEN = 20
+
+
+def _set_done(batch: TensorDict, done: torch.Tensor) -> None:
+    """Overwrite the batch's end flags in place: ``done`` [n, t] ends, half of them successes."""
+    d = done.unsqueeze(-1)
+    success = d & (torch.arange(d.shape[0]).view(-1, 1, 1) % 2 == 0)
+    nxt = batch.get("next")
+    nxt.set_("done", d)
+    nxt.set_("terminated", success)
+    nxt.set_("truncated", d & ~success)
+    nxt.set_("success", success)
+
+
+def write_cost(n: int, t: int, calls: int, *, ends: bool) -> tuple[list[float], list[int]]:
+    """Seconds and completed episodes of each timed ``extend_trajectories`` call on one stream."""
+    g = torch.Generator().manual_seed(n * 100 + t)
+    pool = [collector_batch(n, t, g) for _ in range(4)]
+    rb = HindsightReplayBuffer(capacity=150_000, compute_reward=compute_reward, seed=0)
+    warmup = 2 * EPISODE_LEN // t + 5
+    # Env e's episode ends at global steps s with (s + 7 e) % EPISODE_LEN == EPISODE_LEN - 1.
+    offset = (7 * torch.arange(n)).view(-1, 1) % EPISODE_LEN
+    times, episodes = [], []
+    for call in range(warmup + calls):
+        batch = pool[call % len(pool)]
+        steps = call * t + torch.arange(t).view(1, -1)
+        done = ((steps + offset) % EPISODE_LEN == EPISODE_LEN - 1) & ends
+        _set_done(batch, done)
+        t0 = time.perf_counter()
+        out = rb.extend_trajectories(batch)
+        dt = time.perf_counter() - t0
+        if call >= warmup:
+            times.append(dt)
+            episodes.append(out.num_episodes)
+    return times, episodes
+
+
+def write_cost_table(calls: int) -> list[str]:
+    lines = [
+        "| N envs | T steps | µs / call, no episode ends | µs / call, with ends (mean) "
+        "| episodes / call | µs / episode written |",
+        "|---|---|---|---|---|---|",
+    ]
+    for n in (1, 8, 64):
+        for t in (1, 10):
+            quiet, _ = write_cost(n, t, calls, ends=False)
+            busy, eps = write_cost(n, t, calls, ends=True)
+            base = statistics.median(quiet)
+            mean = statistics.fmean(busy)
+            per_episode = (sum(busy) - base * len(busy)) / max(sum(eps), 1)
+            lines.append(
+                f"| {n} | {t} | {base * 1e6:.0f} | {mean * 1e6:.0f} | {sum(eps) / len(eps):.2f} "
+                f"| {per_episode * 1e6:.0f} |"
+            )
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer repeats (smoke run)")
+    parser.add_argument(
+        "--write-only", action="store_true", help="only the write cost per collector call"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
+    write_calls = 60 if args.quick else 400
+    write_lines = [
+        f"Write cost per collector call (`extend_trajectories` on [N, T], relay-task keys, "
+        f"capacity 150000; {write_calls} timed calls per stream, {EPISODE_LEN}-step episodes "
+        f"in the stream with ends):",
+        "",
+        *write_cost_table(write_calls),
+    ]
+    if args.write_only:
+        print("\n".join(write_lines))
+        return
     capacity, batch, num_envs, frames = 150_000, 128, 16, 100
     repeats, calls = (3, 50) if args.quick else (7, 300)
 
@@ -132,7 +209,11 @@ def main() -> None:
         f"write): {write_s / episodes * 1e6:.0f} µs per completed episode "
         f"({write_s / steps * 1e6:.1f} µs per transition).",
         "",
-        "Goal: relabelled sampling at most 2x plain sampling.",
+        "",
+        *write_lines,
+        "",
+        "Goals: relabelled sampling at most 2x plain sampling; write cost per call far below "
+        "1 ms and about independent of N when no episode ends, small per episode written.",
     ]
     body = "\n".join(lines)
     print(body)
