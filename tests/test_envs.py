@@ -500,3 +500,30 @@ def test_infinite_params_are_clipped_not_rejected() -> None:
     nxt = act(env, [keys.MOVE, keys.TURN], c0=float("inf"), c1=float("-inf"))
     assert nxt[keys.STATE_SPEED].squeeze(-1).tolist() == [0.5, 0.0]
     assert nxt[keys.STATE_HEADING][1].item() == pytest.approx(1.5 * math.pi, abs=1e-5)
+
+
+def test_collector_and_transformed_env() -> None:
+    from torchrl.collectors import Collector
+    from torchrl.envs import StepCounter, TransformedEnv
+    from torchrl.envs.utils import RandomPolicy
+
+    env = RelayNavigationEnv(4, max_steps=10, seed=0)
+    collector = Collector(
+        env, RandomPolicy(env.action_spec), frames_per_batch=4 * 25, total_frames=4 * 25
+    )
+    batch = next(iter(collector))
+    collector.shutdown()
+    assert batch.batch_size == (4, 25)
+    done = batch["next", "done"][:, :-1].squeeze(-1)
+    assert done.any()
+    cont = ~done
+    assert torch.equal(
+        batch["next", "observation"][:, :-1][cont], batch["observation"][:, 1:][cont]
+    )
+    # through a TransformedEnv the generic EnvBase reset path runs: same semantics
+    rollout = TransformedEnv(DirectNavigationEnv(4, max_steps=10, seed=0), StepCounter()).rollout(
+        30, break_when_any_done=False
+    )
+    assert rollout["next", "step_count"].max().item() == 10
+    trunc = rollout["next", "truncated"].squeeze(-1)
+    assert (rollout["next", "observation"][trunc][:, -1] == 1.0).all()
