@@ -28,7 +28,7 @@ class EvaluateArgs:
     """Command-line arguments (``key=value``)."""
 
     checkpoint: str = "???"
-    """Checkpoint file, or a run directory (its checkpoints/last.pt)."""
+    """Checkpoint or policy file (policy.pt), or a run directory (its checkpoints/last.pt)."""
     episodes: int = 1000
     """Greedy episodes (paper: 1000)."""
     output: str | None = None
@@ -63,7 +63,10 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     cfg = validate(cfg_node)
     env = factory.make_env(cfg, num_envs=1, training=True)
     agent = Agent.from_config(cfg, env)
-    agent.load_state_dict(state["agent"])
+    if "agent" in state:  # a training checkpoint
+        agent.load_state_dict(state["agent"])
+    else:  # a policy file (networks and config only, see Trainer.export_policy)
+        agent.load_policy_state_dict(state["policy"])
     n_plot = args.plot_episodes if args.plot else 0
     result = evaluate_policy(
         agent.policy,

@@ -298,6 +298,19 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )
     assert "success rate" in proc.stdout
     assert png.stat().st_size > 1000
+    policy = tmp_path / "run" / "policy.pt"
+    exported = load_checkpoint(policy)
+    assert "replay" not in exported and "agent" not in exported  # networks and config only
+    assert set(exported["policy"]) == {"actor", "qnet"}
+    proc2 = _cli(
+        f"checkpoint={policy}",
+        "episodes=30",
+        f"output={tmp_path / 'ev2.json'}",
+        cwd=tmp_path,
+        module="hermpdqn.evaluate",
+    )
+    assert proc2.returncode == 0, proc2.stderr[-3000:]
+    assert json.loads((tmp_path / "ev2.json").read_text()) == ev  # same weights, same seeds
 
 
 def test_joblib_launcher_finishes_each_wandb_run(tmp_path: Path) -> None:

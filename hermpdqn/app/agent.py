@@ -161,3 +161,8 @@ class Agent:
     def policy_state_dict(self) -> dict[str, Any]:
         """The acting networks only (for a small exported policy)."""
         return {"actor": self.actor.state_dict(), "qnet": self.qnet.state_dict()}
+
+    def load_policy_state_dict(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`policy_state_dict` (the networks share their weights with the loss)."""
+        self.actor.load_state_dict(state["actor"])
+        self.qnet.load_state_dict(state["qnet"])

@@ -208,6 +208,19 @@ class Trainer:
         """Write ``checkpoints/<name>`` atomically."""
         return save_checkpoint(self.state_dict(), self.run_dir / "checkpoints" / name)
 
+    def export_policy(self, path: str | os.PathLike[str] | None = None) -> Path:
+        """Write the greedy policy alone (networks + resolved config, no buffer): ``policy.pt``.
+
+        Small enough to commit; ``python -m hermpdqn.evaluate checkpoint=policy.pt`` reads it.
+        """
+        payload = {
+            "policy": self.agent.policy_state_dict(),
+            "config": self.resolved_config,
+            "versions": factory.package_versions(),
+            "counters": self.counters.state_dict(),
+        }
+        return save_checkpoint(payload, self.run_dir / "policy.pt" if path is None else path)
+
     # ------------------------------------------------------------------ evaluation
     def evaluate(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:
         """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000)."""
@@ -449,6 +462,7 @@ def run_training(
     try:
         trainer.train(logger)
         result.checkpoint = trainer.save()
+        trainer.export_policy()
         if schema.eval_episodes > 0:
             final = trainer.evaluate(schema.eval_episodes)
             logger.log({f"final/{k}": v for k, v in final.items()}, step=trainer.counters.episodes)
