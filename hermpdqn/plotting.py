@@ -90,9 +90,7 @@ def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Epi
         if bool(carrying.any()):
             catch_step = int(carrying.nonzero()[0, 0]) + 1
     success = (
-        bool(part["next", keys.SUCCESS].reshape(-1)[-1])
-        if keys.SUCCESS in part["next"]
-        else False
+        bool(part["next", keys.SUCCESS].reshape(-1)[-1]) if keys.SUCCESS in part["next"] else False
     )
     return Episode(
         positions=_np(positions),
