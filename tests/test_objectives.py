@@ -301,3 +301,16 @@ def test_compiled_fused_step_equals_autograd_step():
             torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
     for key, value in ref.loss.state_dict().items():
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+
+
+def test_a_loss_that_overrides_forward_never_takes_the_fused_path() -> None:
+    from hermpdqn.modules import make_actor, make_qnet
+    from hermpdqn.objectives import PDQNLoss, PDQNUpdater
+
+    class Custom(PDQNLoss):
+        def forward(self, tensordict):  # type: ignore[override]
+            return super().forward(tensordict)
+
+    actor, qnet = make_actor(6), make_qnet(6, ((0,), (1,)))
+    assert PDQNUpdater(PDQNLoss(actor, qnet)).is_fast
+    assert not PDQNUpdater(Custom(make_actor(6), make_qnet(6, ((0,), (1,))))).is_fast

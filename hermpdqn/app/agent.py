@@ -26,7 +26,7 @@ from torchrl.envs import EnvBase
 from hermpdqn import keys
 from hermpdqn.app.config import TrainConfig
 from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
-from hermpdqn.objectives import PDQNLoss, PDQNUpdater
+from hermpdqn.objectives import PDQNUpdater
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
@@ -101,9 +101,6 @@ class Agent:
         clip = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else None
         updater = PDQNUpdater(
             loss,
-            # The fused, hand-differentiated update implements PDQNLoss's own maths; a user's
-            # loss (a subclass that overrides forward, or another class) runs through its forward.
-            fast=type(loss) is PDQNLoss,
             actor_lr=cfg.optim.lr_actor,
             qvalue_lr=cfg.optim.lr_qvalue,
             actor_max_grad_norm=clip,

@@ -166,6 +166,9 @@ class Trainer:
         )
         self.wandb_id: str | None = None
         self._pending_signal: int | None = None
+        # Wall-clock seconds, accumulated over resumes (kept out of the counters, which must be
+        # identical between a straight and a resumed run).
+        self.timing = {"train_s": 0.0, "update_s": 0.0}
 
     # ------------------------------------------------------------------ checkpoint state
     def state_dict(self) -> dict[str, Any]:
@@ -182,6 +185,7 @@ class Trainer:
             "config": self.resolved_config,
             "versions": factory.package_versions(),
             "wandb_id": self.wandb_id,
+            "timing": dict(self.timing),
         }
         if self.cfg.checkpoint.keep_buffer:
             state["replay"] = self.replay.state_dict()
@@ -203,6 +207,7 @@ class Trainer:
         )
         restore_global_rng(state["global_rng"])
         self.wandb_id = state.get("wandb_id")
+        self.timing.update(state.get("timing", {}))
 
     def save(self, name: str = "last.pt") -> Path:
         """Write ``checkpoints/<name>`` atomically."""
@@ -249,8 +254,13 @@ class Trainer:
             c.updates,
             0.0,
         )
+        t_mark, update_mark = t_start, 0.0
         try:
             for batch in self.collector:
+                now = time.perf_counter()
+                self.timing["train_s"] += now - t_mark
+                self.timing["update_s"] += t_update - update_mark
+                t_mark, update_mark = now, t_update
                 c.env_steps += batch.numel()
                 finished = self.replay.extend_trajectories(batch)
                 for length, ret, success in zip(
@@ -464,10 +474,26 @@ def run_training(
         result.checkpoint = trainer.save()
         trainer.export_policy()
         if schema.eval_episodes > 0:
+            t_eval = time.perf_counter()
             final = trainer.evaluate(schema.eval_episodes)
+            trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
             logger.log({f"final/{k}": v for k, v in final.items()}, step=trainer.counters.episodes)
             _write_json_atomic(run_dir / "eval.json", final)
             result.final_eval = final
+        _write_json_atomic(
+            run_dir / "run.json",
+            {
+                "algo": schema.algo,
+                "env": schema.env.preset,
+                "seed": schema.seed,
+                "episodes": trainer.counters.episodes,
+                "env_steps": trainer.counters.env_steps,
+                "updates": trainer.counters.updates,
+                "num_envs": schema.num_envs,
+                **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
+                "versions": factory.package_versions(),
+            },
+        )
     except TrainingInterrupted as stop:
         result.checkpoint = trainer.save()
         result.interrupted = stop.args[0]

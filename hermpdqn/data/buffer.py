@@ -45,6 +45,7 @@ from hermpdqn.data.hindsight import (
     Strategy,
     segment_offsets,
 )
+from hermpdqn.data.staging import EpisodeStaging, FlatKey, flat_key, leaves_of
 
 logger = logging.getLogger(__name__)
 
@@ -69,6 +70,16 @@ class EpisodesWritten:
     successes: torch.Tensor
     returns: torch.Tensor
     env_ids: torch.Tensor
+
+
+# What a call that completes no episode returns (the common case: built once).
+_NO_EPISODES = EpisodesWritten(
+    0,
+    torch.zeros(0, dtype=torch.int64),
+    torch.zeros(0, dtype=torch.bool),
+    torch.zeros(0),
+    torch.zeros(0, dtype=torch.int64),
+)
 
 
 class EpisodeSampler(Sampler):
@@ -100,11 +111,25 @@ class EpisodeSampler(Sampler):
         self.valid_start = 0
         self.valid_len = 0
 
-    def register(self, index: torch.Tensor, **fields: torch.Tensor) -> None:
-        """Record the bookkeeping of the complete episodes just written at ``index``."""
+    def register(
+        self, index: torch.Tensor, *, written: int | None = None, **fields: torch.Tensor
+    ) -> None:
+        """Record the bookkeeping of the complete episodes just written at ``index``.
+
+        ``index``: the slots written, a circular run as torchrl's round-robin writer produces;
+        ``fields``: one [len(index)] tensor per bookkeeping name. ``written``: rows the write
+        covered, when more than ``len(index)`` (a write longer than the capacity keeps only its
+        last ``capacity`` rows; the overwritten ones still count towards ``num_written``).
+        """
+        n = int(index.numel())
+        first = int(index[0])
+        run = first + n <= self.capacity and int(index[-1]) == first + n - 1
         for name in _BOOKKEEPING:
-            getattr(self, name)[index] = fields[name].to(getattr(self, name).dtype)
-        self.num_written += int(index.numel())
+            if run:  # a slice copy is several times cheaper than an index_put
+                getattr(self, name)[first : first + n].copy_(fields[name])
+            else:
+                getattr(self, name)[index] = fields[name].to(getattr(self, name).dtype)
+        self.num_written += n if written is None else int(written)
         if self.num_written <= self.capacity:
             self.valid_start, self.valid_len = 0, self.num_written
             return
@@ -227,14 +252,26 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self.capacity = capacity
         self.relabeller = relabeller
         self.exclude_keys = tuple(exclude_keys)
-        self._partial: list[list[TensorDictBase]] = []
+        self._exclude = [flat_key(k) for k in self.exclude_keys]
+        self._staging: EpisodeStaging | None = None
+        self._done_index = -1
         self._episode_counter = 0
+        self._store_root: TensorDictBase | None = None
+        self._store_leaves: list[torch.Tensor] | None = None
 
     # ----------------------------------------------------------------------------- write path
     @property
     def num_envs(self) -> int | None:
         """Number of env streams seen by :meth:`extend_trajectories` (None before the first)."""
-        return len(self._partial) or None
+        return None if self._staging is None else self._staging.num_envs
+
+    @property
+    def pending_steps(self) -> torch.Tensor:
+        """[N] int64: steps of each env's unfinished episode, held until it ends (empty before
+        the first :meth:`extend_trajectories`)."""
+        if self._staging is None:
+            return torch.zeros(0, dtype=torch.int64)
+        return self._staging.pending_steps()
 
     @property
     def num_sampleable(self) -> int:
@@ -249,44 +286,52 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
     def extend_trajectories(self, tensordict: TensorDictBase) -> EpisodesWritten:
         """Append collector output ``[N, T]`` (or one step ``[N]``); store episodes that ended.
 
-        Each env's steps since its last ``("next", "done")`` are kept aside until that env's
-        episode ends, then the whole episode is written (contiguously) in one storage write.
-        Episodes may span any number of calls and end at different times per env.
+        Each env's steps since its last ``("next", "done")`` wait in a staging ring
+        (:class:`~hermpdqn.data.staging.EpisodeStaging`) until that env's episode ends; then the
+        whole episode is written, contiguously. Episodes may span any number of calls and end at
+        different times per env; one env may end several in one batch. The episodes a call
+        completes are written in the order they ended: by step in the batch, then by env index.
+
+        Cost: one copy of the batch into the ring per call (independent of N when no episode
+        ends); a call that completes episodes adds one gather per stored key into the storage and
+        vectorised bookkeeping, with no Python loop over envs or episodes.
         """
         td = tensordict
-        if td.batch_dims == 1:
-            td = td.unsqueeze(1)
-        if td.batch_dims != 2:
+        if td.batch_dims not in (1, 2):
             raise ValueError(
                 f"expected collector output of batch shape [N, T] or [N], got {tuple(td.batch_size)}"
             )
-        td = td.exclude(*self.exclude_keys)
-        n, t = td.batch_size
-        if not self._partial:
+        n = td.batch_size[0]
+        t = td.batch_size[1] if td.batch_dims == 2 else 1
+        staging = self._staging
+        if staging is None:
             self._check_keys(td)
-            self._partial = [[] for _ in range(n)]
-        elif n != len(self._partial):
-            raise ValueError(f"batch has {n} envs, the buffer was fed {len(self._partial)} before")
-        done = td.get(NEXT_DONE).reshape(n, t)
-        episodes: list[TensorDictBase] = []
-        env_ids: list[int] = []
-        # Python over envs and episodes only (not over steps); finding the ends is one op.
-        for env, ends in enumerate(_ends_per_row(done)):
-            row = td[env]
-            start = 0
-            for end in ends:
-                pieces = [*self._partial[env], row[start : end + 1]]
-                self._partial[env] = []
-                episodes.append(torch.cat(pieces) if len(pieces) > 1 else pieces[0])
-                env_ids.append(env)
-                start = end + 1
-            if start < t:
-                # Clone: the collector may reuse its output buffers between batches.
-                self._partial[env].append(row[start:].clone())
-        if not episodes:
-            empty = torch.zeros(0, dtype=torch.int64)
-            return EpisodesWritten(0, empty, empty.bool(), empty.float(), empty)
-        return self._write_episodes(episodes, env_ids)
+            keys = [
+                k
+                for k in map(flat_key, td.keys(include_nested=True, leaves_only=True))
+                if not any(k[: len(x)] == x for x in self._exclude)
+            ]
+            leaves = self._batch_leaves(td, keys, t)
+            staging = self._staging = EpisodeStaging(keys, leaves)
+            self._done_index = keys.index(flat_key(NEXT_DONE))
+        elif n != staging.num_envs:
+            raise ValueError(f"batch has {n} envs, the buffer was fed {staging.num_envs} before")
+        else:
+            leaves = self._batch_leaves(td, staging.keys, t)
+        if t == 0:
+            return _NO_EPISODES
+        first = staging.write(leaves, t)
+        done = leaves[self._done_index].reshape(n, t)
+        if not bool(done.any()):
+            return _NO_EPISODES
+        return self._write_episodes(staging.ends(done, first))
+
+    @staticmethod
+    def _batch_leaves(td: TensorDictBase, keys: list[FlatKey], t: int) -> list[torch.Tensor]:
+        leaves = leaves_of(td, keys)
+        if td.batch_dims == 1:
+            leaves = [x.unsqueeze(1) for x in leaves]
+        return leaves
 
     def _check_keys(self, td: TensorDictBase) -> None:
         need: list[NestedKey] = [NEXT_DONE]
@@ -299,58 +344,120 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         missing = [key for key in need if key not in have]
         if missing:
             raise KeyError(f"collector output lacks {missing} (needed by {self.relabeller!r})")
+        for key, value in td.items(include_nested=True, leaves_only=True):
+            if not isinstance(value, torch.Tensor):
+                raise TypeError(
+                    f"collector output entry {key!r} is {type(value).__name__}, "
+                    "not a tensor; exclude it with exclude_keys"
+                )
 
-    def _write_episodes(
-        self, episodes: list[TensorDictBase], env_ids: list[int]
-    ) -> EpisodesWritten:
-        lengths = torch.tensor([ep.shape[0] for ep in episodes], dtype=torch.int64)
-        if int(lengths.max()) > self.capacity:
-            raise ValueError(
-                f"episode of {int(lengths.max())} steps exceeds capacity {self.capacity}"
-            )
-        data = torch.cat(episodes)
+    def _write_episodes(self, episodes: dict[str, torch.Tensor]) -> EpisodesWritten:
+        """Write the completed episodes from the staging ring into the storage, with bookkeeping."""
+        staging = self._staging
+        lengths = episodes["length"]
+        longest = int(lengths.max())
+        if longest > self.capacity:
+            # Raised before the staging forgets the episode: the buffer state stays consistent.
+            raise ValueError(f"episode of {longest} steps exceeds capacity {self.capacity}")
+        rows, step = staging.rows(episodes)
+        total = rows.shape[0]
+        k = lengths.shape[0]
         episode = torch.repeat_interleave(
-            torch.arange(len(episodes), dtype=torch.int64) + self._episode_counter, lengths
+            torch.arange(self._episode_counter, self._episode_counter + k),
+            lengths,
+            output_size=total,
         )
-        env = torch.repeat_interleave(torch.tensor(env_ids, dtype=torch.int64), lengths)
-        step, after = segment_offsets(episode, None)
-        stage = None
+        length = torch.repeat_interleave(lengths, lengths, output_size=total)
+        ring = dict(zip(staging.keys, staging.flat_ring, strict=True))
         if self.relabeller.goal_switching:
-            stage = data.get(keys.STATE_CARRYING).reshape(-1)
-        lo, hi = segment_offsets(episode, stage)
+            stage = ring[flat_key(keys.STATE_CARRYING)][rows].reshape(-1)
+            lo, hi = segment_offsets(episode, stage)
+        else:
+            lo, hi = step, length - 1 - step
         fields = {
             "step": step,
-            "length": step + after + 1,
+            "length": length,
             "lo": lo,
             "hi": hi,
             "episode": episode,
-            "env": env,
+            "env": torch.repeat_interleave(episodes["env"], lengths, output_size=total),
         }
-        # One storage write per capacity-sized run of whole episodes: a single write longer
-        # than the capacity would wrap onto itself.
-        bounds = torch.cumsum(lengths, 0)
-        first = 0
-        while first < data.shape[0]:
-            stop = first + self.capacity
-            last = int(bounds[bounds <= stop][-1]) if stop < data.shape[0] else data.shape[0]
-            index = self.extend(data[first:last])
-            self._sampler.register(index, **{k: v[first:last] for k, v in fields.items()})
-            first = last
-        self._episode_counter += len(episodes)
-        ends = bounds - 1
-        success = data.get(NEXT_SUCCESS).reshape(-1) if NEXT_SUCCESS in data.keys(True) else None
-        reward = (
-            data.get(NEXT_REWARD).reshape(-1).float() if NEXT_REWARD in data.keys(True) else None
+        # Rows a write longer than the capacity would overwrite within this call never land.
+        kept = min(total, self.capacity)
+        index = self._store_rows(rows[total - kept :], total)
+        self._sampler.register(
+            index, written=total, **{name: v[total - kept :] for name, v in fields.items()}
         )
+        staging.finish(episodes)
+        self._episode_counter += k
+        success = ring.get(flat_key(NEXT_SUCCESS))
+        reward = ring.get(flat_key(NEXT_REWARD))
         return EpisodesWritten(
-            num_episodes=len(episodes),
+            num_episodes=k,
             lengths=lengths,
-            successes=success[ends] if success is not None else torch.zeros_like(lengths).bool(),
-            returns=torch.segment_reduce(reward, "sum", lengths=lengths)
+            successes=success[staging.end_rows(episodes)].reshape(-1)
+            if success is not None
+            else torch.zeros(k, dtype=torch.bool),
+            returns=torch.segment_reduce(reward[rows].reshape(-1).float(), "sum", lengths=lengths)
             if reward is not None
-            else torch.zeros(len(episodes)),
-            env_ids=torch.tensor(env_ids, dtype=torch.int64),
+            else torch.zeros(k),
+            env_ids=episodes["env"],
         )
+
+    def _store_rows(self, rows: torch.Tensor, total: int) -> torch.Tensor:
+        """Write staging ``rows`` to the storage after ``total - len(rows)`` skipped ones.
+
+        Equivalent to torchrl's round-robin ``extend`` of all ``total`` rows, in capacity-sized
+        pieces (the skipped rows would be overwritten by the kept ones); returns the slots of
+        the kept rows. Why not ``self.extend``: its TensorDict setitem costs ~0.5 ms per call
+        (leaf checks in Python), more than all the rest of a write. Once torchrl has created the
+        lazy storage, each stored leaf gets one ``index_select`` straight into its storage slice
+        here, and the writer's and storage's counters are advanced exactly as its ``extend``
+        advances them (the equivalence test compares both paths' ``state_dict``).
+        """
+        cap = self.capacity
+        staging = self._staging
+        writer, storage = self._writer, self._storage
+        kept = rows.shape[0]
+        with self._replay_lock, self._write_lock:
+            cursor = writer._cursor
+            first = (cursor + total - kept) % cap
+            index = (torch.arange(kept) + first) % cap
+            store = self._storage_leaves()
+            if store is None or (self._transform is not None and len(self._transform) > 0):
+                # torchrl's own path: initialises the lazy storage and applies any transforms.
+                data = TensorDict(
+                    {k: r[rows] for k, r in zip(staging.keys, staging.flat_ring, strict=True)},
+                    batch_size=[kept],
+                )
+                writer._cursor = first
+                self.extend(data)
+                writer._write_count += total - kept
+                return index
+            pieces = [(first, rows)]
+            if first + kept > cap:  # the run wraps past the end of the storage
+                pieces = [(first, rows[: cap - first]), (0, rows[cap - first :])]
+            for slot, part in pieces:
+                stop = slot + part.shape[0]
+                for src, dst in zip(staging.flat_ring, store, strict=True):
+                    torch.index_select(src, 0, part, out=dst[slot:stop])
+            writer._cursor = (cursor + total) % cap
+            writer._write_count += total
+            storage._set_last_cursor(index)
+            storage._len = min(storage._len + total, cap)
+            writer._bump_generation(index, None)
+            writer._mark_update_entities(index)
+        return index
+
+    def _storage_leaves(self) -> list[torch.Tensor] | None:
+        """The storage's leaf tensors in staging key order (None before torchrl created them)."""
+        root = getattr(self._storage, "_storage", None)
+        if root is None or not self._storage.initialized:
+            return None
+        if self._store_root is not root:
+            self._store_leaves = [root.get(k) for k in self._staging.keys]
+            self._store_root = root
+        return self._store_leaves
 
     # ---------------------------------------------------------------------------- sample path
     def _sample(self, batch_size: int) -> tuple[Any, dict]:
@@ -371,22 +478,24 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
 
     # ---------------------------------------------------------------------------- persistence
     def _hindsight_state(self) -> dict[str, Any]:
-        partial = [torch.cat(p) if p else None for p in self._partial]
         return {
-            "num_envs": len(self._partial),
             "episode_counter": self._episode_counter,
-            "partial": [p.to_dict() if p is not None else None for p in partial],
-            "partial_len": [p.shape[0] if p is not None else 0 for p in partial],
+            "staging": None if self._staging is None else self._staging.state_dict(),
         }
 
     def _load_hindsight_state(self, state: dict[str, Any]) -> None:
+        if "staging" not in state:
+            raise ValueError(
+                "hindsight state without 'staging' (saved by an older version of the buffer, "
+                "which kept partial episodes as lists); it cannot be resumed by this one"
+            )
         self._episode_counter = int(state["episode_counter"])
-        self._partial = [
-            [TensorDict(p, batch_size=[length])] if p is not None else []
-            for p, length in zip(state["partial"], state["partial_len"], strict=True)
-        ]
-        if len(self._partial) != int(state["num_envs"]):
-            raise ValueError("corrupt hindsight state: partial episodes do not match num_envs")
+        staged = state["staging"]
+        self._staging = None if staged is None else EpisodeStaging.from_state_dict(staged)
+        if self._staging is not None:
+            self._done_index = self._staging.keys.index(flat_key(NEXT_DONE))
+        # The storage may hold new tensors now.
+        self._store_root = self._store_leaves = None
 
     def state_dict(self) -> dict[str, Any]:
         """torchrl's state (storage, sampler bookkeeping, writer, generator) + partial episodes."""
@@ -407,12 +516,3 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         """Load what :meth:`dumps` wrote into a buffer built with the same arguments."""
         super().loads(path)
         self._load_hindsight_state(torch.load(Path(path).absolute() / "hindsight.pt"))
-
-
-def _ends_per_row(done: torch.Tensor) -> list[list[int]]:
-    """Column indices of the ``True`` entries of each row of ``done`` [N, T], in one op."""
-    rows, cols = torch.nonzero(done, as_tuple=True)
-    out: list[list[int]] = [[] for _ in range(done.shape[0])]
-    for r, c in zip(rows.tolist(), cols.tolist(), strict=True):
-        out[r].append(c)
-    return out

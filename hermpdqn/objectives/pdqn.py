@@ -301,7 +301,14 @@ class PDQNUpdater:
                     self._sources.append(p)
                     self._targets.append(tgt.get(key))
         self._fused: FusedPDQNStep | None = None
-        if fast and fused_supported(loss.actor_network.module, loss.qvalue_network.module):
+        # The fused step implements PDQNLoss.forward's own maths: a loss class that changes the
+        # maths (a subclass overriding forward) must run through its forward instead.
+        maths_unchanged = isinstance(loss, PDQNLoss) and type(loss).forward is PDQNLoss.forward
+        if (
+            fast
+            and maths_unchanged
+            and fused_supported(loss.actor_network.module, loss.qvalue_network.module)
+        ):
             self._fused = FusedPDQNStep(
                 loss,
                 self.actor_optim,
