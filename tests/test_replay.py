@@ -345,7 +345,7 @@ def test_save_load_round_trip_identical_samples(how: str, tmp_path) -> None:
     kw = {"capacity": 61, "goal_switching": False}
     rb = make_buffer(**kw)
     fill(rb, batches[:7])  # past capacity, with partial episodes pending
-    assert any(rb._partial)
+    assert bool(rb.pending_steps.any())
     rb.sample(32)
     other = make_buffer(seed=123, **kw)
     if how == "state_dict":
@@ -413,3 +413,190 @@ def test_real_direct_env_rollouts_through_collector() -> None:
     real = ~sample[RELABELLED].squeeze(-1)
     assert torch.equal(sample["next", "reward"][real], stored["next", "reward"][real])
     assert torch.equal(sample["next", "terminated"][real], stored["next", "terminated"][real])
+
+
+# ------------------------------------------------------------------ fast write path vs reference
+class ReferenceBuffer(HindsightReplayBuffer):
+    """The simple write path the fast one must match: per-env lists of single steps, a Python
+    loop over steps then envs (so episodes complete by step, then env index), one torchrl
+    ``extend`` and one hand-built bookkeeping registration per episode."""
+
+    def extend_trajectories(self, tensordict: TensorDict):  # type: ignore[override]
+        from hermpdqn.data import EpisodesWritten
+
+        td = tensordict.exclude(*self.exclude_keys)
+        if td.batch_dims == 1:
+            td = td.unsqueeze(1)
+        n, t = td.batch_size
+        if not hasattr(self, "_ref_partial"):
+            self._ref_partial = [[] for _ in range(n)]
+        lengths, successes, returns, env_ids = [], [], [], []
+        for s in range(t):
+            for e in range(n):
+                row = td[e, s].clone()
+                self._ref_partial[e].append(row)
+                if not bool(row["next", "done"].all()):
+                    continue
+                episode = torch.stack(self._ref_partial[e])
+                self._ref_partial[e] = []
+                length = episode.shape[0]
+                index = self.extend(episode)
+                stage = [bool(c) for c in episode["state", "carrying"].reshape(-1)]
+                lo, hi = [], []
+                for i in range(length):
+                    a = i
+                    while a > 0 and (
+                        not self.relabeller.goal_switching or stage[a - 1] == stage[i]
+                    ):
+                        a -= 1
+                    b = i
+                    while b < length - 1 and (
+                        not self.relabeller.goal_switching or stage[b + 1] == stage[i]
+                    ):
+                        b += 1
+                    lo.append(i - a)
+                    hi.append(b - i)
+                self._sampler.register(
+                    index,
+                    step=torch.arange(length),
+                    length=torch.full((length,), length),
+                    lo=torch.tensor(lo),
+                    hi=torch.tensor(hi),
+                    episode=torch.full((length,), self._episode_counter),
+                    env=torch.full((length,), e),
+                )
+                self._episode_counter += 1
+                lengths.append(length)
+                successes.append(bool(episode["next", "success"][-1]))
+                returns.append(float(episode["next", "reward"].sum()))
+                env_ids.append(e)
+        return EpisodesWritten(
+            len(lengths),
+            torch.tensor(lengths, dtype=torch.int64),
+            torch.tensor(successes, dtype=torch.bool),
+            torch.tensor(returns, dtype=torch.float32),
+            torch.tensor(env_ids, dtype=torch.int64),
+        )
+
+
+def short_episode_batches(
+    num_envs: int, frames: int, num_batches: int, *, seed: int, max_len: int, gsm: bool
+) -> list[TensorDict]:
+    """Like :func:`make_batches`, but episodes of 1..max_len steps (several per env per batch)."""
+    g = torch.Generator().manual_seed(seed)
+    rows = []
+    for e in range(num_envs):
+        eps, total, q = [], 0, 0
+        while total < frames * num_batches:
+            length = int(torch.randint(1, max_len + 1, (1,), generator=g))
+            success = bool(torch.rand(1, generator=g) < 0.5)
+            catch = int(torch.randint(0, length, (1,), generator=g)) if gsm else None
+            eps.append(_episode(e, q % 100, length, success, catch))
+            total, q = total + length, q + 1
+        rows.append(torch.cat(eps)[: frames * num_batches])
+    full = torch.stack(rows)
+    return [full[:, b * frames : (b + 1) * frames] for b in range(num_batches)]
+
+
+def assert_same_buffers(fast: HindsightReplayBuffer, ref: HindsightReplayBuffer) -> None:
+    assert len(fast) == len(ref)
+    n = len(ref)
+    if n:
+        a, b = fast.storage._storage[:n], ref.storage._storage[:n]
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in b.keys(True, True):
+            assert torch.equal(a[key], b[key]), key
+    fs, rs = fast.episode_sampler, ref.episode_sampler
+    for name in ("step", "length", "lo", "hi", "episode", "env"):
+        assert torch.equal(getattr(fs, name)[:n], getattr(rs, name)[:n]), name
+    assert (fs.num_written, fs.valid_start, fs.valid_len) == (
+        rs.num_written,
+        rs.valid_start,
+        rs.valid_len,
+    )
+    assert fast._writer._cursor == ref._writer._cursor
+    assert fast._writer._write_count == ref._writer._write_count
+
+
+def assert_same_written(out, expected) -> None:
+    assert out.num_episodes == expected.num_episodes
+    for name in ("lengths", "successes", "returns", "env_ids"):
+        got, want = getattr(out, name), getattr(expected, name)
+        assert got.dtype == want.dtype, name
+        assert torch.equal(got, want), name
+
+
+@pytest.mark.parametrize(
+    ("num_envs", "frames", "steps", "max_len", "gsm", "capacity"),
+    [
+        (1, 1, 260, 100, False, 500),  # the paper's sequential loop; ring growth past 64 steps
+        (3, 1, 90, 5, True, 40),  # one step per call, staggered ends, many wraps
+        (4, 7, 70, 2, True, 23),  # T > 1 with 1-2 step episodes: several ends per env per batch
+        (5, 10, 40, 1, False, 16),  # every step ends an episode; one call writes > capacity rows
+        (3, 4, 260, 90, True, 1000),  # episodes longer than the initial ring
+    ],
+)
+def test_fast_write_path_matches_reference(
+    num_envs: int, frames: int, steps: int, max_len: int, gsm: bool, capacity: int
+) -> None:
+    batches = short_episode_batches(
+        num_envs, frames, steps // frames, seed=num_envs * 31 + frames, max_len=max_len, gsm=gsm
+    )
+    kw = {"capacity": capacity, "goal_switching": gsm, "seed": 3}
+    fast, ref = make_buffer(**kw), ReferenceBuffer(compute_reward=compute_reward, **kw)
+    half = len(batches) // 2
+    for i, b in enumerate(batches):
+        if i == half:  # resume the fast buffer mid-stream, partial episodes included
+            resumed = make_buffer(**{**kw, "seed": 99})
+            resumed.load_state_dict(fast.state_dict())
+            fast = resumed
+        out, expected = fast.extend_trajectories(b), ref.extend_trajectories(b)
+        assert_same_written(out, expected)
+        assert_same_buffers(fast, ref)
+    assert ref.episode_sampler.num_written > 0
+    assert torch.equal(fast.pending_steps, torch.tensor([len(p) for p in ref._ref_partial]))
+    if fast.num_sampleable:
+        assert (fast.sample(64) == ref.sample(64)).all()
+
+
+def test_single_step_batches_match_reference() -> None:
+    """[N] batches (one step, no time dim) go through the same path."""
+    batches = short_episode_batches(3, 1, 60, seed=5, max_len=6, gsm=False)
+    fast, ref = (
+        make_buffer(capacity=50),
+        ReferenceBuffer(compute_reward=compute_reward, capacity=50, seed=0),
+    )
+    for b in batches:
+        step = b[:, 0]
+        assert_same_written(fast.extend_trajectories(step), ref.extend_trajectories(step))
+    assert_same_buffers(fast, ref)
+
+
+def test_batches_of_varying_length_match_reference() -> None:
+    """T changing between calls: ring slices wrap around its end."""
+    (stream,) = short_episode_batches(3, 400, 1, seed=8, max_len=40, gsm=True)
+    kw = {"capacity": 300, "goal_switching": True, "seed": 0}
+    fast, ref = make_buffer(**kw), ReferenceBuffer(compute_reward=compute_reward, **kw)
+    s, i = 0, 0
+    while s < stream.shape[1]:
+        t = (3, 1, 7, 2, 10)[i % 5]
+        b = stream[:, s : s + t]
+        assert_same_written(fast.extend_trajectories(b), ref.extend_trajectories(b))
+        s, i = s + t, i + 1
+    assert_same_buffers(fast, ref)
+    assert fast._staging.length % 3 == 0  # sized for the first T = 3: later slices wrap
+
+
+def test_write_path_keeps_no_reference_to_the_batch() -> None:
+    """The collector may reuse its output tensors: staged steps must be copies."""
+    batches = short_episode_batches(2, 3, 8, seed=6, max_len=9, gsm=False)
+    fast, ref = (
+        make_buffer(),
+        ReferenceBuffer(compute_reward=compute_reward, capacity=10_000, seed=0),
+    )
+    for b in batches:
+        mine = b.clone()
+        fast.extend_trajectories(mine)
+        ref.extend_trajectories(b)
+        mine.apply_(lambda x: x.zero_())  # the caller overwrites its buffers
+    assert_same_buffers(fast, ref)

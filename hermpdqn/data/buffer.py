@@ -258,6 +258,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self._episode_counter = 0
         self._store_root: TensorDictBase | None = None
         self._store_leaves: list[torch.Tensor] | None = None
+        self._store_index: torch.Tensor | None = None
 
     # ----------------------------------------------------------------------------- write path
     @property
@@ -434,13 +435,16 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                 self.extend(data)
                 writer._write_count += total - kept
                 return index
-            pieces = [(first, rows)]
+            pieces = [(first, rows, index)]
             if first + kept > cap:  # the run wraps past the end of the storage
-                pieces = [(first, rows[: cap - first]), (0, rows[cap - first :])]
-            for slot, part in pieces:
+                split = cap - first
+                pieces = [(first, rows[:split], index[:split]), (0, rows[split:], index[split:])]
+            for slot, part, slots in pieces:
                 stop = slot + part.shape[0]
                 for src, dst in zip(staging.flat_ring, store, strict=True):
                     torch.index_select(src, 0, part, out=dst[slot:stop])
+                if self._store_index is not None:  # torchrl's writer stores each row's slot
+                    self._store_index[slot:stop] = slots
             writer._cursor = (cursor + total) % cap
             writer._write_count += total
             storage._set_last_cursor(index)
@@ -456,6 +460,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             return None
         if self._store_root is not root:
             self._store_leaves = [root.get(k) for k in self._staging.keys]
+            self._store_index = root.get("index", None)
             self._store_root = root
         return self._store_leaves
 
