@@ -527,3 +527,17 @@ def test_collector_and_transformed_env() -> None:
     assert rollout["next", "step_count"].max().item() == 10
     trunc = rollout["next", "truncated"].squeeze(-1)
     assert (rollout["next", "observation"][trunc][:, -1] == 1.0).all()
+
+
+def test_heading_wrap_stays_in_range_at_the_edges() -> None:
+    from hermpdqn.envs.base import uav_kinematics
+
+    # the 2000 float32 headings just below 2π, turned by 0, and tiny negative turns from 0
+    h = [torch.tensor(2 * math.pi, dtype=torch.float32)]
+    for _ in range(2000):
+        h.append(torch.nextafter(h[-1], torch.tensor(0.0)))
+    heading = torch.stack(h)
+    zero = torch.zeros_like(heading)
+    for start, turn in ((heading, zero), (zero, -heading * 1e-7)):
+        new_heading = uav_kinematics(zero, zero, zero, start, zero, turn)[3]
+        assert (new_heading >= 0).all() and (new_heading <= 2 * math.pi).all()

@@ -96,8 +96,10 @@ def uav_kinematics(
     """
     # In-place ops on fresh temporaries: the step is bound by memory traffic, not arithmetic.
     new_heading = heading + turn
-    # θ mod 2π as θ − 2π·floor(θ / 2π): the same formula as torch.remainder, 3x faster here
-    new_heading.sub_(torch.floor(new_heading * (1.0 / TWO_PI)).mul_(TWO_PI))
+    # θ mod 2π as θ − 2π·floor(θ / 2π), 3x faster here than torch.remainder. A true division
+    # (not a multiply by 1/2π, which can round θ just below 2π up to a quotient of 1) keeps the
+    # result in [0, 2π].
+    new_heading.sub_(torch.floor(new_heading / TWO_PI).mul_(TWO_PI))
     new_speed = speed + accel
     step = new_speed * DT
     if advances is not None:
