@@ -1,0 +1,626 @@
+"""Aggregate the reproduction runs into the paper's Tables 1-2 and Figures 5-7.
+
+Reads every run directory under ``--runs-dir`` (default ``benchmarks/runs``; written by
+reproduce.py): ``eval.json`` (final greedy evaluation, 1000 episodes on fixed seeds),
+``run.json`` (counters and wall-clock), ``metrics.jsonl`` (training curves) and
+``reproduce.json`` (the plan entry: label, env, seed, budget). Writes, under ``--out-dir``
+(default ``benchmarks/``):
+
+- ``results/<run>.json``: per-seed raw numbers (eval.json + run.json fields) of finished runs;
+- ``RESULTS.md`` section ``reproduction``: Tables 1 and 2 in the paper's format (success rate and
+  mean reward, mean ± sample std over seeds, seeds done / planned, budget) beside the paper's
+  numbers, the IQM with a 95 % stratified-bootstrap interval, the original presets, the relay
+  ablation, and the wall-clock of every run;
+- ``figures/fig5_<env>.png`` / ``figures/fig6_<env>.png``: training success-rate curves, mean and
+  ±1 std band over seeds, per algorithm (last-10 success for the direct task, last-100 for the
+  relay task, and the total success rate so far, as the paper's two panels);
+  ``figures/fig7_relay_trajectories.png``: flights of a trained relay HER-MPDQN policy;
+- ``checkpoints/<run>.pt``: the ``policy.pt`` of every finished HER-MPDQN run (networks + config),
+  for ``python -m hermpdqn.evaluate checkpoint=benchmarks/checkpoints/<run>.pt``.
+
+Incomplete groups are shown as such (n/7 seeds), never padded; runs that failed are listed.
+Runs off the paper's protocol (``--episodes`` of reproduce.py) are labelled "reduced budget".
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import math
+import shutil
+import sys
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))  # `python benchmarks/aggregate.py` finds the benchmarks package
+
+from benchmarks import _results  # noqa: E402
+from benchmarks.reproduce import (  # noqa: E402
+    ALGO_VARIANTS,
+    ENV_TASK,
+    PAPER_EPISODES,
+    PAPER_SEEDS,
+)
+
+log = logging.getLogger(__name__)
+
+SECTION = "reproduction"
+BOOTSTRAP_RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+DISPLAY = {
+    "hermpdqn": "HER-MPDQN",
+    "herpdqn": "HER-PDQN",
+    "mpdqn": "MP-DQN",
+    "pdqn": "P-DQN",
+    "hermpdqn-nogsm": "HER-MPDQN, no goal switching",
+    "herpdqn-gsm": "HER-PDQN + goal switching",
+}
+# The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
+# (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
+# printed as "-00.000 ± 0.000" in the paper, i.e. illegible: None.
+PAPER: dict[tuple[str, str], tuple[float, float, float | None, float | None]] = {
+    ("direct", "hermpdqn"): (0.810, 0.030, -40.095, 4.861),
+    ("direct", "herpdqn"): (0.725, 0.082, -43.141, 11.917),
+    ("direct", "mpdqn"): (0.412, 0.165, -70.504, 15.897),
+    ("direct", "pdqn"): (0.305, 0.102, -84.504, 13.125),
+    ("relay", "hermpdqn"): (0.885, 0.059, -57.758, 6.294),
+    ("relay", "herpdqn"): (0.0, 0.0, None, None),
+    ("relay", "mpdqn"): (0.0, 0.0, None, None),
+    ("relay", "pdqn"): (0.0, 0.0, None, None),
+}
+CURVE_KEY = {"direct": "train/success_rate_10", "relay": "train/success_rate_100"}
+"""Paper Figs. 5 and 6, left panels: success of the last 10 (direct) / 100 (relay) episodes."""
+TOTAL_KEY = "train/success_rate_total"
+"""Right panels: the success rate over the whole training so far."""
+
+
+# ---------------------------------------------------------------------------------- reading
+@dataclass
+class Run:
+    """One run directory, as found on disk."""
+
+    name: str
+    run_dir: Path
+    label: str
+    env: str
+    seed: int
+    budget: int
+    num_envs: int | None
+    eval: dict[str, Any] | None = None
+    run: dict[str, Any] | None = None
+    exits: list[int] = field(default_factory=list)
+
+    @property
+    def task(self) -> str:
+        return ENV_TASK.get(self.env, self.env)
+
+    @property
+    def paper_budget(self) -> bool:
+        return self.budget == PAPER_EPISODES.get(self.task)
+
+    @property
+    def status(self) -> str:
+        """``done``, ``failed`` (last exit nonzero, not finished) or ``incomplete``."""
+        if self.eval is not None:
+            return "done"
+        if self.exits and self.exits[-1] != 0:
+            return "failed"
+        return "incomplete"
+
+    @property
+    def group(self) -> tuple[str, str, int, int | None]:
+        """Runs that differ only in the seed: (label, env, budget, num_envs)."""
+        return (self.label, self.env, self.budget, self.num_envs)
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except json.JSONDecodeError as err:
+        log.warning("skipping unreadable %s: %s", path, err)
+        return None
+
+
+def load_run(run_dir: Path) -> Run | None:
+    """Read one run directory; None if it holds neither reproduce.json nor run.json."""
+    spec = _read_json(run_dir / "reproduce.json")
+    info = _read_json(run_dir / "run.json")
+    if spec is None and info is None:
+        return None
+    if spec is not None:
+        label, env, seed = spec["label"], spec["env"], int(spec["seed"])
+        budget, num_envs, exits = int(spec["budget"]), spec.get("num_envs"), spec.get("exits", [])
+    else:  # a run made by hand with hermpdqn.train: its algo stands for the label
+        assert info is not None
+        label, env, seed = info["algo"], info["env"], int(info["seed"])
+        budget, num_envs, exits = int(info["episodes"]), None, []
+    return Run(
+        name=run_dir.name,
+        run_dir=run_dir,
+        label=label,
+        env=env,
+        seed=seed,
+        budget=budget,
+        num_envs=num_envs,
+        eval=_read_json(run_dir / "eval.json"),
+        run=info,
+        exits=list(exits),
+    )
+
+
+def load_runs(runs_dir: Path) -> list[Run]:
+    """Every run under ``runs_dir``, sorted by name."""
+    if not runs_dir.is_dir():
+        return []
+    runs = [load_run(d) for d in sorted(runs_dir.iterdir()) if d.is_dir()]
+    return [r for r in runs if r is not None]
+
+
+def read_curve(run_dir: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """(episodes, values) of metric ``key`` in ``metrics.jsonl``, sorted by episode.
+
+    A run resumed from a periodic checkpoint after a hard kill logs some episodes twice; the
+    later record (the one the finished run continued from) wins.
+    """
+    points: dict[int, float] = {}
+    path = run_dir / "metrics.jsonl"
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a line cut short by a kill
+            value = rec.get(key)
+            if value is not None and "episode" in rec:
+                points[int(rec["episode"])] = float(value)
+    eps = np.array(sorted(points), dtype=np.float64)
+    return eps, np.array([points[int(e)] for e in eps], dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------- statistics
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean(x, 0.25), as rliable)."""
+    x = np.sort(np.asarray(x, dtype=np.float64).reshape(-1))
+    cut = int(0.25 * x.size)
+    return float(x[cut : x.size - cut].mean())
+
+
+def stratified_bootstrap_ci(
+    scores: Sequence[np.ndarray],
+    statistic: Callable[[np.ndarray], float] = iqm,
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``statistic`` under the stratified bootstrap (Agarwal et al. 2021).
+
+    ``scores`` holds one array of per-run scores per task (stratum); every resample draws, with
+    replacement, as many runs as each task has from that task alone, and applies ``statistic`` to
+    all drawn scores together. With one task this is the ordinary bootstrap over runs.
+    """
+    strata = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+    if not strata or any(s.size == 0 for s in strata):
+        raise ValueError("every stratum needs at least one score")
+    rng = np.random.default_rng(seed)
+    stats = np.empty(n_resamples)
+    for i in range(n_resamples):
+        stats[i] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def _mean_std(x: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
+    a = np.asarray(x, dtype=np.float64)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+# ---------------------------------------------------------------------------------- outputs
+def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
+    """``results/<run>.json`` for every finished run: plan entry, eval.json and run.json."""
+    results_dir.mkdir(parents=True, exist_ok=True)
+    out = []
+    for r in runs:
+        if r.status != "done":
+            continue
+        payload = {
+            "name": r.name,
+            "label": r.label,
+            "algo": ALGO_VARIANTS.get(r.label, (r.label,))[0],
+            "env": r.env,
+            "task": r.task,
+            "seed": r.seed,
+            "budget_episodes": r.budget,
+            "paper_budget": r.paper_budget,
+            "eval": r.eval,
+            "run": r.run,
+        }
+        path = results_dir / f"{r.name}.json"
+        path.write_text(json.dumps(payload, indent=2) + "\n")
+        out.append(path)
+    return out
+
+
+def copy_checkpoints(runs: Sequence[Run], dest: Path) -> list[Path]:
+    """Copy ``policy.pt`` of every finished HER-MPDQN run (any label of algo hermpdqn)."""
+    out = []
+    for r in runs:
+        src = r.run_dir / "policy.pt"
+        is_hermpdqn = ALGO_VARIANTS.get(r.label, (r.label,))[0] == "hermpdqn"
+        if r.status == "done" and is_hermpdqn and src.is_file():
+            dest.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(src, dest / f"{r.name}.pt")
+            out.append(dest / f"{r.name}.pt")
+    return out
+
+
+def _budget_text(budget: int, task: str, num_envs: int | None) -> str:
+    paper = PAPER_EPISODES.get(task)
+    if budget == paper:
+        text = f"{budget} (paper)"
+    elif paper is not None and budget < paper:
+        text = f"{budget} (**reduced budget**, paper {paper})"
+    else:
+        text = f"{budget} (paper {paper})"
+    return text + (f", {num_envs} envs" if num_envs is not None else "")
+
+
+def _fmt(x: float | None, digits: int = 3) -> str:
+    return "—" if x is None or not math.isfinite(x) else f"{x:.{digits}f}"
+
+
+def _group_rows(runs: Sequence[Run], env: str, labels: Sequence[str]) -> list[str]:
+    """Table rows (ours + the paper's) for the groups of ``env`` and ``labels``."""
+    groups: dict[tuple[str, str, int, int | None], list[Run]] = {}
+    for r in runs:
+        if r.env == env and r.label in labels:
+            groups.setdefault(r.group, []).append(r)
+    rows = []
+    order = {lab: i for i, lab in enumerate(labels)}
+    for key in sorted(groups, key=lambda k: (order[k[0]], -k[2], k[3] or 0)):
+        label, _, budget, num_envs = key
+        members = groups[key]
+        done = [r for r in members if r.status == "done"]
+        failed = [r for r in members if r.status == "failed"]
+        planned = len(set(PAPER_SEEDS) | {r.seed for r in members})
+        seeds = f"{len(done)}/{planned}"
+        if failed:
+            seeds += f" ({len(failed)} failed)"
+        if done:
+            sr = [r.eval["success_rate"] for r in done]  # type: ignore[index]
+            rw = [r.eval["mean_reward"] for r in done]  # type: ignore[index]
+            (sm, ss), (rm, rs) = _mean_std(sr), _mean_std(rw)
+            ci = stratified_bootstrap_ci([np.array(sr)]) if len(done) > 1 else None
+            cells = [
+                f"{sm:.3f} ± {ss:.3f}",
+                f"{rm:.2f} ± {rs:.2f}",
+                f"{iqm(np.array(sr)):.3f}"
+                + (f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else " (1 seed, no CI)"),
+            ]
+        else:
+            cells = ["—", "—", "—"]
+        task = ENV_TASK.get(env, env)
+        budget_text = _budget_text(budget, task, num_envs)
+        eval_eps = sorted({r.eval["episodes"] for r in done})  # type: ignore[index]
+        if eval_eps and eval_eps != [1000]:
+            budget_text += f"; evaluated on {'/'.join(map(str, eval_eps))} episodes, not 1000"
+        rows.append(
+            f"| {DISPLAY.get(label, label)} (ours) | {' | '.join(cells)} | {seeds} | "
+            f"{budget_text} |"
+        )
+    return rows
+
+
+def _paper_rows(task: str, labels: Sequence[str]) -> list[str]:
+    rows = []
+    for label in labels:
+        if (task, label) not in PAPER:
+            continue
+        sm, ss, rm, rs = PAPER[(task, label)]
+        reward = "— (illegible in the paper)" if rm is None else f"{rm:.2f} ± {rs:.2f}"
+        rows.append(
+            f"| {DISPLAY[label]} (paper) | {sm:.3f} ± {ss:.3f} | {reward} | — | 7/7 | "
+            f"{PAPER_EPISODES[task]} (paper) |"
+        )
+    return rows
+
+
+_HEAD = (
+    "| algorithm | success rate | mean reward | success IQM [95 % CI] | seeds done / planned | training episodes |\n"
+    "|---|---|---|---|---|---|"
+)
+
+
+def _table(runs: Sequence[Run], env: str, labels: Sequence[str], paper: bool) -> str:
+    ours = _group_rows(runs, env, labels) or ["| (no runs yet) | | | | | |"]
+    return "\n".join([_HEAD, *ours, *(_paper_rows(ENV_TASK[env], labels) if paper else [])])
+
+
+def _aggregate_iqm(runs: Sequence[Run]) -> str:
+    """IQM over both tasks per algorithm, stratified by task (paper budget only, both tasks done)."""
+    lines = []
+    for label in ("hermpdqn", "herpdqn", "mpdqn", "pdqn"):
+        per_task = []
+        for env in ("direct", "relay"):
+            sr = [
+                r.eval["success_rate"]  # type: ignore[index]
+                for r in runs
+                if r.label == label
+                and r.env == env
+                and r.status == "done"
+                and r.paper_budget
+                and r.num_envs is None
+            ]
+            per_task.append(np.array(sr))
+        if all(s.size > 1 for s in per_task):
+            lo, hi = stratified_bootstrap_ci(per_task)
+            n = "+".join(str(s.size) for s in per_task)
+            lines.append(
+                f"| {DISPLAY[label]} | {iqm(np.concatenate(per_task)):.3f} | [{lo:.3f}, {hi:.3f}] | {n} |"
+            )
+    if not lines:
+        return ""
+    return (
+        "IQM of the final success rate over both tasks (runs stratified by task, paper budget):\n\n"
+        "| algorithm | IQM | 95 % CI | runs (direct+relay) |\n|---|---|---|---|\n"
+        + "\n".join(lines)
+        + "\n"
+    )
+
+
+def _wall_table(runs: Sequence[Run]) -> str:
+    lines = [
+        "| run | status | episodes | env steps | updates | train (s) | of which updates (s) | ms / update | final eval (s) | success |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        info = r.run or {}
+        upd, t_upd = info.get("updates"), info.get("wall_update_s")
+        ms = 1000 * t_upd / upd if upd and t_upd is not None else None
+        status = r.status + ("" if r.paper_budget else ", reduced budget")
+        if r.status == "failed":
+            status += f" (exit code {r.exits[-1]})"
+        sr = r.eval["success_rate"] if r.eval else None
+        lines.append(
+            f"| {r.name} | {status} | {info.get('episodes', '—')} | {info.get('env_steps', '—')} | "
+            f"{upd if upd is not None else '—'} | {_fmt(info.get('wall_train_s'), 1)} | "
+            f"{_fmt(t_upd, 1)} | {_fmt(ms, 2)} | {_fmt(info.get('wall_final_eval_s'), 1)} | {_fmt(sr)} |"
+        )
+    return "\n".join(lines)
+
+
+def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path) -> str:
+    """The body of RESULTS.md's ``reproduction`` section."""
+    paper_labels = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
+    ablation = ("hermpdqn", "hermpdqn-nogsm", "herpdqn", "herpdqn-gsm")
+    n_done = sum(r.status == "done" for r in runs)
+    parts = [
+        f"{n_done} of {len(runs)} run directories finished. Our rows: mean ± sample std (ddof = 1) "
+        "over seeds of the final greedy evaluation (1000 episodes on fixed evaluation seeds); "
+        f"IQM with a 95 % percentile interval of the bootstrap over seeds ({BOOTSTRAP_RESAMPLES} "
+        f"resamples, seed {BOOTSTRAP_SEED}). Rows marked (paper) are the paper's published "
+        "numbers, copied from its Tables 1-2, not ours. A group with fewer than 7/7 seeds is "
+        "incomplete and shown as such.",
+        "### Table 1: direct navigation",
+        _table(runs, "direct", paper_labels, paper=True),
+        "### Table 2: relay navigation",
+        _table(runs, "relay", paper_labels, paper=True),
+        "### Original-code presets (the authors' code's dynamics, 200-step evaluation horizon)",
+        "For comparison, not produced here: the authors' code, run unchanged on this machine "
+        "(issue 6), evaluated 0.860 (seed 0) and 0.895 (seed 1) on the direct task.",
+        "`direct_original`:\n\n" + _table(runs, "direct_original", ("hermpdqn",), paper=False),
+        "`relay_original`:\n\n" + _table(runs, "relay_original", ("hermpdqn",), paper=False),
+        "### Relay ablation: multi-pass vs single pass, with and without goal switching",
+        _table(runs, "relay", ablation, paper=False),
+    ]
+    agg = _aggregate_iqm(runs)
+    if agg:
+        parts.append(agg)
+    if figures:
+        parts.append("### Figures\n\n" + "\n".join(f"- `{_rel(f, out_dir)}`" for f in figures))
+    parts += ["### Wall-clock of every run", _wall_table(runs)]
+    return "\n\n".join(parts) + "\n"
+
+
+def _rel(path: Path, base: Path) -> str:
+    try:
+        return str(path.relative_to(base))
+    except ValueError:
+        return str(path)
+
+
+# ---------------------------------------------------------------------------------- figures
+def mean_band(
+    curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, int]:
+    """Mean and std across runs of curves interpolated onto ``grid`` (each only within its range).
+
+    Returns (mean, std, number of runs); a grid point beyond a run's records does not count
+    that run, and points no run covers are NaN (left undrawn).
+    """
+    stack = np.full((len(curves), grid.size), np.nan)
+    for i, (x, y) in enumerate(curves):
+        if x.size == 0:
+            continue
+        inside = (grid >= x[0]) & (grid <= x[-1])
+        stack[i, inside] = np.interp(grid[inside], x, y)
+    with warnings.catch_warnings():  # all-NaN columns (no run reaches them) stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(stack, axis=0)
+        std = np.nanstd(stack, axis=0)
+    return mean, std, len(curves)
+
+
+def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
+    """One figure per (env, budget): the paper's Figs. 5 (direct) and 6 (relay), both panels."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    by_fig: dict[tuple[str, int, int | None], dict[str, list[Run]]] = {}
+    for r in runs:
+        by_fig.setdefault((r.env, r.budget, r.num_envs), {}).setdefault(r.label, []).append(r)
+    out = []
+    for (env, budget, num_envs), labels in sorted(by_fig.items(), key=lambda kv: str(kv[0])):
+        task = ENV_TASK.get(env, env)
+        number = 5 if task == "direct" else 6
+        window = 10 if task == "direct" else 100
+        suffix = ("" if budget == PAPER_EPISODES.get(task) else f"-ep{budget}") + (
+            f"-ne{num_envs}" if num_envs is not None else ""
+        )
+        fig = Figure(figsize=(11, 4.2), dpi=100)
+        FigureCanvasAgg(fig)
+        axes = [fig.add_subplot(1, 2, i + 1) for i in range(2)]
+        grid = np.linspace(0, budget, 201)
+        drawn = False
+        order = list(ALGO_VARIANTS)
+        for label in sorted(labels, key=lambda lab: order.index(lab) if lab in order else 99):
+            members = sorted(labels[label], key=lambda r: r.seed)
+            for ax, key in zip(axes, (CURVE_KEY[task], TOTAL_KEY), strict=True):
+                curves = [read_curve(r.run_dir, key) for r in members]
+                curves = [c for c in curves if c[0].size]
+                if not curves:
+                    continue
+                mean, std, n = mean_band(curves, grid)
+                style = "--" if label in ("hermpdqn-nogsm", "herpdqn-gsm") else "-"
+                (line,) = ax.plot(
+                    grid, mean, style, label=f"{DISPLAY.get(label, label)} ({n} seeds)"
+                )
+                ax.fill_between(
+                    grid,
+                    np.clip(mean - std, 0, 1),
+                    np.clip(mean + std, 0, 1),
+                    color=line.get_color(),
+                    alpha=0.2,
+                    linewidth=0,
+                )
+                drawn = True
+        if not drawn:
+            continue
+        axes[0].set_ylabel(f"success rate, last {window} training episodes")
+        axes[1].set_ylabel("success rate, all training episodes so far")
+        for ax in axes:
+            ax.set_xlabel("training episode")
+            ax.set_ylim(-0.02, 1.02)
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize="small", loc="best")
+        reduced = "" if budget == PAPER_EPISODES.get(task) else ", reduced budget"
+        fig.suptitle(
+            f"{env}: training success (paper Fig. {number}), mean ± std over seeds{reduced}"
+        )
+        fig.tight_layout()
+        path = figures_dir / f"fig{number}_{env}{suffix}.png"
+        figures_dir.mkdir(parents=True, exist_ok=True)
+        fig.savefig(path, format="png")
+        out.append(path)
+    return out
+
+
+def plot_relay_trajectories(
+    runs: Sequence[Run], figures_dir: Path, episodes: int = 4
+) -> Path | None:
+    """Paper Fig. 7: flights of a trained relay HER-MPDQN policy (the best finished seed)."""
+    done = [
+        r
+        for r in runs
+        if r.label == "hermpdqn"
+        and r.env == "relay"
+        and r.status == "done"
+        and (r.run_dir / "policy.pt").is_file()
+    ]
+    if not done:
+        return None
+    # Prefer the paper's budget, then the best final evaluation.
+    best = max(done, key=lambda r: (r.paper_budget, r.eval["success_rate"], -r.seed))  # type: ignore[index]
+    from hermpdqn.evaluate import EvaluateArgs, evaluate_checkpoint
+
+    path = figures_dir / "fig7_relay_trajectories.png"
+    figures_dir.mkdir(parents=True, exist_ok=True)
+    evaluate_checkpoint(
+        EvaluateArgs(
+            checkpoint=str(best.run_dir / "policy.pt"),
+            episodes=episodes,
+            plot=True,
+            plot_file=str(path),
+            plot_episodes=episodes,
+        )
+    )
+    return path
+
+
+@contextlib.contextmanager
+def _results_file(path: Path) -> Iterator[None]:
+    """Point benchmarks._results at ``path`` for the duration (tests write to a temp dir)."""
+    saved = _results.RESULTS
+    _results.RESULTS = path
+    try:
+        yield
+    finally:
+        _results.RESULTS = saved
+
+
+def aggregate(runs_dir: Path, out_dir: Path, *, trajectories: bool = True) -> dict[str, Any]:
+    """Do everything of this module's docstring; return what was written."""
+    runs = load_runs(runs_dir)
+    results = write_run_results(runs, out_dir / "results")
+    checkpoints = copy_checkpoints(runs, out_dir / "checkpoints")
+    figures = plot_curves(runs, out_dir / "figures")
+    if trajectories:
+        fig7 = plot_relay_trajectories(runs, out_dir / "figures")
+        if fig7 is not None:
+            figures.append(fig7)
+    body = results_markdown(runs, figures, out_dir)
+    with _results_file(out_dir / "RESULTS.md"):
+        _results.update_section(SECTION, "Reproduction: paper Tables 1-2 and Figures 5-7", body)
+    return {
+        "runs": runs,
+        "results": results,
+        "checkpoints": checkpoints,
+        "figures": figures,
+        "results_md": out_dir / "RESULTS.md",
+    }
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--runs-dir", type=Path, default=ROOT / "benchmarks" / "runs")
+    p.add_argument(
+        "--out-dir",
+        type=Path,
+        default=ROOT / "benchmarks",
+        help="results/, figures/, checkpoints/ and RESULTS.md go here (default: benchmarks/)",
+    )
+    p.add_argument("--no-trajectories", action="store_true", help="skip Figure 7")
+    args = p.parse_args(argv)
+    import torch
+
+    torch.set_num_threads(1)
+    out = aggregate(args.runs_dir, args.out_dir, trajectories=not args.no_trajectories)
+    runs = out["runs"]
+    print(
+        f"{len(runs)} run(s) read from {args.runs_dir}: "
+        f"{sum(r.status == 'done' for r in runs)} done, "
+        f"{sum(r.status == 'incomplete' for r in runs)} incomplete, "
+        f"{sum(r.status == 'failed' for r in runs)} failed"
+    )
+    print(
+        f"wrote {len(out['results'])} result file(s), {len(out['checkpoints'])} checkpoint(s), "
+        f"{len(out['figures'])} figure(s), section '{SECTION}' of {out['results_md']}"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
