@@ -9,8 +9,8 @@ costs at most 2x plain sampling.
 Write cost per collector call: ``extend_trajectories`` on [N, T] batches for N in (1, 8, 64) and
 T in (1, 10), once on a stream where no episode ends (the common call) and once on a stream of
 20-step episodes staggered across envs (every env ends one every 20 steps, so a call completes
-N T / 20 episodes on average). "µs / episode" is the extra cost of the completing stream over
-the no-completion call, per episode written.
+N T / 20 episodes on average). "µs / episode written" is the extra cost of a call that
+completes episodes over a call that completes none, per episode (medians).
 
     python benchmarks/replay_throughput.py [--quick] [--write-only]
 """
@@ -119,21 +119,26 @@ def write_cost(n: int, t: int, calls: int, *, ends: bool) -> tuple[list[float], 
     return times, episodes
 
 
-def write_cost_table(calls: int) -> list[str]:
+def write_cost_table(calls: int, min_episodes: int) -> list[str]:
+    """Medians per (N, T): quiet calls, completing calls, and the extra cost per episode."""
     lines = [
-        "| N envs | T steps | µs / call, no episode ends | µs / call, with ends (mean) "
-        "| episodes / call | µs / episode written |",
+        "| N envs | T steps | µs / call, no episode ends | µs / call that completes episodes "
+        "| episodes / such call | µs / episode written |",
         "|---|---|---|---|---|---|",
     ]
     for n in (1, 8, 64):
         for t in (1, 10):
             quiet, _ = write_cost(n, t, calls, ends=False)
-            busy, eps = write_cost(n, t, calls, ends=True)
+            # Enough calls for min_episodes completed episodes (N T / EPISODE_LEN per call).
+            busy_calls = max(calls, -(-min_episodes * EPISODE_LEN // (n * t)))
+            busy, eps = write_cost(n, t, busy_calls, ends=True)
             base = statistics.median(quiet)
-            mean = statistics.fmean(busy)
-            per_episode = (sum(busy) - base * len(busy)) / max(sum(eps), 1)
+            completing = [(dt, k) for dt, k in zip(busy, eps, strict=True) if k]
+            per_call = statistics.median(dt for dt, _ in completing)
+            per_episode = statistics.median((dt - base) / k for dt, k in completing)
+            mean_k = statistics.fmean(k for _, k in completing)
             lines.append(
-                f"| {n} | {t} | {base * 1e6:.0f} | {mean * 1e6:.0f} | {sum(eps) / len(eps):.2f} "
+                f"| {n} | {t} | {base * 1e6:.0f} | {per_call * 1e6:.0f} | {mean_k:.1f} "
                 f"| {per_episode * 1e6:.0f} |"
             )
     return lines
@@ -147,13 +152,14 @@ def main() -> None:
     )
     args = parser.parse_args()
     torch.set_num_threads(1)
-    write_calls = 60 if args.quick else 400
+    write_calls, min_episodes = (60, 10) if args.quick else (400, 60)
     write_lines = [
         f"Write cost per collector call (`extend_trajectories` on [N, T], relay-task keys, "
-        f"capacity 150000; {write_calls} timed calls per stream, {EPISODE_LEN}-step episodes "
-        f"in the stream with ends):",
+        f"capacity 150000; medians over >= {write_calls} timed calls per stream and >= "
+        f"{min_episodes} completed {EPISODE_LEN}-step episodes; µs / episode written = "
+        f"(completing call - no-end call) / episodes it completed):",
         "",
-        *write_cost_table(write_calls),
+        *write_cost_table(write_calls, min_episodes),
     ]
     if args.write_only:
         print("\n".join(write_lines))

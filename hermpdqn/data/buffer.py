@@ -360,13 +360,12 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         if longest > self.capacity:
             # Raised before the staging forgets the episode: the buffer state stays consistent.
             raise ValueError(f"episode of {longest} steps exceeds capacity {self.capacity}")
-        rows, step = staging.rows(episodes)
+        rows, step, env = staging.rows(episodes)
         total = rows.shape[0]
         k = lengths.shape[0]
+        counter = self._episode_counter
         episode = torch.repeat_interleave(
-            torch.arange(self._episode_counter, self._episode_counter + k),
-            lengths,
-            output_size=total,
+            torch.arange(counter, counter + k), lengths, output_size=total
         )
         length = torch.repeat_interleave(lengths, lengths, output_size=total)
         ring = dict(zip(staging.keys, staging.flat_ring, strict=True))
@@ -381,14 +380,15 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             "lo": lo,
             "hi": hi,
             "episode": episode,
-            "env": torch.repeat_interleave(episodes["env"], lengths, output_size=total),
+            "env": env,
         }
-        # Rows a write longer than the capacity would overwrite within this call never land.
-        kept = min(total, self.capacity)
-        index = self._store_rows(rows[total - kept :], total)
-        self._sampler.register(
-            index, written=total, **{name: v[total - kept :] for name, v in fields.items()}
-        )
+        kept_rows = rows
+        if total > self.capacity:
+            # Rows a write longer than the capacity would overwrite within this call never land.
+            kept_rows = rows[total - self.capacity :]
+            fields = {name: v[total - self.capacity :] for name, v in fields.items()}
+        index = self._store_rows(kept_rows, total)
+        self._sampler.register(index, written=total, **fields)
         staging.finish(episodes)
         self._episode_counter += k
         success = ring.get(flat_key(NEXT_SUCCESS))
@@ -423,7 +423,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         with self._replay_lock, self._write_lock:
             cursor = writer._cursor
             first = (cursor + total - kept) % cap
-            index = (torch.arange(kept) + first) % cap
+            index = torch.arange(first, first + kept)
+            if first + kept > cap:
+                index %= cap
             store = self._storage_leaves()
             if store is None or (self._transform is not None and len(self._transform) > 0):
                 # torchrl's own path: initialises the lazy storage and applies any transforms.

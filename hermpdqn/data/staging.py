@@ -133,7 +133,12 @@ class EpisodeStaging:
         ``env``, ``start``, ``end`` (global steps, inclusive) and ``length`` per episode, all
         [K] int64. Nothing is changed until :meth:`finish`.
         """
-        n = self.num_envs
+        n, t = done.shape
+        if t == 1:  # one step per env: at most one end per env, already in completion order
+            env = torch.nonzero(done.view(n)).view(-1)
+            start = self.start[env]
+            end = torch.full_like(env, first)
+            return {"env": env, "start": start, "end": end, "length": end - start + 1}
         env, col = torch.nonzero(done, as_tuple=True)  # env-major: (env, step) ascending
         end = col + first
         new_env = torch.ones_like(env, dtype=torch.bool)
@@ -148,20 +153,22 @@ class EpisodeStaging:
             "start": start[order],
             "end": end[order],
             "length": (end - start + 1)[order],
-            "_last_env": env[last],
-            "_next_start": end[last] + 1,
+            "last_env": env[last],
+            "next_start": end[last] + 1,
         }
 
-    def rows(self, episodes: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Flat ring rows (see :attr:`flat_ring`) of the episodes' steps, one after another, and
-        the step of each row in its episode; both [sum of lengths] int64."""
+    def rows(
+        self, episodes: dict[str, torch.Tensor]
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Flat ring rows (see :attr:`flat_ring`) of the episodes' steps, one after another; the
+        step of each row in its episode; its env. All [sum of lengths] int64."""
         length = episodes["length"]
         total = int(length.sum())
         offset = torch.cumsum(length, 0) - length
         step = torch.arange(total) - torch.repeat_interleave(offset, length, output_size=total)
         env = torch.repeat_interleave(episodes["env"], length, output_size=total)
         time = torch.repeat_interleave(episodes["start"], length, output_size=total) + step
-        return env * self.length + time % self.length, step
+        return env * self.length + time % self.length, step, env
 
     def end_rows(self, episodes: dict[str, torch.Tensor]) -> torch.Tensor:
         """Flat ring rows of the episodes' last steps, [K] int64."""
@@ -169,7 +176,10 @@ class EpisodeStaging:
 
     def finish(self, episodes: dict[str, torch.Tensor]) -> None:
         """Drop the completed episodes: each env's unfinished episode starts after its last end."""
-        self.start[episodes["_last_env"]] = episodes["_next_start"]
+        if "last_env" in episodes:
+            self.start[episodes["last_env"]] = episodes["next_start"]
+        else:  # one end per env
+            self.start[episodes["env"]] = episodes["end"] + 1
         self.oldest = int(self.start.min())
 
     # -------------------------------------------------------------------------- persistence
