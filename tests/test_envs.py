@@ -541,3 +541,24 @@ def test_heading_wrap_stays_in_range_at_the_edges() -> None:
     for start, turn in ((heading, zero), (zero, -heading * 1e-7)):
         new_heading = uav_kinematics(zero, zero, zero, start, zero, turn)[3]
         assert (new_heading >= 0).all() and (new_heading <= 2 * math.pi).all()
+
+
+@pytest.mark.parametrize("cls", [DirectNavigationEnv, RelayNavigationEnv])
+def test_time_scale_keeps_the_step_fraction_of_training(cls: type) -> None:
+    """A 200-step evaluation env with time_scale=100 observes t/100, like the training env."""
+    train = cls(num_envs=3, max_steps=100, seed=5)
+    evaluation = cls(num_envs=3, max_steps=200, time_scale=100, seed=5)
+    default200 = cls(num_envs=3, max_steps=200, seed=5)
+    out = []
+    for env in (train, evaluation, default200):
+        torch.manual_seed(0)  # the random actions of rollout() come from the global RNG
+        out.append(env.rollout(10))
+    a, b, c = out
+    assert torch.equal(a["next", "observation"], b["next", "observation"])
+    assert torch.allclose(c["next", "observation"][..., -1] * 2, a["next", "observation"][..., -1])
+    assert (
+        not b["next", "truncated"].any()
+        and torch.isclose(b["next", "observation"][:, -1, -1], torch.tensor(0.1)).all()
+    )
+    with pytest.raises(ValueError, match="time_scale"):
+        cls(time_scale=0)

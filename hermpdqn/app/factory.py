@@ -30,6 +30,8 @@ def make_env(cfg: TrainConfig, *, num_envs: int, training: bool) -> EnvBase:
         "negative_acceleration": cfg.env.negative_acceleration,
         "out_of_bounds_terminates": cfg.env.out_of_bounds_terminates,
         "max_steps": cfg.env.max_steps if training else cfg.env.eval_max_steps,
+        # The step-fraction feature keeps the training scale in a longer evaluation horizon.
+        "time_scale": cfg.env.max_steps,
     }
     if cfg.env.name == "direct":
         return DirectNavigationEnv(**common)

@@ -193,6 +193,7 @@ class NavigationEnvBase(EnvBase):
         negative_acceleration: bool = True,
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
+        time_scale: int | None = None,
         seed: int | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
@@ -204,6 +205,14 @@ class NavigationEnvBase(EnvBase):
         self.negative_acceleration = bool(negative_acceleration)
         self.out_of_bounds_terminates = bool(out_of_bounds_terminates)
         self.max_steps = max_steps
+        if time_scale is not None and (
+            isinstance(time_scale, bool) or not isinstance(time_scale, int) or time_scale < 1
+        ):
+            raise ValueError(f"time_scale must be a positive int or None, got {time_scale!r}")
+        # The step-fraction feature is t / time_scale. It defaults to max_steps; an evaluation
+        # env with a longer horizon than training (the original's 200 vs 100) keeps the
+        # training scale, so the policy sees the same feature values it was trained on.
+        self.time_scale = max_steps if time_scale is None else time_scale
         # Lower clip of MOVE's parameter: -1 (paper: c scaled to [-1, 1], so the UAV may brake
         # and reverse) or 0 (original direct task: v += 0.5·clip(c, 0, 1), speed only grows).
         self._accel_low = -1.0 if self.negative_acceleration else 0.0

@@ -21,7 +21,7 @@ class DirectNavigationEnv(NavigationEnvBase):
     episode terminates), −1 otherwise. Leaving the square [-1, 1]² terminates the episode with
     reward −1 (the paper §5 and the original code agree).
 
-    Observation ``[x, y, v, cos θ, sin θ, t / max_steps]``: goal-independent. The paper's
+    Observation ``[x, y, v, cos θ, sin θ, t / time_scale]``: goal-independent. The paper's
     ``d_target`` depends on the goal, so the agent derives it from the goal keys instead.
     Goals: achieved = UAV position, desired = target centre.
 
@@ -35,6 +35,8 @@ class DirectNavigationEnv(NavigationEnvBase):
             paper and in the original).
         max_steps: episode length limit; reaching it sets ``truncated`` (100 for training; the
             original's evaluation used 200).
+        time_scale: the step-fraction feature is ``t / time_scale`` (default ``max_steps``; an
+            evaluation env with a longer horizon keeps the training value).
         seed: seed of the env's ``torch.Generator`` (``None``: non-deterministic).
     """
 
@@ -51,6 +53,7 @@ class DirectNavigationEnv(NavigationEnvBase):
         negative_acceleration: bool = True,
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
+        time_scale: int | None = None,
         seed: int | None = None,
     ) -> None:
         super().__init__(
@@ -59,13 +62,14 @@ class DirectNavigationEnv(NavigationEnvBase):
             negative_acceleration=negative_acceleration,
             out_of_bounds_terminates=out_of_bounds_terminates,
             max_steps=max_steps,
+            time_scale=time_scale,
             seed=seed,
         )
 
     def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
         state = self._base_state(s)
         observation = _columns(
-            (s["x"], s["y"], s["v"], s["cos"], s["sin"], s["t"] * (1.0 / self.max_steps))
+            (s["x"], s["y"], s["v"], s["cos"], s["sin"], s["t"] * (1.0 / self.time_scale))
         )
         return {
             "observation": observation,

@@ -46,7 +46,7 @@ class RelayNavigationEnv(NavigationEnvBase):
     step within ``goal_radius`` = 0.06 of the target centre (success; terminates), −1
     otherwise; picking the supply up gives no reward.
 
-    Observation ``[x, y, v, cos θ, sin θ, carrying, t / max_steps]`` (goal-independent; the
+    Observation ``[x, y, v, cos θ, sin θ, carrying, t / time_scale]`` (goal-independent; the
     supply and target positions reach the agent through the goal keys).
 
     Goals (paper §4.2): with ``goal_switching=True`` (GSM), before the catch achieved = UAV
@@ -65,6 +65,8 @@ class RelayNavigationEnv(NavigationEnvBase):
         out_of_bounds_terminates: leaving the square [-1, 1]² ends the episode (paper §5,
             default) or is allowed (``False``: the original relay code has no boundary).
         max_steps: episode length limit; reaching it sets ``truncated``.
+        time_scale: the step-fraction feature is ``t / time_scale`` (default ``max_steps``; an
+            evaluation env with a longer horizon keeps the training value).
         seed: seed of the env's ``torch.Generator`` (``None``: non-deterministic).
     """
 
@@ -84,6 +86,7 @@ class RelayNavigationEnv(NavigationEnvBase):
         negative_acceleration: bool = True,
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
+        time_scale: int | None = None,
         seed: int | None = None,
     ) -> None:
         self.goal_switching = bool(goal_switching)
@@ -94,6 +97,7 @@ class RelayNavigationEnv(NavigationEnvBase):
             negative_acceleration=negative_acceleration,
             out_of_bounds_terminates=out_of_bounds_terminates,
             max_steps=max_steps,
+            time_scale=time_scale,
             seed=seed,
         )
 
@@ -132,7 +136,7 @@ class RelayNavigationEnv(NavigationEnvBase):
         state["supply"] = supply
         state["carrying"] = (carry > 0.5).unsqueeze(-1)
         observation = _columns(
-            (s["x"], s["y"], s["v"], s["cos"], s["sin"], carry, s["t"] * (1.0 / self.max_steps))
+            (s["x"], s["y"], s["v"], s["cos"], s["sin"], carry, s["t"] * (1.0 / self.time_scale))
         )
         if self.goal_switching:
             # A carried supply sits exactly on the UAV, so the achieved goal is the UAV
