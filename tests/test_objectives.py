@@ -314,3 +314,32 @@ def test_a_loss_that_overrides_forward_never_takes_the_fused_path() -> None:
     actor, qnet = make_actor(6), make_qnet(6, ((0,), (1,)))
     assert PDQNUpdater(PDQNLoss(actor, qnet)).is_fast
     assert not PDQNUpdater(Custom(make_actor(6), make_qnet(6, ((0,), (1,))))).is_fast
+
+
+def test_failure_value_bootstraps_failed_terminals_only() -> None:
+    """A terminated step with reward -1 (left the arena) bootstraps from failure_value; a
+    success (reward 0, terminated) and a truncation are unchanged. Fused path agrees."""
+    gamma = 0.9
+    plain, failing = (
+        _loss(gamma=gamma, clamp_target=False),
+        _loss(gamma=gamma, clamp_target=False, failure_value=-10.0),
+    )
+    failing.load_state_dict(plain.state_dict())
+    b = _batch(4, 5, 3)
+    reward = torch.tensor([-1.0, -1.0, 0.0, -1.0])
+    terminated = torch.tensor([False, True, True, False])
+    feats = plain._features(b["next"])
+    base = plain.td_target(feats, reward, terminated)
+    torch.testing.assert_close(base[1], torch.tensor(-1.0))
+    got = failing.td_target(feats, reward, terminated)
+    torch.testing.assert_close(got, base + torch.tensor([0.0, gamma * -10.0, 0.0, 0.0]))
+    b["next", "reward"], b["next", "terminated"] = reward[:, None], terminated[:, None]
+    fused, slow = (
+        PDQNUpdater(failing),
+        PDQNUpdater(_loss(gamma=gamma, clamp_target=False, failure_value=-10.0), fast=False),
+    )
+    slow.loss.load_state_dict(failing.state_dict())
+    assert fused.is_fast and not slow.is_fast
+    a, c = fused.step(b.clone()), slow.step(b.clone())
+    torch.testing.assert_close(a["target_value"], c["target_value"])
+    torch.testing.assert_close(a["loss_qvalue"], c["loss_qvalue"], rtol=1e-4, atol=1e-5)

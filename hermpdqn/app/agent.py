@@ -8,7 +8,8 @@ user's own Q-network, actor or loss plugs in from their own module. What each re
   an ``nn.Module`` mapping (goal features [*, F], all parameters [*, P]) to Q values [*, K];
 - ``agent.actor._target_``: ``cls(in_features, param_dim, hidden_sizes, bound=...)``, an
   ``nn.Module`` mapping goal features to all parameters [*, P];
-- ``loss._target_``: ``cls(actor, qnet, gamma=..., loss_function=..., clamp_target=...)``, a
+- ``loss._target_``: ``cls(actor, qnet, gamma=..., loss_function=..., clamp_target=...,
+  failure_value=...)``, a
   :class:`~hermpdqn.objectives.PDQNLoss`-compatible ``LossModule`` (the update step optimises
   its ``actor_network_params`` and ``qvalue_network_params`` and soft-updates their targets).
 """
@@ -97,6 +98,7 @@ class Agent:
             gamma=cfg.loss.gamma,
             loss_function=_LOSS_FUNCTIONS[cfg.loss.loss_function],
             clamp_target=cfg.loss.clamp_target,
+            failure_value=-1.0 / (1.0 - cfg.loss.gamma) if cfg.loss.absorbing_failure else None,
         )
         clip = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else None
         updater = PDQNUpdater(

@@ -104,6 +104,10 @@ class LossConfig:
     """Q regression loss: mse (paper eq. 13) or huber."""
     clamp_target: bool = True
     """Clamp the TD target to [-1/(1-γ), 0], the range of returns under the sparse reward."""
+    absorbing_failure: bool = False
+    """Bootstrap a terminal step that is not a success (leaving the arena) from -1/(1-γ), the
+    value of never reaching the goal, instead of 0 (paper, eq. 14). Under the sparse reward,
+    0 makes leaving the arena early look better than trying for the goal."""
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma, "must be in [0, 1)")

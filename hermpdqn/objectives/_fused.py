@@ -242,9 +242,7 @@ class FusedPDQNStep:
         # eq. 14 with the target networks (their forward_with, on the target views)
         next_x = self.actor_net.forward_with(self.ta, next_feats)
         next_q = qnet.forward_with(self.tq, next_feats, next_x)
-        target = torch.addcmul(
-            reward, (~terminated).to(reward.dtype), next_q.amax(-1), value=loss.gamma
-        )
+        target = loss.bootstrap(reward, terminated, next_q.amax(-1))
         if loss.target_bounds is not None:
             target = target.clamp_(*loss.target_bounds)
 

@@ -97,6 +97,7 @@ class PDQNLoss(LossModule):
         loss_function: Literal["l2", "smooth_l1"] = "l2",
         clamp_target: bool = True,
         target_bounds: tuple[float, float] | None = None,
+        failure_value: float | None = None,
     ) -> None:
         super().__init__()
         if not 0.0 <= gamma < 1.0:
@@ -115,6 +116,12 @@ class PDQNLoss(LossModule):
             (float(target_bounds[0]), float(target_bounds[1])) if clamp_target else None
         )
         self.goal_features = GoalFeatures() if goal_features == "default" else goal_features
+        # Value of the state after a terminal step that is not a success (reward < 0 on a
+        # terminated step: leaving the arena). None: 0, as for any terminal (eq. 14). Under the
+        # sparse reward a failure that ends the episode early then looks *better* than trying
+        # for the goal (its return is only -steps so far), which teaches the agent to leave the
+        # arena; -1/(1-γ), the value of never reaching the goal, removes that incentive.
+        self.failure_value = None if failure_value is None else float(failure_value)
 
         self.convert_to_functional(actor_network, "actor_network", create_target_params=True)
         self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
@@ -181,9 +188,18 @@ class PDQNLoss(LossModule):
         """Eq. 14 with target networks: r + γ·(1 - terminated)·max_k Q'(s', k, x'(s')) [B]."""
         next_params = self._actor(self.target_actor_network_params, next_features)
         next_q = self._qvalues(self.target_qvalue_network_params, next_features, next_params)
-        target = reward + self.gamma * (~terminated).to(reward.dtype) * next_q.max(dim=-1).values
+        target = self.bootstrap(reward, terminated, next_q.max(dim=-1).values)
         if self.target_bounds is not None:
             target = target.clamp(*self.target_bounds)
+        return target
+
+    def bootstrap(self, reward: Tensor, terminated: Tensor, next_value: Tensor) -> Tensor:
+        """``r + γ·(1 - terminated)·V'(s')`` (eq. 14), with ``failure_value`` for failed terminals."""
+        keep = (~terminated).to(reward.dtype)
+        target = torch.addcmul(reward, keep, next_value, value=self.gamma)
+        if self.failure_value is not None:
+            failed = (terminated & (reward < 0)).to(reward.dtype)
+            target = target.add_(failed, alpha=self.gamma * self.failure_value)
         return target
 
     def losses(
