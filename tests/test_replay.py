@@ -367,6 +367,13 @@ def test_memmap_storage(tmp_path) -> None:
     rb = make_buffer(storage="memmap", scratch_dir=tmp_path / "mm")
     fill(rb, batches)
     _check_future_goals(rb.sample(512))
+    # The direct leaf writes land in the memory-mapped files as in RAM storage.
+    ram = make_buffer()
+    fill(ram, batches)
+    n = len(ram)
+    assert len(rb) == n
+    for key in ram.storage._storage.keys(True, True):
+        assert torch.equal(rb.storage._storage[key][:n], ram.storage._storage[key][:n]), key
 
 
 def test_bad_arguments_are_named() -> None:
@@ -383,6 +390,13 @@ def test_bad_arguments_are_named() -> None:
     rb.extend_trajectories(make_batches(3, 4, 1)[0][0])
     with pytest.raises(ValueError, match="2 envs"):
         rb.extend_trajectories(make_batches(2, 4, 1)[0][0])
+    with pytest.raises(KeyError, match="observation"):
+        rb.extend_trajectories(make_batches(3, 4, 1)[0][0].exclude("observation"))
+    with pytest.raises(ValueError, match=r"batch shape \[N, T\] or \[N\], got \(3, 4, 1\)"):
+        rb.extend_trajectories(make_batches(3, 4, 1)[0][0].unsqueeze(-1))
+    small = make_buffer(capacity=5)
+    with pytest.raises(ValueError, match="episode of 6 steps exceeds capacity 5"):
+        small.extend_trajectories(_episode(0, 0, 6, False, None).unsqueeze(0))
 
 
 def test_real_direct_env_rollouts_through_collector() -> None:

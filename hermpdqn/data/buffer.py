@@ -45,7 +45,7 @@ from hermpdqn.data.hindsight import (
     Strategy,
     segment_offsets,
 )
-from hermpdqn.data.staging import EpisodeStaging, FlatKey, flat_key, leaves_of
+from hermpdqn.data.staging import EpisodeStaging, LeafReader, flat_key
 
 logger = logging.getLogger(__name__)
 
@@ -255,6 +255,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self._exclude = [flat_key(k) for k in self.exclude_keys]
         self._staging: EpisodeStaging | None = None
         self._done_index = -1
+        self._reader: LeafReader | None = None
         self._episode_counter = 0
         self._store_root: TensorDictBase | None = None
         self._store_leaves: list[torch.Tensor] | None = None
@@ -307,29 +308,33 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         staging = self._staging
         if staging is None:
             self._check_keys(td)
-            keys = [
-                k
-                for k in map(flat_key, td.keys(include_nested=True, leaves_only=True))
-                if not any(k[: len(x)] == x for x in self._exclude)
-            ]
-            leaves = self._batch_leaves(td, keys, t)
-            staging = self._staging = EpisodeStaging(keys, leaves)
-            self._done_index = keys.index(flat_key(NEXT_DONE))
+            self._reader = LeafReader(
+                [
+                    k
+                    for k in map(flat_key, td.keys(include_nested=True, leaves_only=True))
+                    if not any(k[: len(x)] == x for x in self._exclude)
+                ]
+            )
+            leaves = self._batch_leaves(td, t)
+            # Our storage is a LazyTensorStorage on its default device, the CPU.
+            staging = self._staging = EpisodeStaging(
+                self._reader.keys, leaves, torch.device(self._storage.device)
+            )
+            self._done_index = staging.keys.index(flat_key(NEXT_DONE))
         elif n != staging.num_envs:
             raise ValueError(f"batch has {n} envs, the buffer was fed {staging.num_envs} before")
         else:
-            leaves = self._batch_leaves(td, staging.keys, t)
+            leaves = self._batch_leaves(td, t)
         if t == 0:
             return _NO_EPISODES
         first = staging.write(leaves, t)
-        done = leaves[self._done_index].reshape(n, t)
+        done = leaves[self._done_index].reshape(n, t).to(staging.ring[0].device)
         if not bool(done.any()):
             return _NO_EPISODES
         return self._write_episodes(staging.ends(done, first))
 
-    @staticmethod
-    def _batch_leaves(td: TensorDictBase, keys: list[FlatKey], t: int) -> list[torch.Tensor]:
-        leaves = leaves_of(td, keys)
+    def _batch_leaves(self, td: TensorDictBase, t: int) -> list[torch.Tensor]:
+        leaves = self._reader(td)
         if td.batch_dims == 1:
             leaves = [x.unsqueeze(1) for x in leaves]
         return leaves
@@ -408,37 +413,35 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
     def _store_rows(self, rows: torch.Tensor, total: int) -> torch.Tensor:
         """Write staging ``rows`` to the storage after ``total - len(rows)`` skipped ones.
 
-        Equivalent to torchrl's round-robin ``extend`` of all ``total`` rows, in capacity-sized
-        pieces (the skipped rows would be overwritten by the kept ones); returns the slots of
-        the kept rows. Why not ``self.extend``: its TensorDict setitem costs ~0.5 ms per call
-        (leaf checks in Python), more than all the rest of a write. Once torchrl has created the
-        lazy storage, each stored leaf gets one ``index_select`` straight into its storage slice
-        here, and the writer's and storage's counters are advanced exactly as its ``extend``
-        advances them (the equivalence test compares both paths' ``state_dict``).
+        Equivalent to torchrl's round-robin ``extend`` of all ``total`` rows in capacity-sized
+        pieces (the skipped rows would be overwritten by the kept ones); returns the slots of the
+        kept rows. Why not ``self.extend``: its TensorDict setitem costs ~0.5 ms per call (leaf
+        checks in Python), more than all the rest of a write. Once torchrl has created the lazy
+        storage, each stored leaf gets one ``index_select`` straight into its storage slice here,
+        and the writer's and the storage's counters advance exactly as in torchrl's ``extend``
+        (the reference test compares storage, cursor, write count and length after both).
         """
         cap = self.capacity
         staging = self._staging
         writer, storage = self._writer, self._storage
         kept = rows.shape[0]
+        store = self._storage_leaves()
+        if store is None or (self._transform is not None and len(self._transform) > 0):
+            # torchrl's own path: creates the lazy storage and applies any inverse transforms.
+            data = TensorDict(
+                {k: r[rows] for k, r in zip(staging.keys, staging.flat_ring, strict=True)},
+                batch_size=[kept],
+            )
+            writer._cursor = (writer._cursor + total - kept) % cap
+            writer._write_count += total - kept
+            return self.extend(data)
         with self._replay_lock, self._write_lock:
             cursor = writer._cursor
             first = (cursor + total - kept) % cap
             index = torch.arange(first, first + kept)
-            if first + kept > cap:
-                index %= cap
-            store = self._storage_leaves()
-            if store is None or (self._transform is not None and len(self._transform) > 0):
-                # torchrl's own path: initialises the lazy storage and applies any transforms.
-                data = TensorDict(
-                    {k: r[rows] for k, r in zip(staging.keys, staging.flat_ring, strict=True)},
-                    batch_size=[kept],
-                )
-                writer._cursor = first
-                self.extend(data)
-                writer._write_count += total - kept
-                return index
             pieces = [(first, rows, index)]
             if first + kept > cap:  # the run wraps past the end of the storage
+                index %= cap
                 split = cap - first
                 pieces = [(first, rows[:split], index[:split]), (0, rows[split:], index[split:])]
             for slot, part, slots in pieces:
@@ -500,6 +503,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         staged = state["staging"]
         self._staging = None if staged is None else EpisodeStaging.from_state_dict(staged)
         if self._staging is not None:
+            self._reader = LeafReader(self._staging.keys)
+            if self._reader.keys != self._staging.keys:
+                raise ValueError("corrupt staging state: its keys are not grouped by parent")
             self._done_index = self._staging.keys.index(flat_key(NEXT_DONE))
         # The storage may hold new tensors now.
         self._store_root = self._store_leaves = None

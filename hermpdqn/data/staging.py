@@ -21,6 +21,7 @@ lists of tensors in a fixed key order cost one C++ dispatch per call for the wri
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import torch
@@ -39,26 +40,45 @@ def flat_key(key: str | tuple[str, ...]) -> FlatKey:
     return (key,) if isinstance(key, str) else tuple(key)
 
 
-def leaves_of(td: TensorDictBase, keys: list[FlatKey]) -> list[torch.Tensor]:
-    """The tensors of ``td`` at ``keys``, in that order.
+class LeafReader:
+    """Reads the tensors at fixed leaf keys out of each batch, in :attr:`keys` order.
 
-    For a plain ``TensorDict`` this walks its private ``_tensordict`` dicts: nested ``get`` costs
-    ~2 µs per key, the walk ~0.2 µs, and this runs once per collector batch. Anything else (or a
-    missing key) goes through the public ``get``, which names a missing key.
+    :attr:`keys` is the given keys grouped by parent. For a plain ``TensorDict`` this walks its
+    private ``_tensordict`` dicts with one ``itemgetter`` per parent: nested ``get`` costs ~2 µs
+    per key, this ~0.1 µs, and it runs once per collector batch. Anything else (another
+    TensorDict type, or a missing key) goes through the public ``get``; a missing key is named.
     """
-    if type(td) is TensorDict:
-        out = []
-        try:
-            root = td._tensordict
-            for key in keys:
-                d = root
-                for part in key[:-1]:
-                    d = d[part]._tensordict
-                out.append(d[key[-1]])
-            return out
-        except (KeyError, AttributeError):
-            pass
-    return [td.get(key) for key in keys]
+
+    def __init__(self, keys: list[FlatKey]) -> None:
+        groups: dict[FlatKey, list[str]] = {}
+        for key in keys:
+            groups.setdefault(key[:-1], []).append(key[-1])
+        self.keys = [(*parent, name) for parent, names in groups.items() for name in names]
+        self._groups = [
+            (parent, operator.itemgetter(*names), len(names)) for parent, names in groups.items()
+        ]
+
+    def __call__(self, td: TensorDictBase) -> list[torch.Tensor]:
+        if type(td) is TensorDict:
+            out: list[torch.Tensor] = []
+            try:
+                root = td._tensordict
+                for parent, getter, count in self._groups:
+                    d = root
+                    for part in parent:
+                        d = d[part]._tensordict
+                    if count == 1:
+                        out.append(getter(d))
+                    else:
+                        out.extend(getter(d))
+                return out
+            except (KeyError, AttributeError):
+                pass
+        out = [td.get(key, None) for key in self.keys]
+        missing = [key for key, value in zip(self.keys, out, strict=True) if value is None]
+        if missing:
+            raise KeyError(f"batch lacks {missing}, which earlier batches had")
+        return out
 
 
 class EpisodeStaging:
@@ -66,14 +86,18 @@ class EpisodeStaging:
 
     Args:
         keys: the leaf keys kept, in a fixed order.
-        templates: one batch's leaves ``[N, T, *feature]`` (shapes, dtypes, device).
+        templates: one batch's leaves ``[N, T, *feature]`` (shapes and dtypes).
+        device: where the ring lives: the storage's device, so that episodes are gathered into
+            the storage without a transfer (batches on another device are copied in).
     """
 
-    def __init__(self, keys: list[FlatKey], templates: list[torch.Tensor]) -> None:
+    def __init__(
+        self, keys: list[FlatKey], templates: list[torch.Tensor], device: torch.device
+    ) -> None:
         self.keys = list(keys)
         n, t = templates[0].shape[:2]
         self.num_envs = int(n)
-        self._specs = [(x.shape[2:], x.dtype, x.device) for x in templates]
+        self._specs = [(x.shape[2:], x.dtype, device) for x in templates]
         self.time = 0  # global step of the next batch's first column
         self.start = torch.zeros(n, dtype=torch.int64)  # global step where each env's episode began
         self.oldest = 0  # min(start): the oldest step still needed
