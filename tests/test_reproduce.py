@@ -1,0 +1,396 @@
+"""benchmarks/reproduce.py and benchmarks/aggregate.py: plan, scheduling, resume/skip, failure
+and interrupt handling, statistics, tables, figures and checkpoints, on synthetic run
+directories and fake training commands (fast), plus one real tiny end-to-end sweep."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import aggregate as agg  # noqa: E402
+from benchmarks import reproduce as rep  # noqa: E402
+
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+# ---------------------------------------------------------------------------------- the plan
+def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
+    plan = rep.make_plan()
+    assert len(plan) == (4 * 2 + 2 + 2) * 7 == 84
+    assert len({s.name for s in plan}) == 84
+    pairs = {(s.label, s.env) for s in plan}
+    assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
+    assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
+    assert ("hermpdqn-nogsm", "relay") in pairs and ("herpdqn-gsm", "relay") in pairs
+    assert ("hermpdqn-nogsm", "direct") not in pairs
+    assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
+    assert all(s.paper_budget for s in plan)
+
+
+def test_run_names_and_overrides() -> None:
+    spec = rep.RunSpec("hermpdqn-nogsm", "relay", 20)
+    assert spec.name == "hermpdqn-nogsm-relay-seed20"
+    assert spec.budget == 30000
+    o = spec.overrides(Path("/r/x"))
+    assert o[:3] == ["env=relay", "algo=hermpdqn", "seed=20"]
+    assert "env.goal_switching=false" in o
+    assert {"num_threads=1", "logger=none", "progress=false"} <= set(o)
+    assert o[-1] == "hydra.run.dir=/r/x"
+    assert not any(x.startswith("episodes=") for x in o)
+    gsm = rep.RunSpec("herpdqn-gsm", "relay", 0).overrides(Path("d"))
+    assert "algo=herpdqn" in gsm and "env.goal_switching=true" in gsm
+    # A reduced budget lives in its own directory; the paper's budget given explicitly does not.
+    reduced = rep.RunSpec("pdqn", "direct", 1, episodes=300, num_envs=8, extra=("optim.tau=0.01",))
+    assert reduced.name == "pdqn-direct-seed1-ep300-ne8" and not reduced.paper_budget
+    assert {"episodes=300", "num_envs=8", "optim.tau=0.01"} <= set(reduced.overrides(Path("d")))
+    assert rep.RunSpec("pdqn", "direct", 1, episodes=2000).name == "pdqn-direct-seed1"
+
+
+def test_plan_filters_and_errors() -> None:
+    plan = rep.make_plan(envs=["relay"], algos=["hermpdqn", "herpdqn-gsm"], seeds=[0, 1])
+    assert [s.name for s in plan] == [
+        "hermpdqn-relay-seed0",
+        "hermpdqn-relay-seed1",
+        "herpdqn-gsm-relay-seed0",
+        "herpdqn-gsm-relay-seed1",
+    ]
+    with pytest.raises(ValueError, match="unknown env relya"):
+        rep.make_plan(envs=["relya"])
+    with pytest.raises(ValueError, match="nothing to run"):
+        rep.make_plan(envs=["direct"], algos=["herpdqn-gsm"])
+    with pytest.raises(ValueError, match="--episodes must be a positive integer, got 0"):
+        rep.make_plan(episodes=0)
+    assert rep.main(["--envs", "direct", "--algos", "hermpdqn-nogsm", "--dry-run"]) == 2
+
+
+def test_dry_run_prints_commands_and_status(tmp_path: Path, capsys) -> None:
+    (tmp_path / "pdqn-direct-seed0" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "pdqn-direct-seed0" / "checkpoints" / "last.pt").write_bytes(b"x")
+    (tmp_path / "pdqn-direct-seed1").mkdir()
+    (tmp_path / "pdqn-direct-seed1" / "eval.json").write_text("{}")
+    code = rep.main(
+        [
+            *("--envs", "direct", "--algos", "pdqn", "--seeds", "0", "1", "20"),
+            *("--runs-dir", str(tmp_path), "--dry-run"),
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "# pdqn-direct-seed0 [resume]" in out
+    assert "# pdqn-direct-seed1 [done]" in out
+    assert "# pdqn-direct-seed20 [new]" in out
+    assert f"hydra.run.dir={tmp_path}/pdqn-direct-seed20" in out
+    assert not (tmp_path / "pdqn-direct-seed20").exists()  # a dry run creates nothing
+
+
+# ---------------------------------------------------------------------------------- scheduling
+FAKE_TRAIN = textwrap.dedent(
+    """
+    import json, os, signal, sys, time
+    run_dir, seed, mode = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+    os.makedirs(run_dir, exist_ok=True)
+    def on_term(signum, frame):
+        open(os.path.join(run_dir, "checkpointed"), "w").write(str(signum))
+        sys.exit(128 + signum)
+    signal.signal(signal.SIGTERM, on_term)
+    open(os.path.join(run_dir, "started"), "w").write(str(time.time()))
+    print("training", seed, flush=True)
+    if mode == "hang":
+        time.sleep(60)
+    time.sleep(0.3)
+    if seed == 1:
+        print("boom", file=sys.stderr)
+        sys.exit(3)
+    json.dump({"success_rate": 0.5, "mean_reward": -10.0, "mean_length": 10.0, "episodes": 1000},
+              open(os.path.join(run_dir, "eval.json"), "w"))
+    """
+)
+
+
+@pytest.fixture
+def fake_train(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    script = tmp_path / "fake_train.py"
+    script.write_text(FAKE_TRAIN)
+
+    def use(mode: str = "ok") -> None:
+        monkeypatch.setattr(
+            rep.RunSpec,
+            "command",
+            lambda self, run_dir: [sys.executable, str(script), str(run_dir), str(self.seed), mode],
+        )
+
+    return use
+
+
+def test_run_plan_parallel_skip_failure_and_rerun(tmp_path: Path, fake_train, capsys) -> None:
+    fake_train()
+    runs = tmp_path / "runs"
+    plan = rep.make_plan(envs=["direct"], algos=["hermpdqn"], seeds=[0, 1, 20])
+    exits = rep.run_plan(plan, runs, jobs=2)
+    assert exits == {
+        "hermpdqn-direct-seed0": 0,
+        "hermpdqn-direct-seed1": 3,
+        "hermpdqn-direct-seed20": 0,
+    }
+    out = capsys.readouterr().out
+    assert "[FAILED (exit code 3)] hermpdqn-direct-seed1" in out
+    # Two ran side by side: the third started only after one of the first two had finished.
+    starts = sorted(float((runs / s.name / "started").read_text()) for s in plan)
+    assert starts[1] - starts[0] < 0.3 <= starts[2] - starts[0]
+    log = (runs / "hermpdqn-direct-seed1" / "stdout.log").read_text()
+    assert "training 1" in log and "boom" in log and "=== " in log  # stdout and stderr, headed
+    record = json.loads((runs / "hermpdqn-direct-seed1" / "reproduce.json").read_text())
+    assert record["exits"] == [3] and record["label"] == "hermpdqn" and record["budget"] == 2000
+    # Re-running skips the finished runs and retries the failed one (same directory: resume).
+    assert rep.run_plan(plan, runs, jobs=2) == {"hermpdqn-direct-seed1": 3}
+    record = json.loads((runs / "hermpdqn-direct-seed1" / "reproduce.json").read_text())
+    assert record["exits"] == [3, 3]
+    assert log in (runs / "hermpdqn-direct-seed1" / "stdout.log").read_text()  # appended
+
+
+def test_interrupt_forwards_sigterm_to_children(
+    tmp_path: Path, fake_train, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fake_train("hang")
+    runs = tmp_path / "runs"
+    plan = rep.make_plan(envs=["direct"], algos=["pdqn"], seeds=[0, 20, 40])
+    real_sleep = rep.time.sleep
+
+    def sleep(s: float) -> None:  # Ctrl-C once both running children are up
+        real_sleep(s)
+        if all(
+            (runs / n / "started").exists() for n in ("pdqn-direct-seed0", "pdqn-direct-seed20")
+        ):
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(rep.time, "sleep", sleep)
+    with pytest.raises(KeyboardInterrupt):
+        rep.run_plan(plan, runs, jobs=2)
+    for name in ("pdqn-direct-seed0", "pdqn-direct-seed20"):
+        assert (runs / name / "checkpointed").read_text() == str(int(signal.SIGTERM))
+        rec = json.loads((runs / name / "reproduce.json").read_text())
+        assert rec["exits"] == [128 + int(signal.SIGTERM)]
+    assert not (runs / "pdqn-direct-seed40").exists()  # never started
+
+
+# ---------------------------------------------------------------------------------- statistics
+def test_iqm_matches_scipy_trim_mean() -> None:
+    scipy_stats = pytest.importorskip("scipy.stats")
+    assert agg.iqm(np.array([100.0, 1, 2, 3, 4, 5, 6, 7])) == pytest.approx(4.5)  # mean of 3..6
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 5, 7, 14):
+        x = rng.random(n)
+        assert agg.iqm(x) == pytest.approx(float(scipy_stats.trim_mean(x, 0.25)))
+
+
+def test_stratified_bootstrap_keeps_task_sizes_and_is_deterministic() -> None:
+    # Stratified: every resample has exactly 3 zeros and 5 ones, so the mean is always 5/8; an
+    # unstratified bootstrap over the 8 pooled scores would spread.
+    lo, hi = agg.stratified_bootstrap_ci([np.zeros(3), np.ones(5)], np.mean, n_resamples=500)
+    assert lo == hi == pytest.approx(5 / 8)
+    x = [np.array([0.1, 0.5, 0.6, 0.7, 0.9, 0.95, 0.2])]
+    a = agg.stratified_bootstrap_ci(x, n_resamples=2000)
+    assert a == agg.stratified_bootstrap_ci(x, n_resamples=2000)  # fixed seed
+    assert 0.1 <= a[0] < agg.iqm(x[0]) < a[1] <= 0.95
+    assert agg.stratified_bootstrap_ci([np.full(4, 0.3)]) == pytest.approx((0.3, 0.3))
+    with pytest.raises(ValueError, match="at least one score"):
+        agg.stratified_bootstrap_ci([np.array([])])
+
+
+def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
+    lines = [
+        {"episode": 10, "train/success_rate_10": 0.1},
+        {"episode": 20, "train/success_rate_10": 0.2},
+        {"episode": 20, "eval/success_rate": 0.9},
+        {"episode": 20, "train/success_rate_10": 0.25},  # logged again after a resume
+        {"episode": 30, "train/success_rate_10": None},
+    ]
+    text = "\n".join(json.dumps(r) for r in lines) + '\n{"episode": 40, "train/su'
+    (tmp_path / "metrics.jsonl").write_text(text)
+    x, y = agg.read_curve(tmp_path, "train/success_rate_10")
+    assert x.tolist() == [10, 20] and y.tolist() == [0.1, 0.25]
+
+
+def test_mean_band_interpolates_within_each_runs_range() -> None:
+    a = (np.array([0.0, 10.0]), np.array([0.0, 1.0]))
+    b = (np.array([0.0, 5.0]), np.array([1.0, 1.0]))
+    mean, std, n = agg.mean_band([a, b], np.array([0.0, 5.0, 10.0, 20.0]))
+    assert n == 2
+    assert mean[:3].tolist() == pytest.approx([0.5, 0.75, 1.0])  # at 10 only run a counts
+    assert std[:3].tolist() == pytest.approx([0.5, 0.25, 0.0])
+    assert math.isnan(mean[3])
+
+
+# ---------------------------------------------------------------------------------- aggregate
+def _fake_run(
+    runs: Path,
+    label: str,
+    env: str,
+    seed: int,
+    *,
+    success: float | None,
+    reward: float = -40.0,
+    episodes: int | None = None,
+    exits: tuple[int, ...] = (0,),
+) -> Path:
+    spec = rep.RunSpec(label, env, seed, episodes=episodes)
+    d = runs / spec.name
+    d.mkdir(parents=True)
+    rep._record(d, spec)
+    rec = json.loads((d / "reproduce.json").read_text())
+    rec["exits"] = list(exits)
+    (d / "reproduce.json").write_text(json.dumps(rec))
+    budget = spec.budget
+    metrics = [
+        {
+            "episode": e,
+            "train/success_rate_10": e / budget,
+            "train/success_rate_100": e / budget,
+            "train/success_rate_total": e / budget / 2,
+        }
+        for e in range(10, budget + 1, budget // 10)
+    ]
+    (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
+    if success is not None:
+        ev = {"success_rate": success, "mean_reward": reward, "mean_length": 30.0, "episodes": 1000}
+        (d / "eval.json").write_text(json.dumps(ev))
+        info = {
+            "algo": spec.algo,
+            "env": env,
+            "seed": seed,
+            "episodes": budget,
+            "env_steps": 1000,
+            "updates": 400,
+            "num_envs": 1,
+            "wall_train_s": 12.5,
+            "wall_update_s": 10.0,
+            "wall_final_eval_s": 1.5,
+        }
+        (d / "run.json").write_text(json.dumps(info))
+        (d / "policy.pt").write_bytes(b"policy of " + spec.name.encode())
+    return d
+
+
+def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    for seed, sr, rw in ((0, 0.8, -40.0), (1, 0.9, -30.0), (20, 1.0, -20.0)):
+        _fake_run(runs, "hermpdqn", "direct", seed, success=sr, reward=rw)
+    _fake_run(runs, "hermpdqn", "direct", 40, success=None, exits=(1,))  # failed
+    _fake_run(runs, "hermpdqn", "direct", 60, success=None, exits=())  # still running
+    _fake_run(runs, "pdqn", "direct", 0, success=0.3, reward=-80.0)
+    _fake_run(runs, "hermpdqn-nogsm", "relay", 0, success=0.1)
+    _fake_run(runs, "herpdqn", "direct", 0, success=0.5, episodes=100)  # reduced budget
+    written = agg.aggregate(runs, out, trajectories=False)
+
+    # Per-seed raw numbers of finished runs only.
+    names = sorted(p.name for p in (out / "results").iterdir())
+    assert names == [
+        "hermpdqn-direct-seed0.json",
+        "hermpdqn-direct-seed1.json",
+        "hermpdqn-direct-seed20.json",
+        "hermpdqn-nogsm-relay-seed0.json",
+        "herpdqn-direct-seed0-ep100.json",
+        "pdqn-direct-seed0.json",
+    ]
+    r = json.loads((out / "results" / "hermpdqn-direct-seed1.json").read_text())
+    assert r["eval"]["success_rate"] == 0.9 and r["run"]["wall_train_s"] == 12.5
+    assert r["paper_budget"] is True
+    assert (
+        json.loads((out / "results" / "herpdqn-direct-seed0-ep100.json").read_text())[
+            "paper_budget"
+        ]
+        is False
+    )
+    # Checkpoints: finished runs of algo hermpdqn (the no-GSM ablation included), nothing else.
+    cks = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert cks == [
+        "hermpdqn-direct-seed0.pt",
+        "hermpdqn-direct-seed1.pt",
+        "hermpdqn-direct-seed20.pt",
+        "hermpdqn-nogsm-relay-seed0.pt",
+    ]
+    assert (
+        out / "checkpoints" / "hermpdqn-direct-seed1.pt"
+    ).read_bytes() == b"policy of hermpdqn-direct-seed1"
+
+    md = (out / "RESULTS.md").read_text()
+    assert md.count("<!-- BEGIN reproduction -->") == 1
+    # mean 0.9, sample std 0.1 (ddof = 1); rewards -30 ± 10; 3 of 7 seeds, one failed;
+    # IQM of 3 values cuts none: 0.9.
+    assert "| HER-MPDQN (ours) | 0.900 ± 0.100 | -30.00 ± 10.00 | 0.900 [" in md
+    assert "| 3/7 (1 failed) | 2000 (paper) |" in md
+    assert "| HER-MPDQN (paper) | 0.810 ± 0.030 | -40.09 ± 4.86 |" in md
+    assert "| P-DQN (ours) | 0.300 ± 0.000 | -80.00 ± 0.00 | 0.300 (1 seed, no CI) | 1/7 |" in md
+    assert (
+        "| HER-PDQN (ours) | 0.500 ± 0.000 |" in md and "100 (**reduced budget**, paper 2000)" in md
+    )
+    assert "| HER-MPDQN, no goal switching (ours) | 0.100 ± 0.000 |" in md
+    assert "| hermpdqn-direct-seed40 | failed (exit code 1) |" in md
+    assert "| hermpdqn-direct-seed60 | incomplete |" in md
+    assert (
+        "| hermpdqn-direct-seed0 | done | 2000 | 1000 | 400 | 12.5 | 10.0 | 25.00 | 1.5 | 0.800 |"
+        in md
+    )
+
+    figs = sorted(p.name for p in written["figures"])
+    assert figs == ["fig5_direct-ep100.png", "fig5_direct.png", "fig6_relay.png"]
+    for f in written["figures"]:
+        assert f.read_bytes()[:8] == PNG_MAGIC
+    # A second aggregate replaces the section rather than appending another.
+    agg.aggregate(runs, out, trajectories=False)
+    assert (out / "RESULTS.md").read_text().count("<!-- BEGIN reproduction -->") == 1
+
+
+def test_aggregate_of_nothing_says_so(tmp_path: Path) -> None:
+    written = agg.aggregate(tmp_path / "missing", tmp_path / "out", trajectories=False)
+    assert written["runs"] == [] and written["figures"] == []
+    assert "(no runs yet)" in (tmp_path / "out" / "RESULTS.md").read_text()
+
+
+# ---------------------------------------------------------------------------------- end to end
+def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
+    """reproduce.py -> hermpdqn.train subprocess -> aggregate.py, incl. Figure 7, on a tiny budget."""
+    tiny = [
+        "eval_episodes=20",
+        "eval.episodes=10",
+        "eval.interval_episodes=2",
+        "optim.updates_from_length=false",
+        "optim.updates_per_episode=2",
+        "optim.learning_starts=32",
+        "optim.batch_size=32",
+        "replay.capacity=1000",
+        "checkpoint.interval_episodes=0",
+    ]
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    argv = ["--envs", "relay", "--algos", "hermpdqn", "--seeds", "0", "--episodes", "3"]
+    argv += ["--num-envs", "2", "--runs-dir", str(runs), "--out-dir", str(out), "--extra", *tiny]
+    os.environ.setdefault("WANDB_MODE", "disabled")
+    assert rep.main(argv) == 0
+    run = runs / "hermpdqn-relay-seed0-ep3-ne2"
+    ev = json.loads((run / "eval.json").read_text())
+    assert ev["episodes"] == 20 and 0.0 <= ev["success_rate"] <= 1.0
+    assert (out / "checkpoints" / "hermpdqn-relay-seed0-ep3-ne2.pt").is_file()
+    fig7 = out / "figures" / "fig7_relay_trajectories.png"
+    assert fig7.read_bytes()[:8] == PNG_MAGIC
+    md = (out / "RESULTS.md").read_text()
+    assert "3 (**reduced budget**, paper 30000), 2 envs; evaluated on 20 episodes, not 1000" in md
+    # Finished: a second sweep runs nothing.
+    assert (
+        rep.run_plan(
+            rep.make_plan(envs=["relay"], algos=["hermpdqn"], seeds=[0], episodes=3, num_envs=2),
+            runs,
+            jobs=1,
+        )
+        == {}
+    )
