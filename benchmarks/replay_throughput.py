@@ -215,7 +215,6 @@ def main() -> None:
         f"write): {write_s / episodes * 1e6:.0f} µs per completed episode "
         f"({write_s / steps * 1e6:.1f} µs per transition).",
         "",
-        "",
         *write_lines,
         "",
         "Goals: relabelled sampling at most 2x plain sampling; write cost per call far below "
