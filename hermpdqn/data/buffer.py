@@ -4,8 +4,9 @@
 ``LazyTensorStorage`` (or ``LazyMemmapStorage``) and torchrl's round-robin writer. What it adds:
 
 - a write path for collector output ``[N, T]`` (:meth:`HindsightReplayBuffer.extend_trajectories`)
-  that keeps each env's partial episode and writes only complete episodes, so hindsight goals
-  can come from the whole episode and one env's stream never mixes with another's;
+  that keeps each env's partial episode (in a staging ring of plain tensors,
+  :mod:`hermpdqn.data.staging`) and writes only complete episodes, so hindsight goals can come
+  from the whole episode and one env's stream never mixes with another's;
 - :class:`EpisodeSampler`, a torchrl ``Sampler`` holding the per-slot episode bookkeeping
   (step, length, stage segment, episode id, env id) and drawing uniformly from slots of
   *intact* episodes only: when the writer overwrites the head of the oldest episode, the rest
