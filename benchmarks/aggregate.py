@@ -30,6 +30,7 @@ import json
 import logging
 import math
 import shutil
+import signal
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -79,6 +80,13 @@ PAPER: dict[tuple[str, str], tuple[float, float, float | None, float | None]] = 
 }
 CURVE_KEY = {"direct": "train/success_rate_10", "relay": "train/success_rate_100"}
 """Paper Figs. 5 and 6, left panels: success of the last 10 (direct) / 100 (relay) episodes."""
+INTERRUPTED_EXITS = {
+    128 + int(signal.SIGINT),
+    128 + int(signal.SIGTERM),
+    -int(signal.SIGINT),
+    -int(signal.SIGTERM),
+}
+"""Exit codes of a stopped run: hermpdqn.train's 128 + signal, or a child killed before its handler."""
 TOTAL_KEY = "train/success_rate_total"
 """Right panels: the success rate over the whole training so far."""
 
@@ -109,9 +117,13 @@ class Run:
 
     @property
     def status(self) -> str:
-        """``done``, ``failed`` (last exit nonzero, not finished) or ``incomplete``."""
+        """``done``; ``interrupted`` (stopped by SIGINT / SIGTERM: it resumes when re-run);
+        ``failed`` (last exit nonzero otherwise, not finished); or ``incomplete`` (running, or
+        never finished)."""
         if self.eval is not None:
             return "done"
+        if self.exits and self.exits[-1] in INTERRUPTED_EXITS:
+            return "interrupted"
         if self.exits and self.exits[-1] != 0:
             return "failed"
         return "incomplete"

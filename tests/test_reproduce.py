@@ -288,6 +288,7 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
         _fake_run(runs, "hermpdqn", "direct", seed, success=sr, reward=rw)
     _fake_run(runs, "hermpdqn", "direct", 40, success=None, exits=(1,))  # failed
     _fake_run(runs, "hermpdqn", "direct", 60, success=None, exits=())  # still running
+    _fake_run(runs, "hermpdqn", "direct", 80, success=None, exits=(1, 143))  # Ctrl-C'd
     _fake_run(runs, "pdqn", "direct", 0, success=0.3, reward=-80.0)
     _fake_run(runs, "hermpdqn-nogsm", "relay", 0, success=0.1)
     _fake_run(runs, "herpdqn", "direct", 0, success=0.5, episodes=100)  # reduced budget
@@ -338,6 +339,7 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     assert "| HER-MPDQN, no goal switching (ours) | 0.100 ± 0.000 |" in md
     assert "| hermpdqn-direct-seed40 | failed (exit code 1) |" in md
     assert "| hermpdqn-direct-seed60 | incomplete |" in md
+    assert "| hermpdqn-direct-seed80 | interrupted |" in md
     assert (
         "| hermpdqn-direct-seed0 | done | 2000 | 1000 | 400 | 12.5 | 10.0 | 25.00 | 1.5 | 0.800 |"
         in md
