@@ -108,7 +108,8 @@ FAKE_TRAIN = textwrap.dedent(
     print("training", seed, flush=True)
     if mode == "hang":
         time.sleep(60)
-    time.sleep(0.3)
+    time.sleep(1.0)
+    open(os.path.join(run_dir, "ended"), "w").write(str(time.time()))
     if seed == 1:
         print("boom", file=sys.stderr)
         sys.exit(3)
@@ -145,9 +146,16 @@ def test_run_plan_parallel_skip_failure_and_rerun(tmp_path: Path, fake_train, ca
     }
     out = capsys.readouterr().out
     assert "[FAILED (exit code 3)] hermpdqn-direct-seed1" in out
-    # Two ran side by side: the third started only after one of the first two had finished.
-    starts = sorted(float((runs / s.name / "started").read_text()) for s in plan)
-    assert starts[1] - starts[0] < 0.3 <= starts[2] - starts[0]
+    # Never more than two at a time, and two did run side by side.
+    spans = [
+        (
+            float((runs / s.name / "started").read_text()),
+            float((runs / s.name / "ended").read_text()),
+        )
+        for s in plan
+    ]
+    overlap = [sum(a <= t < b for a, b in spans) for t, _ in spans]
+    assert max(overlap) == 2
     log = (runs / "hermpdqn-direct-seed1" / "stdout.log").read_text()
     assert "training 1" in log and "boom" in log and "=== " in log  # stdout and stderr, headed
     record = json.loads((runs / "hermpdqn-direct-seed1" / "reproduce.json").read_text())
