@@ -63,6 +63,8 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "pdqn": ("pdqn", ()),
     "hermpdqn-nogsm": ("hermpdqn", ("env.goal_switching=false",)),
     "herpdqn-gsm": ("herpdqn", ("env.goal_switching=true",)),
+    # Ours beyond the paper: failed terminals (leaving the arena) bootstrap from -1/(1-γ).
+    "hermpdqn-af": ("hermpdqn", ("loss.absorbing_failure=true",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides). The last two are the relay ablation."""
 PAPER_ALGOS = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
@@ -74,6 +76,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid = [(a, e) for e in ("direct", "relay") for a in PAPER_ALGOS]
     grid += [("hermpdqn", "direct_original"), ("hermpdqn", "relay_original")]
     grid += [(a, "relay") for a in ABLATION]
+    grid += [("hermpdqn-af", e) for e in ("direct", "relay")]
     return grid
 
 
