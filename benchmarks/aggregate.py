@@ -64,7 +64,7 @@ DISPLAY = {
     "pdqn": "P-DQN",
     "hermpdqn-nogsm": "HER-MPDQN, no goal switching",
     "herpdqn-gsm": "HER-PDQN + goal switching",
-    "hermpdqn-af": "HER-MPDQN + absorbing failure",
+    "hermpdqn-eq14": "HER-MPDQN, failed terminals from 0 (eq. 14 literally)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -438,12 +438,13 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "`relay_original`:\n\n" + _table(runs, "relay_original", ("hermpdqn",), paper=False),
         "### Relay ablation: multi-pass vs single pass, with and without goal switching",
         _table(runs, "relay", ablation, paper=False),
-        "### Beyond the paper: failed terminals bootstrap from -1/(1-γ) (`loss.absorbing_failure=true`)",
+        "### Failed terminals: bootstrapped from -1/(1-γ) (default) or from 0 (eq. 14 literally)",
         "Under the paper's sparse reward, leaving the arena ends an episode with a higher return "
-        "than trying for the goal, and HER-MPDQN learns to leave (README, 'Leaving the arena'). "
-        "Same agent, environment and reward; only the bootstrap of failed terminal steps differs.",
-        "Direct:\n\n" + _table(runs, "direct", ("hermpdqn", "hermpdqn-af"), paper=False),
-        "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-af"), paper=False),
+        "than trying for the goal; bootstrapped from 0 (`loss.absorbing_failure=false`), "
+        "HER-MPDQN learns to leave (README, 'Leaving the arena'). Same agent, environment and "
+        "reward; only the bootstrap of failed terminal steps differs.",
+        "Direct:\n\n" + _table(runs, "direct", ("hermpdqn", "hermpdqn-eq14"), paper=False),
+        "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-eq14"), paper=False),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -63,8 +63,9 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "pdqn": ("pdqn", ()),
     "hermpdqn-nogsm": ("hermpdqn", ("env.goal_switching=false",)),
     "herpdqn-gsm": ("herpdqn", ("env.goal_switching=true",)),
-    # Ours beyond the paper: failed terminals (leaving the arena) bootstrap from -1/(1-γ).
-    "hermpdqn-af": ("hermpdqn", ("loss.absorbing_failure=true",)),
+    # Eq. 14 read literally: failed terminals (leaving the arena) bootstrap from 0, which the
+    # agent exploits; the default (loss.absorbing_failure=true) bootstraps them from -1/(1-γ).
+    "hermpdqn-eq14": ("hermpdqn", ("loss.absorbing_failure=false",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides). The last two are the relay ablation."""
 PAPER_ALGOS = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
@@ -76,7 +77,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid = [(a, e) for e in ("direct", "relay") for a in PAPER_ALGOS]
     grid += [("hermpdqn", "direct_original"), ("hermpdqn", "relay_original")]
     grid += [(a, "relay") for a in ABLATION]
-    grid += [("hermpdqn-af", e) for e in ("direct", "relay")]
+    grid += [("hermpdqn-eq14", e) for e in ("direct", "relay")]
     return grid
 
 

@@ -104,10 +104,11 @@ class LossConfig:
     """Q regression loss: mse (paper eq. 13) or huber."""
     clamp_target: bool = True
     """Clamp the TD target to [-1/(1-γ), 0], the range of returns under the sparse reward."""
-    absorbing_failure: bool = False
+    absorbing_failure: bool = True
     """Bootstrap a terminal step that is not a success (leaving the arena) from -1/(1-γ), the
-    value of never reaching the goal, instead of 0 (paper, eq. 14). Under the sparse reward,
-    0 makes leaving the arena early look better than trying for the goal."""
+    value of never reaching the goal. False: from 0, eq. 14 read literally; under the sparse
+    reward that makes leaving the arena early look better than trying for the goal, and the
+    agent learns to leave (README, "Leaving the arena")."""
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma, "must be in [0, 1)")
