@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+from hermpdqn.plotting import plot_episode_grid
 
 log = logging.getLogger(__name__)
 
@@ -79,39 +80,11 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     episodes = result.pop("trajectories", [])
     if args.plot:
         png = Path(args.plot_file) if args.plot_file else path.parent.parent / "trajectories.png"
-        _plot_grid(png, episodes, title=f"{cfg.algo} on {cfg.env.name} (seed {cfg.seed})")
+        plot_episode_grid(png, episodes, title=f"{cfg.algo} on {cfg.env.name} (seed {cfg.seed})")
         result_png = str(png)
     else:
         result_png = None
     return {"result": result, "png": result_png}
-
-
-def _plot_grid(path: Path, episodes: list[Any], title: str) -> None:
-    import math
-
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
-
-    from hermpdqn.plotting import draw_arena, draw_trajectory
-
-    n = max(len(episodes), 1)
-    cols = min(n, 2)
-    rows = math.ceil(n / cols)
-    fig = Figure(figsize=(4 * cols, 4 * rows), dpi=100)
-    FigureCanvasAgg(fig)
-    for i, ep in enumerate(episodes):
-        ax = fig.add_subplot(rows, cols, i + 1)
-        radius = 0.06 if ep.supply is not None else 0.1
-        draw_arena(ax, ep.target, target_radius=radius, supply=ep.supply)
-        draw_trajectory(ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step)
-        ax.set_title(f"episode {i}: {'success' if ep.success else 'failure'}", fontsize="small")
-        ax.set_aspect("equal")
-    fig.suptitle(title)
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, format="png")
-    tmp.replace(path)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -28,7 +28,9 @@ __all__ = [
     "draw_arena",
     "draw_trajectory",
     "episode_from_rollout",
+    "plot_episode_grid",
     "plot_episodes",
+    "plot_training_curve",
     "render_frame",
 ]
 
@@ -240,3 +242,63 @@ def render_frame(
     canvas = fig.canvas
     canvas.draw()
     return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+
+def _save_atomic(fig: Figure, path: str | Path) -> Path:
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(f".{out.name}.tmp")
+    fig.savefig(tmp, format="png")
+    tmp.replace(out)
+    return out
+
+
+def plot_episode_grid(path: str | Path, episodes: Sequence[Episode], *, title: str = "") -> Path:
+    """Each episode in its own panel (own target and supply), e.g. trained flights (paper Fig. 7)."""
+    n = max(len(episodes), 1)
+    cols = min(n, 2)
+    rows = math.ceil(n / cols)
+    fig = Figure(figsize=(4 * cols, 4 * rows), dpi=100)
+    FigureCanvasAgg(fig)
+    for i, ep in enumerate(episodes):
+        ax = fig.add_subplot(rows, cols, i + 1)
+        radius = 0.06 if ep.supply is not None else 0.1
+        draw_arena(ax, ep.target, target_radius=radius, supply=ep.supply)
+        draw_trajectory(ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step)
+        ax.set_title(f"episode {i}: {'success' if ep.success else 'failure'}", fontsize="small")
+        ax.set_aspect("equal")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return _save_atomic(fig, path)
+
+
+def plot_training_curve(
+    path: str | Path,
+    records: Sequence[dict[str, Any]],
+    *,
+    title: str = "",
+) -> Path:
+    """Training success rate (last 10 and last 100 episodes) and greedy evaluation success rate
+    against training episodes, from ``metrics.jsonl`` records (paper Figs. 5 and 6, one run)."""
+    fig = Figure(figsize=(6, 4), dpi=100)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot(1, 1, 1)
+    for key, style in (
+        ("train/success_rate_10", dict(lw=0.8, alpha=0.6)),
+        ("train/success_rate_100", dict(lw=1.8)),
+        ("eval/success_rate", dict(marker="o", ms=3, lw=1.2)),
+    ):
+        pts = [(r["episode"], r[key]) for r in records if r.get(key) is not None]
+        if pts:
+            xs, ys = zip(*pts, strict=True)
+            ax.plot(xs, ys, label=key, **style)
+    ax.set_xlabel("training episodes")
+    ax.set_ylabel("success rate")
+    ax.set_ylim(-0.02, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper left", fontsize="small")
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _save_atomic(fig, path)

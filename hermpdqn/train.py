@@ -90,6 +90,8 @@ def main(cfg: DictConfig) -> float:
             f"mean reward {final['mean_reward']:.2f}, mean length {final['mean_length']:.1f}"
         )
     print(f"run directory: {result.run_dir}")
+    for plot in result.plots:
+        print(f"plot: {plot}")
     if result.wandb_dir:
         print(
             f"W&B offline files: {result.wandb_dir} (upload with `wandb sync {result.wandb_dir}`)"

@@ -99,7 +99,10 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
         assert ev["episodes"] == 5 and 0.0 <= ev["success_rate"] <= 1.0
         assert (run / "metrics.jsonl").stat().st_size > 0
         assert (run / "checkpoints" / "last.pt").is_file()
+        for png in ("trajectories.png", "training_curve.png"):
+            assert (run / png).stat().st_size > 1000
     assert proc.stdout.count("final greedy evaluation over 5 episodes") == 16
+    assert proc.stdout.count("training_curve.png") == 16
 
 
 def test_inclusive_seed_range_multirun(tmp_path: Path) -> None:

@@ -79,6 +79,7 @@ class TrainResult:
     wandb_dir: str | None = None
     interrupted: str | None = None
     checkpoint: Path | None = None
+    plots: list[Path] = field(default_factory=list)
 
 
 def updates_for_episode(cfg: TrainConfig, length: int) -> int:
@@ -475,8 +476,9 @@ def run_training(
         trainer.export_policy()
         if schema.eval_episodes > 0:
             t_eval = time.perf_counter()
-            final = trainer.evaluate(schema.eval_episodes)
+            final = trainer.evaluate(schema.eval_episodes, trajectories=4)
             trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
+            result.plots = _draw_run_plots(run_dir, final.pop("trajectories"), schema)
             logger.log({f"final/{k}": v for k, v in final.items()}, step=trainer.counters.episodes)
             _write_json_atomic(run_dir / "eval.json", final)
             result.final_eval = final
@@ -511,6 +513,18 @@ def run_training(
         logger.close()
     result.episodes = trainer.counters.episodes
     return result
+
+
+def _draw_run_plots(run_dir: Path, episodes: list[Any], cfg: TrainConfig) -> list[Path]:
+    """``trajectories.png`` (first evaluation episodes, paper Fig. 7) and ``training_curve.png``."""
+    from hermpdqn.plotting import plot_episode_grid, plot_training_curve
+
+    title = f"{cfg.algo} on {cfg.env.preset}, seed {cfg.seed}"
+    records = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return [
+        plot_episode_grid(run_dir / "trajectories.png", episodes, title=title + ": greedy flights"),
+        plot_training_curve(run_dir / "training_curve.png", records, title=title),
+    ]
 
 
 def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
