@@ -108,6 +108,7 @@ class Agent:
             actor_max_grad_norm=clip,
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
+            compile_step=cfg.optim.compile_update,
         )
         agent = cls(actor, qnet, exploration, loss, updater)
         agent.to(torch.device(cfg.device))

@@ -135,6 +135,9 @@ class OptimConfig:
     """Relay rule: U = floor(0.1·(T - 1)) + 1 for an episode of T steps."""
     learning_starts: int = 128
     """Stored transitions before the first update."""
+    compile_update: bool = False
+    """torch.compile the fused update's arithmetic (about 1.3-1.4x faster per step on this
+    machine's CPU, after a one-off compile of 5-66 s; pays for long runs)."""
 
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
