@@ -232,6 +232,11 @@ def test_cli_reports_a_bad_resume_file_without_traceback(tmp_path: Path) -> None
         ("seed=zero", "seed"),
         ("env=mars", "Could not find 'env/mars'"),
         ("optim.batchsize=4", "optim.batchsize"),
+        pytest.param(
+            "device=cuda",
+            "no CUDA device is available",
+            marks=pytest.mark.skipif(torch.cuda.is_available(), reason="a CUDA device exists"),
+        ),
     ],
 )
 def test_bad_config_fails_before_training(tmp_path: Path, override: str, message: str) -> None:

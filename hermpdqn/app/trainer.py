@@ -41,7 +41,7 @@ from hermpdqn.app.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from hermpdqn.app.config import TrainConfig, validate
+from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
@@ -447,6 +447,10 @@ def run_training(
         cfg = _merge_for_resume(cfg, payload["config"])
         log.info("resuming from %s at episode %d", checkpoint, payload["counters"]["episodes"])
     schema = validate(cfg)
+    if schema.device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            "invalid config value device='cuda': no CUDA device is available here; use device=cpu"
+        )
     resolved = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(resolved, dict)
     trainer = Trainer(schema, run_dir, resolved)
