@@ -1,4 +1,4 @@
-"""Behaviour of the batched UAV navigation envs (paper §3, eq. 5–7; CONTRACT.md)."""
+"""Behaviour of the batched UAV navigation envs (paper §3, eq. 5–7; docs/interfaces.md)."""
 
 from __future__ import annotations
 

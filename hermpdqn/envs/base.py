@@ -172,7 +172,7 @@ class NavigationEnvBase(EnvBase):
     returned ``("next", ...)`` entries keep the final state of a finished episode.
     """
 
-    # Interface of CONTRACT.md; subclasses fill in the task-specific values.
+    # Interface of docs/interfaces.md; subclasses fill in the task-specific values.
     num_actions: ClassVar[int]
     param_dim: ClassVar[int] = 2
     obs_dim: ClassVar[int]
