@@ -562,3 +562,31 @@ def test_time_scale_keeps_the_step_fraction_of_training(cls: type) -> None:
     )
     with pytest.raises(ValueError, match="time_scale"):
         cls(time_scale=0)
+
+
+@pytest.mark.parametrize("cls", [DirectNavigationEnv, RelayNavigationEnv])
+def test_get_state_set_state_continues_exactly(cls: type) -> None:
+    def steps(env: EnvBase, n: int) -> list[torch.Tensor]:
+        g = torch.Generator().manual_seed(1)
+        out = []
+        for _ in range(n):
+            td = TensorDict(
+                {
+                    "action": {
+                        "action_type": torch.randint(env.num_actions, (4,), generator=g),
+                        "action_params": torch.rand(4, 2, generator=g) * 2 - 1,
+                    }
+                },
+                batch_size=[4],
+            )
+            out.append(env.step(td)["next", "observation"].clone())
+        return out
+
+    a = cls(num_envs=4, seed=2)
+    steps(a, 7)
+    saved = a.get_state()
+    first = steps(a, 5)
+    b = cls(num_envs=4, seed=99)
+    b.set_state(saved)
+    second = steps(b, 5)
+    assert all(torch.equal(x, y) for x, y in zip(first, second, strict=True))

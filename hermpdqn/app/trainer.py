@@ -178,7 +178,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "counters": self.counters.state_dict(),
             "global_rng": capture_global_rng(),
-            "env": env_state(self.env),
+            "env": self.env.get_state(),
             "collector": {
                 "carrier": self.collector._carrier.to_dict(),  # the pending step: see _restore_collector
                 "state": _tensors_only(self.collector.state_dict()),
@@ -196,7 +196,7 @@ class Trainer:
         """Inverse of :meth:`state_dict` (the config must match the checkpoint's)."""
         self.agent.load_state_dict(state["agent"])
         self.counters.load_state_dict(state["counters"])
-        load_env_state(self.env, state["env"])
+        self.env.set_state(state["env"])
         if "replay" in state:
             self.replay.load_state_dict(state["replay"])
         # The collector made its first step input when it was built (a reset of a fresh env);
@@ -377,39 +377,6 @@ class _Progress:
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
-
-
-def env_state(env: Any) -> dict[str, Any]:
-    """The physical state of a navigation env and its generator (for exact resume)."""
-    return {
-        "tensors": {
-            k: ({n: t.clone() for n, t in v.items()} if isinstance(v, dict) else v.clone())
-            for k, v in vars(env).items()
-            if k.startswith("_")
-            and (
-                isinstance(v, torch.Tensor)
-                or (
-                    isinstance(v, dict)
-                    and v
-                    and all(isinstance(t, torch.Tensor) for t in v.values())
-                )
-            )
-        },
-        "generator": env._generator.get_state(),
-    }
-
-
-def load_env_state(env: Any, state: dict[str, Any]) -> None:
-    """Inverse of :func:`env_state`."""
-    for k, v in state["tensors"].items():
-        setattr(
-            env,
-            k,
-            {n: t.to(env.device) for n, t in v.items()}
-            if isinstance(v, dict)
-            else v.to(env.device),
-        )
-    env._generator.set_state(state["generator"])
 
 
 def _tensors_only(obj: Any) -> Any:

@@ -292,6 +292,21 @@ class NavigationEnvBase(EnvBase):
         )
 
     # ------------------------------------------------------------------ seeding
+    def get_state(self) -> dict[str, Any]:
+        """The physical state of every UAV and the generator's state (for exact resume).
+
+        Tensors and primitives only, so it round-trips through ``torch.load(weights_only=True)``.
+        """
+        return {
+            "state": {name: value.clone() for name, value in self._s.items()},
+            "generator": self._generator.get_state(),
+        }
+
+    def set_state(self, state: dict[str, Any]) -> None:
+        """Inverse of :meth:`get_state`."""
+        self._s = {name: value.to(self.device) for name, value in state["state"].items()}
+        self._generator.set_state(state["generator"])
+
     def _set_seed(self, seed: int | None) -> None:
         """Seed the env's own ``torch.Generator`` (the global RNG is never used)."""
         if seed is None:
