@@ -65,6 +65,7 @@ DISPLAY = {
     "hermpdqn-nogsm": "HER-MPDQN, no goal switching",
     "herpdqn-gsm": "HER-PDQN + goal switching",
     "hermpdqn-eq14": "HER-MPDQN, failed terminals from 0 (eq. 14 literally)",
+    "hermpdqn-reach": "HER-MPDQN, GSM sub-goals reached by flying through (original rule)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -445,6 +446,12 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "reward; only the bootstrap of failed terminal steps differs.",
         "Direct:\n\n" + _table(runs, "direct", ("hermpdqn", "hermpdqn-eq14"), paper=False),
         "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-eq14"), paper=False),
+        "### Goal switching: what reaches a hindsight stage-1 goal",
+        "Default (`replay.gsm_subgoal=catch`): a CATCH within the catch radius of it, as for the "
+        "real supply. `hermpdqn-reach` (`replay.gsm_subgoal=reach`, the original code's rule): "
+        "any step ending within the goal radius; the agent learns to circle the supply "
+        "(hermpdqn/data/hindsight.py, 'Why catch').",
+        _table(runs, "relay", ("hermpdqn", "hermpdqn-reach"), paper=False),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

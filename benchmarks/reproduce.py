@@ -7,7 +7,7 @@ skipped, and re-running into the directory of an interrupted run resumes it exac
 ``checkpoints/last.pt`` (the training app does that by itself). Ctrl-C (or SIGTERM) forwards
 SIGTERM to the running children, which checkpoint and stop; run the same command again later.
 
-The default plan (84 runs, the paper's protocol, §5):
+The default plan (105 runs, the paper's protocol, §5):
 
 - HER-MPDQN, HER-PDQN, MP-DQN, P-DQN on ``direct`` and ``relay`` (paper Tables 1-2);
 - HER-MPDQN on ``direct_original`` and ``relay_original`` (the authors' code's dynamics);
@@ -66,8 +66,11 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # Eq. 14 read literally: failed terminals (leaving the arena) bootstrap from 0, which the
     # agent exploits; the default (loss.absorbing_failure=true) bootstraps them from -1/(1-γ).
     "hermpdqn-eq14": ("hermpdqn", ("loss.absorbing_failure=false",)),
+    # Goal switching with the original code's stage-1 sub-goal rule: a hindsight goal is reached
+    # by flying through it, whatever the action (hermpdqn/data/hindsight.py, "Why catch").
+    "hermpdqn-reach": ("hermpdqn", ("replay.gsm_subgoal=reach",)),
 }
-"""Label of a plan row -> (conf/algo preset, extra overrides). The last two are the relay ablation."""
+"""Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
 PAPER_ALGOS = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
 ABLATION = ("hermpdqn-nogsm", "herpdqn-gsm")
 
@@ -78,6 +81,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn", "direct_original"), ("hermpdqn", "relay_original")]
     grid += [(a, "relay") for a in ABLATION]
     grid += [("hermpdqn-eq14", e) for e in ("direct", "relay")]
+    grid += [("hermpdqn-reach", "relay")]
     return grid
 
 

@@ -70,6 +70,7 @@ def test_original_presets_flip_the_disagreements() -> None:
             "replay.strategy=past",
             "replay.strategy='past': allowed values are future, final, episode, none",
         ),
+        ("replay.gsm_subgoal=touch", "replay.gsm_subgoal='touch': allowed values are catch, reach"),
         ("episodes=0", "episodes=0"),
         ("device=tpu", "device='tpu': allowed values are cpu, cuda"),
     ],

@@ -13,7 +13,7 @@ import torch
 from tensordict import TensorDict
 
 from hermpdqn.data import HindsightReplayBuffer, relabel_probability
-from hermpdqn.data.hindsight import GOAL_INDEX, RELABELLED
+from hermpdqn.data.hindsight import GOAL_INDEX, RELABELLED, HindsightRelabeller
 
 RADIUS = 0.5
 
@@ -277,8 +277,9 @@ def test_past_capacity_samples_only_intact_episodes() -> None:
 
 
 def test_gsm_stage_respected_around_the_catch() -> None:
+    # "reach" sub-goals: the synthetic goals are codes, not positions (catch is tested below).
     batches, _ = make_batches(3, 6, 12, seed=8, gsm=True)
-    rb = make_buffer(goal_switching=True, strategy="future")
+    rb = make_buffer(goal_switching=True, strategy="future", gsm_subgoal="reach")
     fill(rb, batches)
     sample = rb.sample(8192)
     es = rb.episode_sampler
@@ -614,3 +615,89 @@ def test_write_path_keeps_no_reference_to_the_batch() -> None:
         ref.extend_trajectories(b)
         mine.apply_(lambda x: x.zero_())  # the caller overwrites its buffers
     assert_same_buffers(fast, ref)
+
+
+def _stage1_rows() -> TensorDict:
+    """Hand-built relay rows (GSM on) around a goal at (0.5, 0.5); columns documented per row.
+
+    0 pre-catch, CATCH at 0.05 from the goal (within the 0.09 catch radius), flies off to 0.2
+    1 pre-catch, TURN ending exactly on the goal
+    2 pre-catch, CATCH at 0.1 from the goal (outside the catch radius), ends on the goal
+    3 carrying, MOVE delivering the supply to 0.03 from the goal (stage 2: reaching it)
+    4 carrying, CATCH at the goal (a no-op hover while carrying), ends 0.2 away
+    """
+    pos = torch.tensor([[0.55, 0.5], [0.3, 0.3], [0.6, 0.5], [0.4, 0.4], [0.5, 0.5]])
+    nxt = torch.tensor([[0.7, 0.5], [0.5, 0.5], [0.5, 0.5], [0.53, 0.5], [0.7, 0.5]])
+    carrying = torch.tensor([False, False, False, True, True]).unsqueeze(-1)
+    b = pos.shape[0]
+    flag = torch.zeros(b, 1, dtype=torch.bool)
+    return TensorDict(
+        {
+            "achieved_goal": pos,
+            "desired_goal": torch.full((b, 2), -0.8),
+            "action": {
+                "action_type": torch.tensor([2, 1, 2, 0, 2]),
+                "action_params": torch.zeros(b, 2),
+            },
+            "state": {"carrying": carrying},
+            "next": {
+                "achieved_goal": nxt,
+                "desired_goal": torch.full((b, 2), -0.8),
+                "reward": torch.full((b, 1), -1.0),
+                "terminated": flag.clone(),
+                "truncated": flag.clone(),
+                "done": flag.clone(),
+                "success": flag.clone(),
+                "state": {"carrying": carrying.clone()},
+            },
+        },
+        batch_size=[b],
+    )
+
+
+def _relay_reward(achieved: torch.Tensor, desired: torch.Tensor) -> torch.Tensor:
+    reached = ((achieved - desired) ** 2).sum(-1, keepdim=True) < 0.06**2
+    return reached.float() - 1.0
+
+
+@pytest.mark.parametrize(
+    ("subgoal", "rewards"),
+    [
+        # "catch": a stage-1 hindsight goal counts as reached only by a CATCH near it.
+        ("catch", [0.0, -1.0, -1.0, 0.0, -1.0]),
+        # "reach" (original code): ending a step within the goal radius counts, whatever the action.
+        ("reach", [-1.0, 0.0, 0.0, 0.0, -1.0]),
+    ],
+)
+def test_gsm_subgoal_rule_on_hand_built_rows(subgoal: str, rewards: list[float]) -> None:
+    relabeller = HindsightRelabeller(_relay_reward, goal_switching=True, gsm_subgoal=subgoal)
+    rows = _stage1_rows()
+    goal = torch.tensor([0.5, 0.5]).expand(5, 2)
+    out = relabeller.relabel(rows, goal, torch.ones(5, dtype=torch.bool))
+    expected = torch.tensor(rewards).unsqueeze(-1)
+    assert torch.equal(out["next", "reward"], expected)
+    assert torch.equal(out["next", "terminated"], expected == 0)
+    assert torch.equal(out["next", "done"], expected == 0)
+    assert torch.equal(out["desired_goal"], goal) and torch.equal(out["next", "desired_goal"], goal)
+
+
+def test_gsm_subgoal_leaves_real_goals_alone() -> None:
+    """Rows keeping their real goal follow case 3 / the env, whatever the sub-goal rule."""
+    outs = []
+    for subgoal in ("catch", "reach"):
+        rows = _stage1_rows()
+        rows["next", "state", "carrying"][0] = True  # row 0 is now the real catch transition
+        relabeller = HindsightRelabeller(_relay_reward, goal_switching=True, gsm_subgoal=subgoal)
+        outs.append(
+            relabeller.relabel(rows, rows["desired_goal"], torch.zeros(5, dtype=torch.bool))
+        )
+    for out in outs:
+        assert out["next", "reward"].squeeze(-1).tolist() == [0.0, -1.0, -1.0, -1.0, -1.0]
+        assert not bool(out["next", "terminated"].any())
+
+
+def test_gsm_subgoal_rejects_bad_values() -> None:
+    with pytest.raises(ValueError, match="gsm_subgoal='touch'"):
+        HindsightRelabeller(_relay_reward, goal_switching=True, gsm_subgoal="touch")
+    with pytest.raises(ValueError, match="catch_radius=0"):
+        HindsightRelabeller(_relay_reward, goal_switching=True, catch_radius=0)

@@ -23,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 
 ENV_NAMES = ("direct", "relay")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
+GSM_SUBGOALS = ("catch", "reach")
 PARAM_BOUNDS = ("invert_gradients", "tanh")
 LOSS_FUNCTIONS = ("mse", "huber")
 PARAM_NOISES = ("none", "gaussian", "ou")
@@ -174,10 +175,14 @@ class ReplayConfig:
     """Hindsight goal strategy: future (paper), final, episode, or none (no relabelling)."""
     k: int = 4
     """Relabelled goals per real one: a sampled transition is relabelled with probability k/(k+1)."""
+    gsm_subgoal: str = "catch"
+    """Goal switching only: a hindsight stage-1 goal is reached by a CATCH within the catch radius
+    of it (catch, default) or by any step ending within the goal radius (reach, original code)."""
 
     def __post_init__(self) -> None:
         _check(self.capacity > 0, "replay.capacity", self.capacity, "must be a positive integer")
         _check_choice("replay.strategy", self.strategy, HINDSIGHT_STRATEGIES)
+        _check_choice("replay.gsm_subgoal", self.gsm_subgoal, GSM_SUBGOALS)
         _check(self.k >= 0, "replay.k", self.k, "must be >= 0")
 
 

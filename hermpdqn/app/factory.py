@@ -51,20 +51,30 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     """The replay buffer named by ``replay._target_``.
 
     It receives ``capacity, strategy, k, batch_size, seed`` from the config and
-    ``compute_reward, successes_terminate, goal_switching`` from the environment, and must offer
+    ``compute_reward, successes_terminate, goal_switching`` from the environment (with goal
+    switching also ``gsm_subgoal`` from the config and the env's ``catch_radius``), and must offer
     ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
     ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`.
     """
     cls = get_class(cfg.replay._target_)
+    goal_switching = bool(getattr(env, "goal_switching", False))
+    # The GSM-only arguments go only to GSM runs, so a user's buffer for the direct task need
+    # not know them.
+    gsm = (
+        {"gsm_subgoal": cfg.replay.gsm_subgoal, "catch_radius": float(env.catch_radius)}
+        if goal_switching
+        else {}
+    )
     return cls(
         capacity=cfg.replay.capacity,
         compute_reward=env.compute_reward,
         strategy=cfg.replay.strategy,
         k=cfg.replay.k,
         successes_terminate=env.successes_terminate,
-        goal_switching=bool(getattr(env, "goal_switching", False)),
+        goal_switching=goal_switching,
         batch_size=cfg.optim.batch_size,
         seed=cfg.seed + 1,
+        **gsm,
     )
 
 

@@ -35,6 +35,7 @@ from torchrl.data.replay_buffers.storages import Storage
 
 from hermpdqn import keys
 from hermpdqn.data.hindsight import (
+    DEFAULT_CATCH_RADIUS,
     GOAL_INDEX,
     NEXT_ACHIEVED_GOAL,
     NEXT_CARRYING,
@@ -42,6 +43,7 @@ from hermpdqn.data.hindsight import (
     NEXT_REWARD,
     NEXT_SUCCESS,
     ComputeReward,
+    GsmSubgoal,
     HindsightRelabeller,
     Strategy,
     segment_offsets,
@@ -195,6 +197,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         successes_terminate: the env's ``successes_terminate``.
         goal_switching: relabel by GSM stage (relay task; needs ``("state", "carrying")``).
         terminal_on_relabelled_success: ``False`` reproduces the original code's flags.
+        gsm_subgoal: with goal switching, what reaching a hindsight stage-1 goal means:
+            ``"catch"`` (default, a CATCH within ``catch_radius``) or ``"reach"`` (original code).
+        catch_radius: the relay env's ``catch_radius`` (0.09).
         batch_size: default sample size.
         seed: seed of the buffer's own ``torch.Generator`` (indices and goals); ``None`` draws
             it from torch's global generator.
@@ -213,6 +218,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         successes_terminate: bool = True,
         goal_switching: bool = False,
         terminal_on_relabelled_success: bool = True,
+        gsm_subgoal: GsmSubgoal = "catch",
+        catch_radius: float = DEFAULT_CATCH_RADIUS,
         batch_size: int = 128,
         seed: int | None = None,
         storage: Literal["tensor", "memmap"] = "tensor",
@@ -235,6 +242,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             successes_terminate=successes_terminate,
             goal_switching=goal_switching,
             terminal_on_relabelled_success=terminal_on_relabelled_success,
+            gsm_subgoal=gsm_subgoal,
+            catch_radius=catch_radius,
         )
         if storage == "tensor":
             store: Storage = LazyTensorStorage(capacity)

@@ -51,9 +51,13 @@ Learning signal, per kind of transition (``r``: reward, ``term``: bootstrap cut)
 1. **Carrying at t** (stage 2), real goal = target or a hindsight supply position:
    ``r = compute_reward(next achieved, goal)``, terminal on success. With the real goal this is
    exactly the task's reward and termination.
-2. **Pre-catch, hindsight goal** g' (a UAV position reached before/at the catch): sub-goal
-   reaching, ``r = compute_reward(next achieved, g')``, terminal on success,
-   ``("next", "desired_goal") = g'``.
+2. **Pre-catch, hindsight goal** g' (a UAV position reached before/at the catch): with
+   ``gsm_subgoal="catch"`` (default) g' is read as "a supply lying at g'": the sub-goal is
+   reached only by a CATCH performed within ``catch_radius`` of g' (judged at the UAV's
+   position before the move, ``"achieved_goal"`` at t, as the environment judges a real catch):
+   ``r = 0`` and terminal then, else ``r = -1``. ``("next", "desired_goal") = g'``. With
+   ``gsm_subgoal="reach"`` (the original code's reading) any action that ends within the goal
+   radius of g' succeeds: ``r = compute_reward(next achieved, g')``.
 3. **Pre-catch, real goal** (the supply): the stage-1 goal is *acquiring* the supply, which
    happens only on the catch transition. Non-catch steps get ``r = -1`` and are not terminal
    (except out of bounds), so they bootstrap from the next pre-catch state with the same goal.
@@ -72,10 +76,20 @@ policy would have no reason to CATCH. The catch reward is 0 rather than the task
 the transition is trained on (the supply) is reached on it; the value differs from the task
 return by at most one step's reward.
 
-Known approximation: a hindsight stage-1 goal within ``goal_radius`` of the real supply is
-trained as a terminal sub-goal (2) while the real goal (3) is not; the two meet only in that
-small region around the supply. Under the ``episode`` strategy a relabelled catch transition
-whose (earlier) goal was not reached bootstraps from the carrying state with that goal.
+Why "catch" in (2): the networks cannot tell a hindsight goal g' from the real supply (both
+are the stage-1 ``"desired_goal"``; the observation holds no supply position). Under "reach",
+80 % of the stage-1 samples teach that flying through the goal with MOVE or TURN is worth 0
+(terminal), while the real goal's chain (3) values the catch at ``γ·V_stage2 < 0``: near the
+supply a greedy agent then prefers TURN over CATCH and circles the supply until time runs out.
+Measured on the relay task (HER-MPDQN, seed 0, 30 000 episodes, "reach"): greedy success peaked
+at 0.89 around episode 7 000 and fell to 0.2-0.6; 67 % of the final policy's greedy episodes
+timed out circling within ~0.1 of the supply, with 1.4 % of their actions a CATCH. Under
+"catch" hindsight and real goals agree on what reaching the stage-1 goal means: CATCH there.
+
+Known approximation: a hindsight stage-1 success is terminal (value 0) while the real catch
+bootstraps into the stage-2 value; both rank CATCH at the goal above flying on. Under the
+``episode`` strategy a relabelled catch transition whose (earlier) goal was not reached
+bootstraps from the carrying state with that goal.
 
 Without GSM (conventional HER, the paper's baseline) the relay env writes achieved = supply and
 desired = target at every step, and the rule is the plain one over the whole episode.
@@ -93,6 +107,10 @@ from hermpdqn import keys
 
 Strategy = Literal["future", "final", "episode", "none"]
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
+GsmSubgoal = Literal["catch", "reach"]
+GSM_SUBGOALS: tuple[str, ...] = get_args(GsmSubgoal)
+DEFAULT_CATCH_RADIUS: float = 0.09
+"""The relay task's catch radius (``RelayNavigationEnv.catch_radius``, original code)."""
 
 ComputeReward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -154,6 +172,11 @@ class HindsightRelabeller:
         goal_switching: relabel by stage (GSM, relay); see the module docstring.
         terminal_on_relabelled_success: ``False`` reproduces the original code (relabelled
             transitions keep the environment's terminal flag).
+        gsm_subgoal: with goal switching, what reaching a hindsight stage-1 goal means:
+            ``"catch"`` (default: a CATCH within ``catch_radius`` of it) or ``"reach"`` (ending a
+            step within the goal radius, the original code); see the module docstring.
+        catch_radius: distance within which a CATCH attaches the supply (relay: 0.09).
+        catch_action: index of the CATCH action (``keys.CATCH``).
     """
 
     def __init__(
@@ -165,11 +188,18 @@ class HindsightRelabeller:
         successes_terminate: bool = True,
         goal_switching: bool = False,
         terminal_on_relabelled_success: bool = True,
+        gsm_subgoal: GsmSubgoal = "catch",
+        catch_radius: float = DEFAULT_CATCH_RADIUS,
+        catch_action: int = keys.CATCH,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
         if isinstance(k, bool) or not isinstance(k, int) or k < 0:
             raise ValueError(f"k={k!r} must be an int >= 0 (hindsight goals per transition)")
+        if gsm_subgoal not in GSM_SUBGOALS:
+            raise ValueError(f"gsm_subgoal={gsm_subgoal!r} is not one of {GSM_SUBGOALS}")
+        if not (isinstance(catch_radius, int | float) and catch_radius > 0):
+            raise ValueError(f"catch_radius={catch_radius!r} must be a positive number")
         if not callable(compute_reward):
             raise TypeError(f"compute_reward={compute_reward!r} is not callable")
         self.compute_reward = compute_reward
@@ -178,6 +208,9 @@ class HindsightRelabeller:
         self.successes_terminate = bool(successes_terminate)
         self.goal_switching = bool(goal_switching)
         self.terminal_on_relabelled_success = bool(terminal_on_relabelled_success)
+        self.gsm_subgoal: GsmSubgoal = gsm_subgoal
+        self.catch_radius = float(catch_radius)
+        self.catch_action = int(catch_action)
 
     @property
     def active(self) -> bool:
@@ -224,12 +257,23 @@ class HindsightRelabeller:
         reached = reward == 0
         if self.goal_switching:
             state, carrying = keys.STATE_CARRYING
-            pre_catch_real = ~(batch.get(state).get(carrying) | m)
+            pre_catch = ~batch.get(state).get(carrying)
+            pre_catch_real = pre_catch & ~m
             catch = nxt.get(state).get(carrying)
             # Stage-1 real goal (module docstring, case 3): -1 per step, 0 on the catch, which
             # bootstraps into the stage-2 value instead of ending the episode.
             reward = torch.where(pre_catch_real, catch.to(torch.float32) - 1.0, reward)
             reached = reached & ~pre_catch_real
+            if self.gsm_subgoal == "catch":
+                # Stage-1 hindsight goal (case 2): reached by a CATCH within catch_radius of it,
+                # judged where the UAV performs the CATCH (its position before the move).
+                pre_catch_hindsight = pre_catch & m
+                gap = batch.get(keys.ACHIEVED_GOAL) - goal
+                near = (gap * gap).sum(-1, keepdim=True) < self.catch_radius**2
+                action_type = batch.get(keys.ACTION).get("action_type").reshape(near.shape)
+                caught = near & (action_type == self.catch_action)
+                reward = torch.where(pre_catch_hindsight, caught.to(torch.float32) - 1.0, reward)
+                reached = torch.where(pre_catch_hindsight, caught, reached)
         terminated = nxt.get(keys.TERMINATED)
         if self.terminal_on_relabelled_success:
             # Out-of-bounds termination is goal-independent; success termination follows the goal.
@@ -250,5 +294,6 @@ class HindsightRelabeller:
         return (
             f"{type(self).__name__}(strategy={self.strategy!r}, k={self.k}, "
             f"successes_terminate={self.successes_terminate}, goal_switching={self.goal_switching}, "
-            f"terminal_on_relabelled_success={self.terminal_on_relabelled_success})"
+            f"terminal_on_relabelled_success={self.terminal_on_relabelled_success}, "
+            f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius})"
         )
