@@ -119,3 +119,23 @@ def test_expand_ranges_is_inclusive() -> None:
     ]
     with pytest.raises(SystemExit, match="empty range"):
         expand_ranges(["seed=3..1"])
+
+
+@pytest.mark.parametrize(
+    ("overrides", "planned", "compiled"),
+    [
+        (("env=direct",), 2000 * 40, True),  # the paper's direct budget: auto compiles
+        (("env=relay",), 30000 * 10, True),  # relay: U of a full 100-step episode is 10
+        (("env=direct", "episodes=20"), 20 * 40, False),  # a short run: auto stays eager
+        (("env=direct", "episodes=20", "optim.compile_update=true"), 800, True),
+        (("env=relay", "optim.compile_update=false"), 300000, False),
+    ],
+)
+def test_compile_update_auto_follows_the_planned_updates(
+    overrides: tuple[str, ...], planned: int, compiled: bool
+) -> None:
+    from hermpdqn.app.agent import planned_updates, should_compile_update
+
+    cfg = _compose(*overrides)
+    assert planned_updates(cfg) == planned
+    assert should_compile_update(cfg) is compiled

@@ -303,6 +303,32 @@ def test_compiled_fused_step_equals_autograd_step():
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
 
 
+def test_failed_compilation_falls_back_to_the_eager_step(monkeypatch, caplog) -> None:
+    """A compile that fails (no C++ compiler, say) leaves the buffers alone; the eager step
+    runs instead, with a warning, and gives the eager results."""
+
+    def broken_compile(fn, **kwargs):
+        def run(*args):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    fast, _ = _updater_pair("multipass", RELAY)
+    eager, _ = _updater_pair("multipass", RELAY)
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    fast._fused.compile()
+    b = _batch(32, 5, 3)
+    with caplog.at_level("WARNING"):
+        mf, me = fast.step(b), eager.step(b)
+    assert "torch.compile of the update failed" in caplog.text
+    for key in sorted(me.keys()):
+        torch.testing.assert_close(mf[key], me[key], rtol=0, atol=0)
+    for key, value in eager.loss.state_dict().items():
+        torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=0, atol=0)
+    fast.step(b)  # and keeps running eagerly
+    assert fast._fused._apply_fn is None
+
+
 def test_a_loss_that_overrides_forward_never_takes_the_fused_path() -> None:
     from hermpdqn.modules import make_actor, make_qnet
     from hermpdqn.objectives import PDQNLoss, PDQNUpdater

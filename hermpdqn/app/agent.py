@@ -25,12 +25,28 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from hermpdqn import keys
-from hermpdqn.app.config import TrainConfig
+from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
 from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
 from hermpdqn.objectives import PDQNUpdater
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
+
+
+def planned_updates(cfg: TrainConfig) -> int:
+    """Gradient steps a run plans at most: episodes x U (relay rule: U of a full-length episode)."""
+    if cfg.optim.updates_from_length:
+        per_episode = int(0.1 * (cfg.env.max_steps - 1)) + 1
+    else:
+        per_episode = cfg.optim.updates_per_episode
+    return cfg.episodes * per_episode
+
+
+def should_compile_update(cfg: TrainConfig) -> bool:
+    """``optim.compile_update``, with null (auto) resolved by the run's planned updates."""
+    if cfg.optim.compile_update is None:
+        return planned_updates(cfg) >= COMPILE_MIN_UPDATES
+    return bool(cfg.optim.compile_update)
 
 
 class Agent:
@@ -108,7 +124,7 @@ class Agent:
             actor_max_grad_norm=clip,
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
-            compile_step=cfg.optim.compile_update,
+            compile_step=should_compile_update(cfg),
         )
         agent = cls(actor, qnet, exploration, loss, updater)
         agent.to(torch.device(cfg.device))

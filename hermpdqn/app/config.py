@@ -30,6 +30,9 @@ PARAM_NOISES = ("none", "gaussian", "ou")
 LOGGER_BACKENDS = ("wandb", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 DEVICES = ("cpu", "cuda")
+COMPILE_MIN_UPDATES = 50_000
+"""optim.compile_update=null compiles the update of runs planning at least this many gradient
+steps: at ~0.4 ms saved per step that is >= 20 s, more than the compile costs here."""
 
 
 class ConfigError(ValueError):
@@ -136,9 +139,11 @@ class OptimConfig:
     """Relay rule: U = floor(0.1·(T - 1)) + 1 for an episode of T steps."""
     learning_starts: int = 128
     """Stored transitions before the first update."""
-    compile_update: bool = False
-    """torch.compile the fused update's arithmetic (about 1.3-1.4x faster per step on this
-    machine's CPU, after a one-off compile of 5-66 s; pays for long runs)."""
+    compile_update: bool | None = None
+    """torch.compile the fused update step (1.3-1.5x faster per step on this project's 2-core
+    CPU machine, after a one-off compile of 10-60 s): true, false, or null (default, auto): on
+    when the run plans at least COMPILE_MIN_UPDATES gradient steps (the paper's budgets do;
+    short runs and tests do not). Falls back to the eager step if compilation fails."""
 
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):

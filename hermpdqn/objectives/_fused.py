@@ -23,7 +23,8 @@ the autograd path, which is also the reference the tests compare this one agains
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import logging
+from collections.abc import Callable, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -34,6 +35,7 @@ from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
 _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
+logger = logging.getLogger(__name__)
 
 
 def fused_supported(actor: nn.Module, qnet: nn.Module) -> bool:
@@ -103,6 +105,7 @@ class FusedPDQNStep:
         qvalue_optim.register_load_state_dict_post_hook(self._read_optim_state)
         self._dout_cache: dict[tuple[int, torch.device], Tensor] = {}
         self._compute_fn = self._compute
+        self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
 
     # ------------------------------------------------------------------ buffers
     def _layout(self) -> None:
@@ -312,10 +315,71 @@ class FusedPDQNStep:
         }
         return metrics
 
+    def _compute_and_apply(
+        self,
+        feats: Tensor,
+        next_feats: Tensor,
+        reward: Tensor,
+        terminated: Tensor,
+        action_type: Tensor,
+        stored_params: Tensor,
+        lrs: Tensor,
+    ) -> dict[str, Tensor]:
+        """:meth:`_compute`, clipping, Adam and the soft update as plain tensor ops: one graph.
+
+        The compiled path. Eager, :meth:`step` runs the same rules through torch's fused Adam
+        kernel and foreach ops instead; as one graph, inductor fuses the element-wise work of
+        Adam, clipping and the soft update over the flat buffers into a few loops. ``lrs`` [2]:
+        the actor's and the Q-network's learning rates (a tensor, so a scheduler does not
+        trigger a recompile). Adam is torch's rule (``torch.optim.Adam``, amsgrad off).
+        """
+        metrics = self._compute(feats, next_feats, reward, terminated, action_type, stored_params)
+        for name, grad, max_norm in (
+            ("grad_norm_qvalue", self.g_q, self.qvalue_max_grad_norm),
+            ("grad_norm_actor", self.g_actor, self.actor_max_grad_norm),
+        ):
+            if max_norm is not None:
+                norm = torch.linalg.vector_norm(grad)
+                metrics[name] = norm
+                grad.mul_((max_norm / (norm + 1e-6)).clamp(max=1.0))
+        for i, (optim, p, g, m, v) in enumerate(
+            (
+                (self.actor_optim, self.p_actor, self.g_actor, self.m_actor, self.v_actor),
+                (self.qvalue_optim, self.p_q, self.g_q, self.m_q, self.v_q),
+            )
+        ):
+            group = optim.param_groups[0]
+            beta1, beta2 = group["betas"]
+            step = self.steps[i]
+            step.add_(1)
+            if group["maximize"]:
+                g = -g
+            if group["weight_decay"]:
+                g = g + group["weight_decay"] * p
+            m.lerp_(g, 1.0 - beta1)
+            v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
+            bias_correction1 = 1.0 - beta1**step
+            bias_correction2_sqrt = (1.0 - beta2**step).sqrt()
+            denom = (v.sqrt() / bias_correction2_sqrt).add_(group["eps"])
+            p.sub_(lrs[i] / bias_correction1 * m / denom)
+        self.target_flat.lerp_(self.flat, self.tau)
+        return metrics
+
     def compile(self, **kwargs: object) -> None:
-        """Run :meth:`_compute` through ``torch.compile`` (``kwargs`` go to it)."""
+        """Run the update through ``torch.compile`` (``kwargs`` go to it).
+
+        The whole step (:meth:`_compute_and_apply`) is one compiled graph; with AMSGrad, which
+        it does not implement, only the losses and gradients (:meth:`_compute`) are compiled.
+        """
         kwargs.setdefault("dynamic", False)
-        self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
+        kwargs.setdefault("fullgraph", True)
+        self._compiled_once = False
+        groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
+        if any(g["amsgrad"] for g in groups):
+            self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
+            return
+        self._lrs = torch.zeros(2, device=self.flat.device)
+        self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
 
     @torch.no_grad()
     def step(self, batch: TensorDictBase) -> TensorDict:
@@ -335,6 +399,22 @@ class FusedPDQNStep:
         stored_params = batch.get(k.action_params).reshape(b, -1)
         feats = loss._features(batch)
         next_feats = loss._features(nxt)
+        if self._apply_fn is not None:
+            self._lrs[0] = float(self.actor_optim.param_groups[0]["lr"])
+            self._lrs[1] = float(self.qvalue_optim.param_groups[0]["lr"])
+            args = (feats, next_feats, reward, terminated, action_type, stored_params, self._lrs)
+            if self._compiled_once:
+                return TensorDict(self._apply_fn(*args), batch_size=[])
+            try:
+                # fullgraph=True: compilation finishes (or fails) before anything is executed,
+                # so a failure leaves every buffer untouched and the eager step can take over.
+                metrics = self._apply_fn(*args)
+            except Exception as err:  # no C++ compiler, unsupported platform, ...
+                logger.warning("torch.compile of the update failed (%s); running it eagerly", err)
+                self._apply_fn = None
+                return self.step(batch)
+            self._compiled_once = True
+            return TensorDict(metrics, batch_size=[])
 
         metrics = self._compute_fn(
             feats, next_feats, reward, terminated, action_type, stored_params
