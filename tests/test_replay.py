@@ -701,3 +701,32 @@ def test_gsm_subgoal_rejects_bad_values() -> None:
         HindsightRelabeller(_relay_reward, goal_switching=True, gsm_subgoal="touch")
     with pytest.raises(ValueError, match="catch_radius=0"):
         HindsightRelabeller(_relay_reward, goal_switching=True, catch_radius=0)
+
+
+def test_fast_row_gather_equals_torchrl_storage_indexing() -> None:
+    """The per-leaf index_select sample path returns exactly ``storage[index]``."""
+    batches, _ = make_batches(3, 6, 12, seed=8, gsm=True)
+    rb = make_buffer(goal_switching=True, strategy="none")
+    fill(rb, batches)
+    assert rb._can_gather_rows()
+    index = torch.randint(len(rb), (257,), generator=torch.Generator().manual_seed(0))
+    fast, ref = rb._gather_rows(index), rb.storage[index]
+    assert fast.batch_size == ref.batch_size == torch.Size([257])
+    assert set(fast.keys(True, True)) == set(ref.keys(True, True))
+    for key in ref.keys(True, True):
+        assert fast.get(key).dtype == ref.get(key).dtype
+        assert torch.equal(fast.get(key), ref.get(key)), key
+    for key in ref.keys(True):
+        if not isinstance(ref.get(key), torch.Tensor):
+            assert fast.get(key).batch_size == ref.get(key).batch_size, key
+    # writing after a sample (the storage may be refilled) is seen by the next sample
+    fill(rb, make_batches(3, 6, 12, seed=9, gsm=True)[0])
+    assert torch.equal(rb._gather_rows(index)["observation"], rb.storage[index]["observation"])
+
+
+def test_memmap_storage_samples_through_torchrl(tmp_path) -> None:
+    batches, _ = make_batches(3, 6, 12, seed=8)
+    rb = make_buffer(storage="memmap", scratch_dir=tmp_path)
+    fill(rb, batches)
+    assert not rb._can_gather_rows()
+    assert rb.sample(16).batch_size == torch.Size([16])

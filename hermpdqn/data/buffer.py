@@ -269,6 +269,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self._episode_counter = 0
         self._store_root: TensorDictBase | None = None
         self._store_leaves: list[torch.Tensor] | None = None
+        self._gather_root: TensorDictBase | None = None
+        self._gather_keys: list[tuple[str, ...]] = []
+        self._gather_leaves: list[torch.Tensor] = []
         self._store_index: torch.Tensor | None = None
 
     # ----------------------------------------------------------------------------- write path
@@ -480,8 +483,49 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         return self._store_leaves
 
     # ---------------------------------------------------------------------------- sample path
+    def _can_gather_rows(self) -> bool:
+        """Whether :meth:`_gather_rows` applies (in-RAM storage initialised, no transform)."""
+        return (
+            type(self._storage) is LazyTensorStorage
+            and self._storage.initialized
+            and getattr(self._storage, "_storage", None) is not None
+            and (self._transform is None or not len(self._transform))
+            and self._sample_unit is None
+            and not self._writer.tracks_generations
+        )
+
+    def _gather_rows(self, index: torch.Tensor) -> TensorDictBase:
+        """``storage[index]`` as one ``index_select`` per leaf (see :meth:`_can_gather_rows`).
+
+        Deliberately not torchrl's ``storage.get``: TensorDict's nested advanced indexing costs
+        ~2.7x more per sample here (measured 492 vs 179 µs for the 26 relay-task leaves, batch
+        128), and sampling runs once per gradient step. Only for the in-RAM LazyTensorStorage
+        (memory-mapped leaves go through torchrl); tested equal to ``storage[index]``.
+        """
+        root = self._storage._storage
+        if self._gather_root is not root:
+            leaf_keys = list(root.keys(include_nested=True, leaves_only=True))
+            self._gather_keys = [(k,) if isinstance(k, str) else tuple(k) for k in leaf_keys]
+            self._gather_leaves = [root.get(k) for k in leaf_keys]
+            self._gather_root = root
+        tree: dict[str, Any] = {}
+        for key, leaf in zip(self._gather_keys, self._gather_leaves, strict=True):
+            node = tree
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = leaf.index_select(0, index)
+        # _new_unsafe skips the per-leaf validation of TensorDict(...): the leaves are rows of
+        # the storage's own validated tensors, so their batch dimension is right by construction.
+        return TensorDict._new_unsafe(tree, batch_size=index.shape, device=root.device)
+
     def _sample(self, batch_size: int) -> tuple[Any, dict]:
-        data, info = super()._sample(batch_size)
+        if self._can_gather_rows():
+            with self._replay_lock, self._write_lock:
+                index, info = self._sampler.sample(self._storage, batch_size)
+                info["index"] = index
+                data = self._gather_rows(index)
+        else:
+            data, info = super()._sample(batch_size)
         if self.relabeller.active:
             index = info["index"]
             sampler = self._sampler
@@ -518,7 +562,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                 raise ValueError("corrupt staging state: its keys are not grouped by parent")
             self._done_index = self._staging.keys.index(flat_key(NEXT_DONE))
         # The storage may hold new tensors now.
-        self._store_root = self._store_leaves = None
+        self._store_root = self._store_leaves = self._gather_root = None
 
     def state_dict(self) -> dict[str, Any]:
         """torchrl's state (storage, sampler bookkeeping, writer, generator) + partial episodes."""
