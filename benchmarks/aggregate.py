@@ -318,9 +318,10 @@ def _group_rows(runs: Sequence[Run], env: str, labels: Sequence[str]) -> list[st
             rw = [r.eval["mean_reward"] for r in done]  # type: ignore[index]
             (sm, ss), (rm, rs) = _mean_std(sr), _mean_std(rw)
             ci = stratified_bootstrap_ci([np.array(sr)]) if len(done) > 1 else None
+            # One seed has no spread: say so instead of printing a std of 0.
             cells = [
-                f"{sm:.3f} ± {ss:.3f}",
-                f"{rm:.2f} ± {rs:.2f}",
+                f"{sm:.3f} ± {ss:.3f}" if len(done) > 1 else f"{sm:.3f} (1 seed, std n/a)",
+                f"{rm:.2f} ± {rs:.2f}" if len(done) > 1 else f"{rm:.2f}",
                 f"{iqm(np.array(sr)):.3f}"
                 + (f" [{ci[0]:.3f}, {ci[1]:.3f}]" if ci else " (1 seed, no CI)"),
             ]

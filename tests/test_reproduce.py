@@ -341,11 +341,12 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     assert "| HER-MPDQN (ours) | 0.900 ± 0.100 | -30.00 ± 10.00 | 0.900 [" in md
     assert "| 3/7 (1 failed) | 2000 (paper) |" in md
     assert "| HER-MPDQN (paper) | 0.810 ± 0.030 | -40.09 ± 4.86 |" in md
-    assert "| P-DQN (ours) | 0.300 ± 0.000 | -80.00 ± 0.00 | 0.300 (1 seed, no CI) | 1/7 |" in md
+    assert "| P-DQN (ours) | 0.300 (1 seed, std n/a) | -80.00 | 0.300 (1 seed, no CI) | 1/7 |" in md
     assert (
-        "| HER-PDQN (ours) | 0.500 ± 0.000 |" in md and "100 (**reduced budget**, paper 2000)" in md
+        "| HER-PDQN (ours) | 0.500 (1 seed, std n/a) |" in md
+        and "100 (**reduced budget**, paper 2000)" in md
     )
-    assert "| HER-MPDQN, no goal switching (ours) | 0.100 ± 0.000 |" in md
+    assert "| HER-MPDQN, no goal switching (ours) | 0.100 (1 seed, std n/a) |" in md
     assert "| hermpdqn-direct-seed40 | failed (exit code 1) |" in md
     assert "| hermpdqn-direct-seed60 | incomplete |" in md
     assert "| hermpdqn-direct-seed80 | interrupted |" in md
