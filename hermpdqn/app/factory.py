@@ -89,6 +89,15 @@ def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
         # The policy writes exactly the env's action keys; nothing to register.
         auto_register_policy_transforms=False,
         trust_policy=True,
+        # Policy, env and storage on the env's device: with any of them left unset the collector
+        # re-casts the whole step TensorDict (.to) every step, a no-op costing ~10 % of a step.
+        device=None,
+        env_device=env.device,
+        policy_device=env.device,
+        storing_device=env.device,
+        # The replay buffer copies what it keeps (extend_trajectories stages copies), so the
+        # collector may hand out the same TensorDict each time instead of cloning it (~13 %).
+        return_same_td=True,
     )
 
 
