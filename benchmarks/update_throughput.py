@@ -262,7 +262,9 @@ def main() -> None:
     if compiled:
         lines += [
             "",
-            "`torch.compile` of the fused update's arithmetic (`compile_step=True`), multi-pass:",
+            "`torch.compile` of the whole fused update step (losses, gradients, clipping, Adam, soft "
+            "updates as one graph; `compile_step=True`, the app's default for the paper's budgets), "
+            "multi-pass:",
             "",
             "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) |",
             "|---|---|---|---|---|",

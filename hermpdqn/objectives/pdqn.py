@@ -266,11 +266,11 @@ class PDQNUpdater:
             rounding), in a fraction of the ops. Any other network uses the autograd path. It
             moves the weights into flat buffers (in place: modules, ``state_dict`` and the
             policy keep seeing the same tensors) and leaves ``.grad`` unset.
-        compile_step: ``torch.compile`` the fused update's arithmetic (fast path only; same
-            results to float rounding). Measured on this project's shared 2-core CPU machine:
-            1.3-1.4x faster than the eager fused step, for a first step of about 1 min cold
-            (5-20 s with a warm inductor cache) and a recompile per new batch size; off by
-            default so that short runs and tests do not pay it (see benchmarks/RESULTS.md).
+        compile_step: ``torch.compile`` the whole fused update step (fast path only; losses,
+            gradients, clipping, Adam and soft updates as one graph; same results to float
+            rounding; falls back to the eager step if compilation fails). Costs a first step
+            of 10-60 s here and a recompile per new batch size; off by default here, on in the
+            training app for long runs (``optim.compile_update``; see benchmarks/RESULTS.md).
     """
 
     def __init__(
