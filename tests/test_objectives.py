@@ -208,7 +208,11 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
 
 
 @pytest.mark.parametrize("kind", ["multipass", "singlepass"])
-@pytest.mark.parametrize("slots", [DIRECT, RELAY])
+# CATCH_FIRST: a parameterless action ahead of the others, and one with two parameters (the
+# fused multi-pass step reorders its copies, parameterless ones last, and skips their backward).
+@pytest.mark.parametrize(
+    "slots", [DIRECT, RELAY, ((), (0, 1), (1,))], ids=["direct", "relay", "catch_first"]
+)
 @pytest.mark.parametrize(
     "kw",
     [

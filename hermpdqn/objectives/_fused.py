@@ -98,6 +98,15 @@ class FusedPDQNStep:
         self.qvalue_max_grad_norm = qvalue_max_grad_norm
         self.tau = float(tau)
         self.multipass = type(self.qnet) is MultiPassQNet
+        # Multi-pass actor copies in this order: actions with parameters first, then the
+        # parameterless ones (CATCH), whose copies carry no actor parameter at all: eq. 15's
+        # gradient gets nothing from them, so they are run forward (for the loss value) but left
+        # out of the backward pass (relay: 3 of 4 row blocks instead of 4).
+        if self.multipass:
+            slots = self.qnet.action_param_slots
+            with_params = [k for k, sl in enumerate(slots) if sl]
+            self._copy_order = with_params + [k for k, sl in enumerate(slots) if not sl]
+            self._n_param_copies = len(with_params)
         self._layout()
         actor_optim.register_state_dict_pre_hook(self._write_optim_state)
         qvalue_optim.register_state_dict_pre_hook(self._write_optim_state)
@@ -190,8 +199,9 @@ class FusedPDQNStep:
         key = (b, device)
         if key not in self._dout_cache:
             k = self.qnet.num_actions
-            if self.multipass:  # copy j contributes its own output j
-                d = torch.eye(k, device=device)[:, None, :].expand(k, b, k)
+            if self.multipass:  # copy i (action order[i]) contributes its own output order[i]
+                eye = torch.eye(k, device=device)[self._copy_order]
+                d = eye[:, None, :].expand(k, b, k)
             else:  # one copy, every output
                 d = torch.ones(1, b, k, device=device)
             self._dout_cache[key] = (-d / b).reshape(-1, k).contiguous()
@@ -257,10 +267,13 @@ class FusedPDQNStep:
         w0p = w0[:, f_dim:]
         if self.multipass:
             mask = qnet.param_mask
+            copy_mask = mask[self._copy_order]
             taken = stored_params * mask[action_type]
-            copies = (x.unsqueeze(0) * mask.unsqueeze(1)).reshape(-1, x.shape[-1])
+            copies = (x.unsqueeze(0) * copy_mask.unsqueeze(1)).reshape(-1, x.shape[-1])
+            n_back = 1 + self._n_param_copies  # row blocks through the backward pass
         else:
             taken, copies = stored_params, x
+            n_back = 2
         p_rows = torch.cat([taken, copies], 0)
         n_copies = p_rows.shape[0] // b
         shared = torch.addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
@@ -283,27 +296,29 @@ class FusedPDQNStep:
             loss_q = F.smooth_l1_loss(pred, target)
             dpred = diff.clamp(-1.0, 1.0) / b
 
-        # Backward through the Q-network: all rows for ∂/∂inputs, Q-loss rows for ∂/∂weights.
+        # Backward through the Q-network: the Q-loss rows for ∂/∂weights, those and the actor
+        # copies that carry parameters for ∂/∂inputs (the first n_back row blocks).
         gq = self.gq
+        rows = n_back * b
         dout = torch.cat(
             [
                 torch.zeros_like(out[:b]).scatter_(1, action_type.unsqueeze(1), dpred[:, None]),
-                dout_actor,
+                dout_actor[: rows - b],
             ]
         )
         torch.mm(dout[:b].t(), acts[-1][:b], out=gq[-2])
         torch.sum(dout[:b], 0, out=gq[-1])
         da = dout.mm(wq[-2])
         for i in range(n_hidden - 1, 0, -1):
-            dz = _leaky_relu_backward(da, acts[i], slope, True)
+            dz = _leaky_relu_backward(da, acts[i][:rows], slope, True)
             torch.mm(dz[:b].t(), acts[i - 1][:b], out=gq[2 * i])
             torch.sum(dz[:b], 0, out=gq[2 * i + 1])
             da = dz.mm(wq[2 * i])
-        dz1 = _leaky_relu_backward(da, acts[0], slope, True)
+        dz1 = _leaky_relu_backward(da, acts[0][:rows], slope, True)
         torch.mm(dz1[:b].t(), torch.cat([feats, taken], 1), out=gq[0])
         torch.sum(dz1[:b], 0, out=gq[1])
-        dx = torch.mm(dz1[b:], w0p).view(n_copies - 1, b, -1)
-        dx = (dx * qnet.param_mask.unsqueeze(1)).sum(0) if self.multipass else dx[0]
+        dx = torch.mm(dz1[b:], w0p).view(n_back - 1, b, -1)
+        dx = (dx * copy_mask[: n_back - 1].unsqueeze(1)).sum(0) if self.multipass else dx[0]
         self._actor_backward(dx, z_a, x, acts_a)
 
         metrics = {
