@@ -155,9 +155,17 @@ def draw_trajectory(
     """A flight path (dotted, as in the paper's Fig. 7), its start, and an arrow for the heading."""
     p = _np(positions)
     ax.plot(p[:, 0], p[:, 1], ls=":", lw=1.5, color=color, label=label)
-    ax.plot([p[0, 0]], [p[0, 1]], marker="o", color=color, ms=4)
+    ax.plot([p[0, 0]], [p[0, 1]], marker="o", color=color, ms=4, ls="none", label="start")
     if catch_step is not None and 0 <= catch_step < len(p):
-        ax.plot([p[catch_step, 0]], [p[catch_step, 1]], marker="*", color="tab:orange", ms=10)
+        ax.plot(
+            [p[catch_step, 0]],
+            [p[catch_step, 1]],
+            marker="*",
+            color="tab:orange",
+            ms=10,
+            ls="none",
+            label="catch",
+        )
     if headings is not None:
         h = float(_np(headings).reshape(-1)[-1])
         ax.add_patch(
@@ -264,12 +272,21 @@ def plot_episode_grid(path: str | Path, episodes: Sequence[Episode], *, title: s
         ax = fig.add_subplot(rows, cols, i + 1)
         radius = 0.06 if ep.supply is not None else 0.1
         draw_arena(ax, ep.target, target_radius=radius, supply=ep.supply)
-        draw_trajectory(ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step)
+        draw_trajectory(
+            ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step, label="UAV path"
+        )
         ax.set_title(f"episode {i}: {'success' if ep.success else 'failure'}", fontsize="small")
         ax.set_aspect("equal")
     if title:
         fig.suptitle(title)
-    fig.tight_layout()
+    if episodes:
+        # One legend below the panels (every panel draws the same kinds of marks), so that no
+        # panel's arena is covered.
+        handles, labels = fig.axes[0].get_legend_handles_labels()
+        fig.legend(handles, labels, loc="lower center", ncol=len(labels), fontsize="small")
+        fig.tight_layout(rect=(0, 0.05, 1, 1))
+    else:
+        fig.tight_layout()
     return _save_atomic(fig, path)
 
 
