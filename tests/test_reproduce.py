@@ -406,3 +406,25 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
         )
         == {}
     )
+
+
+def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch) -> None:
+    """benchmarks/run_speed.py: two tiny real runs side by side; the section holds their rows."""
+    import benchmarks._results as results
+    from benchmarks import run_speed
+
+    out = tmp_path / "RESULTS.md"
+    monkeypatch.setattr(results, "RESULTS", out)
+    argv = ["run_speed.py", "--episodes", "12", "--seeds", "0", "1", "--eval-episodes", "10"]
+    monkeypatch.setattr(sys, "argv", [*argv, "--variants", "eager"])
+    run_speed.main()
+    text = out.read_text()
+    assert "<!-- BEGIN run_speed -->" in text and "<!-- END run_speed -->" in text
+    rows = [line for line in text.splitlines() if line.startswith("| eager |")]
+    assert [row.split("|")[2].strip() for row in rows] == ["0", "1"]
+    for row in rows:
+        cells = [c.strip() for c in row.split("|")[1:-1]]
+        process_s, loop_s, grad_s = (float(c) for c in cells[2:5])
+        assert process_s >= loop_s >= grad_s >= 0
+        # U = 40 gradient steps per direct episode once learning starts, never past the budget
+        assert 0 < int(cells[7]) <= 12 * 40 and int(cells[7]) % 40 == 0

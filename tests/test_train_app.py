@@ -126,6 +126,16 @@ def test_same_seed_gives_identical_metrics(tmp_path: Path) -> None:
     assert _records(tmp_path / "a") != _records(tmp_path / "c")
 
 
+def test_many_envs_finishing_together_never_overrun_the_budget(tmp_path: Path) -> None:
+    """With 16 UAVs, several episodes end in the same step; the run still counts and trains on
+    exactly ``episodes`` episodes (U updates each once learning has started)."""
+    _run(tmp_path / "r", "num_envs=16", "episodes=5", "optim.learning_starts=1")
+    info = json.loads((tmp_path / "r" / "run.json").read_text())
+    last = [r for r in _records(tmp_path / "r") if "counters/updates" in r][-1]
+    assert last["episode"] == 5
+    assert info["updates"] == last["counters/updates"] == 5 * 3
+
+
 @pytest.mark.parametrize(
     "overrides", [("num_envs=1",), ("num_envs=3", "env=relay", "steps_per_batch=2")]
 )

@@ -270,6 +270,11 @@ class Trainer:
                     finished.successes.tolist(),
                     strict=True,
                 ):
+                    if c.episodes >= cfg.episodes:
+                        # Several envs may finish in the same step: episodes past the budget are
+                        # stored but neither counted nor trained on, so a run does exactly
+                        # cfg.episodes episodes' worth of updates.
+                        break
                     c.episodes += 1
                     c.successes += int(success)
                     c.recent_success.append(float(success))
