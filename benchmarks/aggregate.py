@@ -47,6 +47,7 @@ from benchmarks import _results  # noqa: E402
 from benchmarks.reproduce import (  # noqa: E402
     ALGO_VARIANTS,
     ENV_TASK,
+    PAPER_ALGOS,
     PAPER_EPISODES,
     PAPER_SEEDS,
 )
@@ -517,15 +518,16 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
         for label in sorted(labels, key=lambda lab: order.index(lab) if lab in order else 99):
             members = sorted(labels[label], key=lambda r: r.seed)
             for ax, key in zip(axes, (CURVE_KEY[task], TOTAL_KEY), strict=True):
-                curves = [read_curve(r.run_dir, key) for r in members]
-                curves = [c for c in curves if c[0].size]
+                drawn_runs = [r for r in members if read_curve(r.run_dir, key)[0].size]
+                curves = [read_curve(r.run_dir, key) for r in drawn_runs]
                 if not curves:
                     continue
                 mean, std, n = mean_band(curves, grid)
-                style = "--" if label in ("hermpdqn-nogsm", "herpdqn-gsm") else "-"
-                (line,) = ax.plot(
-                    grid, mean, style, label=f"{DISPLAY.get(label, label)} ({n} seeds)"
-                )
+                # Runs still training contribute up to where they are: say how many.
+                unfinished = sum(r.status != "done" for r in drawn_runs)
+                seeds = f"{n} seeds" + (f", {unfinished} unfinished" if unfinished else "")
+                style = "-" if label in PAPER_ALGOS else "--"
+                (line,) = ax.plot(grid, mean, style, label=f"{DISPLAY.get(label, label)} ({seeds})")
                 ax.fill_between(
                     grid,
                     np.clip(mean - std, 0, 1),
@@ -543,12 +545,15 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
             ax.set_xlabel("training episode")
             ax.set_ylim(-0.02, 1.02)
             ax.grid(alpha=0.3)
-        axes[0].legend(fontsize="small", loc="best")
+        # The legend goes below the panels: inside, it covered the curves.
+        handles, legend_labels = axes[0].get_legend_handles_labels()
+        fig.legend(handles, legend_labels, loc="lower center", ncol=2, fontsize="small")
         reduced = "" if budget == PAPER_EPISODES.get(task) else ", reduced budget"
         fig.suptitle(
             f"{env}: training success (paper Fig. {number}), mean ± std over seeds{reduced}"
         )
-        fig.tight_layout()
+        rows = (len(legend_labels) + 1) // 2
+        fig.tight_layout(rect=(0, 0.05 + 0.05 * rows, 1, 1))
         path = figures_dir / f"fig{number}_{env}{suffix}.png"
         figures_dir.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, format="png")
