@@ -263,7 +263,7 @@ def main() -> None:
         lines += [
             "",
             "`torch.compile` of the whole fused update step (losses, gradients, clipping, Adam, soft "
-            "updates as one graph; `compile_step=True`, the app's default for the paper's budgets), "
+            "updates as one graph; `compile_step=True`, the app's default for the relay budget), "
             "multi-pass:",
             "",
             "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) |",

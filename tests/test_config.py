@@ -124,7 +124,7 @@ def test_expand_ranges_is_inclusive() -> None:
 @pytest.mark.parametrize(
     ("overrides", "planned", "compiled"),
     [
-        (("env=direct",), 2000 * 40, True),  # the paper's direct budget: auto compiles
+        (("env=direct",), 2000 * 40, False),  # the paper's direct budget stays eager
         (("env=relay",), 30000 * 10, True),  # relay: U of a full 100-step episode is 10
         (("env=direct", "episodes=20"), 20 * 40, False),  # a short run: auto stays eager
         (("env=direct", "episodes=20", "optim.compile_update=true"), 800, True),

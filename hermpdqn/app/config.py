@@ -30,9 +30,12 @@ PARAM_NOISES = ("none", "gaussian", "ou")
 LOGGER_BACKENDS = ("wandb", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 DEVICES = ("cpu", "cuda")
-COMPILE_MIN_UPDATES = 50_000
+COMPILE_MIN_UPDATES = 100_000
 """optim.compile_update=null compiles the update of runs planning at least this many gradient
-steps: at ~0.4 ms saved per step that is >= 20 s, more than the compile costs here."""
+steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
+2-core machine (benchmarks/RESULTS.md, run_speed): a full direct pair took 175/177 s compiled vs
+179/183 s eager, 2-3 %, while compiled float rounding changes the trajectory of a run; eager
+direct runs reproduce Table 1 bit for bit. Relay updates are arithmetic-bound: 1.22x per step."""
 
 
 class ConfigError(ValueError):
@@ -140,10 +143,12 @@ class OptimConfig:
     learning_starts: int = 128
     """Stored transitions before the first update."""
     compile_update: bool | None = None
-    """torch.compile the fused update step (1.3-1.5x faster per step on this project's 2-core
-    CPU machine, after a one-off compile of 10-60 s): true, false, or null (default, auto): on
-    when the run plans at least COMPILE_MIN_UPDATES gradient steps (the paper's budgets do;
-    short runs and tests do not). Falls back to the eager step if compilation fails."""
+    """torch.compile the fused update step (1.2-1.4x faster per step on this project's 2-core
+    CPU machine, after a one-off compile of 5-60 s): true, false, or null (default, auto): on
+    when the run plans at least COMPILE_MIN_UPDATES gradient steps (the relay budget does; the
+    direct budget, short runs and tests do not). Falls back to the eager step if compilation
+    fails. Same maths, different float rounding: a compiled run does not reproduce an eager
+    run's numbers."""
 
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
