@@ -101,7 +101,7 @@ from collections.abc import Callable
 from typing import Literal, get_args
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 
 from hermpdqn import keys
 
@@ -126,6 +126,19 @@ NEXT_CARRYING = ("next", *keys.STATE_CARRYING)
 # Diagnostics written into every relabelled sample (cheap, and what the tests check).
 RELABELLED: tuple[str, str] = ("hindsight", "relabelled")
 GOAL_INDEX: tuple[str, str] = ("hindsight", "goal_index")
+
+
+def _put(td: TensorDictBase, key: str, value: torch.Tensor) -> None:
+    """``td.set(key, value)`` without TensorDict's re-validation, for a plain TensorDict.
+
+    Deliberately private tensordict API (``_set_str(validated=True)``): every value written here
+    is [B, ...] by construction (from the batch's own entries), and the ~8 validated sets per
+    sample cost about a third of the relabelling (measured with cProfile on the relay keys).
+    """
+    if type(td) is TensorDict:
+        td._set_str(key, value, inplace=False, validated=True)
+    else:
+        td.set(key, value)
 
 
 def relabel_probability(k: int) -> float:
@@ -280,13 +293,13 @@ class HindsightRelabeller:
             terminated = terminated & ~nxt.get(keys.SUCCESS)
             if self.successes_terminate:
                 terminated = terminated | reached
-        batch.set(keys.DESIRED_GOAL, goal)
+        _put(batch, keys.DESIRED_GOAL, goal)
         if batch.get(keys.REWARD, None) is not None:
-            batch.set(keys.REWARD, reward)
-        nxt.set(keys.DESIRED_GOAL, next_goal)
-        nxt.set(keys.REWARD, reward)
-        nxt.set(keys.TERMINATED, terminated)
-        nxt.set(keys.DONE, terminated | nxt.get(keys.TRUNCATED))
+            _put(batch, keys.REWARD, reward)
+        _put(nxt, keys.DESIRED_GOAL, next_goal)
+        _put(nxt, keys.REWARD, reward)
+        _put(nxt, keys.TERMINATED, terminated)
+        _put(nxt, keys.DONE, terminated | nxt.get(keys.TRUNCATED))
         batch.set(RELABELLED, m)
         return batch
 
