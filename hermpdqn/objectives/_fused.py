@@ -115,6 +115,8 @@ class FusedPDQNStep:
         self._dout_cache: dict[tuple[int, torch.device], Tensor] = {}
         self._compute_fn = self._compute
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
+        self._compiled_once = False  # whether _apply_fn has run (compiled) once
+        self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
 
     # ------------------------------------------------------------------ buffers
     def _layout(self) -> None:
