@@ -271,22 +271,25 @@ class HindsightRelabeller:
         if self.goal_switching:
             state, carrying = keys.STATE_CARRYING
             pre_catch = ~batch.get(state).get(carrying)
-            pre_catch_real = pre_catch & ~m
             catch = nxt.get(state).get(carrying)
-            # Stage-1 real goal (module docstring, case 3): -1 per step, 0 on the catch, which
-            # bootstraps into the stage-2 value instead of ending the episode.
-            reward = torch.where(pre_catch_real, catch.to(torch.float32) - 1.0, reward)
-            reached = reached & ~pre_catch_real
             if self.gsm_subgoal == "catch":
                 # Stage-1 hindsight goal (case 2): reached by a CATCH within catch_radius of it,
                 # judged where the UAV performs the CATCH (its position before the move).
-                pre_catch_hindsight = pre_catch & m
                 gap = batch.get(keys.ACHIEVED_GOAL) - goal
                 near = (gap * gap).sum(-1, keepdim=True) < self.catch_radius**2
                 action_type = batch.get(keys.ACTION).get("action_type").reshape(near.shape)
                 caught = near & (action_type == self.catch_action)
-                reward = torch.where(pre_catch_hindsight, caught.to(torch.float32) - 1.0, reward)
-                reached = torch.where(pre_catch_hindsight, caught, reached)
+                # Stage 1: success = the sub-goal caught (hindsight rows) or the real catch
+                # (case 3: -1 per step, 0 on the catch, which bootstraps into the stage-2 value
+                # instead of ending the episode); only hindsight successes are terminal.
+                stage1_success = torch.where(m, caught, catch)
+                reward = torch.where(pre_catch, stage1_success.to(torch.float32) - 1.0, reward)
+                reached = torch.where(pre_catch, caught & m, reached)
+            else:
+                pre_catch_real = pre_catch & ~m
+                # Stage-1 real goal (case 3), as above; hindsight rows keep compute_reward.
+                reward = torch.where(pre_catch_real, catch.to(torch.float32) - 1.0, reward)
+                reached = reached & ~pre_catch_real
         terminated = nxt.get(keys.TERMINATED)
         if self.terminal_on_relabelled_success:
             # Out-of-bounds termination is goal-independent; success termination follows the goal.
