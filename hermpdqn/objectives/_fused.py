@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
+from hermpdqn.modules.goal_features import GoalFeatures
 from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
@@ -117,6 +118,7 @@ class FusedPDQNStep:
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
         self._compiled_once = False  # whether _apply_fn has run (compiled) once
         self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
+        self._lrs_written: tuple[float, float] | None = None
 
     # ------------------------------------------------------------------ buffers
     def _layout(self) -> None:
@@ -334,8 +336,8 @@ class FusedPDQNStep:
 
     def _compute_and_apply(
         self,
-        feats: Tensor,
-        next_feats: Tensor,
+        feats: Tensor | tuple[Tensor, Tensor, Tensor],
+        next_feats: Tensor | tuple[Tensor, Tensor, Tensor],
         reward: Tensor,
         terminated: Tensor,
         action_type: Tensor,
@@ -349,7 +351,12 @@ class FusedPDQNStep:
         Adam, clipping and the soft update over the flat buffers into a few loops. ``lrs`` [2]:
         the actor's and the Q-network's learning rates (a tensor, so a scheduler does not
         trigger a recompile). Adam is torch's rule (``torch.optim.Adam``, amsgrad off).
+        ``feats`` / ``next_feats`` may be the (observation, achieved, desired) tensors of the
+        built-in :class:`GoalFeatures`, which then run inside the graph too.
         """
+        if isinstance(feats, tuple):
+            gf = self.loss.goal_features.module
+            feats, next_feats = gf(*feats), gf(*next_feats)
         metrics = self._compute(feats, next_feats, reward, terminated, action_type, stored_params)
         for name, grad, max_norm in (
             ("grad_norm_qvalue", self.g_q, self.qvalue_max_grad_norm),
@@ -396,6 +403,7 @@ class FusedPDQNStep:
             self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
             return
         self._lrs = torch.zeros(2, device=self.flat.device)
+        self._lrs_written = None
         self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
 
     @torch.no_grad()
@@ -414,11 +422,28 @@ class FusedPDQNStep:
         terminated = nxt.get(k.terminated).reshape(b)
         action_type = batch.get(k.action_type).reshape(b)
         stored_params = batch.get(k.action_params).reshape(b, -1)
-        feats = loss._features(batch)
-        next_feats = loss._features(nxt)
         if self._apply_fn is not None:
-            self._lrs[0] = float(self.actor_optim.param_groups[0]["lr"])
-            self._lrs[1] = float(self.qvalue_optim.param_groups[0]["lr"])
+            lrs = (
+                float(self.actor_optim.param_groups[0]["lr"]),
+                float(self.qvalue_optim.param_groups[0]["lr"]),
+            )
+            if lrs != self._lrs_written:  # two tensor writes only when a scheduler moved them
+                self._lrs.copy_(torch.tensor(lrs))
+                self._lrs_written = lrs
+            if isinstance(loss.goal_features, GoalFeatures):
+                # Raw goal tensors: the features are computed inside the compiled graph.
+                feats = (
+                    batch.get(k.observation),
+                    batch.get(k.achieved_goal),
+                    batch.get(k.desired_goal),
+                )
+                next_feats = (
+                    nxt.get(k.observation),
+                    nxt.get(k.achieved_goal),
+                    nxt.get(k.desired_goal),
+                )
+            else:
+                feats, next_feats = loss._features(batch), loss._features(nxt)
             args = (feats, next_feats, reward, terminated, action_type, stored_params, self._lrs)
             if self._compiled_once:
                 return TensorDict(self._apply_fn(*args), batch_size=[])
@@ -432,6 +457,9 @@ class FusedPDQNStep:
                 return self.step(batch)
             self._compiled_once = True
             return TensorDict(metrics, batch_size=[])
+
+        feats = loss._features(batch)
+        next_feats = loss._features(nxt)
 
         metrics = self._compute_fn(
             feats, next_feats, reward, terminated, action_type, stored_params
