@@ -35,7 +35,7 @@ COMPILE_MIN_UPDATES = 100_000
 steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
 2-core machine (benchmarks/RESULTS.md, run_speed): a full direct pair took 175/177 s compiled vs
 179/183 s eager, 2-3 %, while compiled float rounding changes the trajectory of a run; eager
-direct runs reproduce Table 1 bit for bit. Relay updates are arithmetic-bound: 1.22x per step."""
+direct runs reproduce Table 1 bit for bit. Per step, compiled: 1.25-1.3x relay, 1.5x direct."""
 
 
 class ConfigError(ValueError):
@@ -143,7 +143,7 @@ class OptimConfig:
     learning_starts: int = 128
     """Stored transitions before the first update."""
     compile_update: bool | None = None
-    """torch.compile the fused update step (1.2-1.4x faster per step on this project's 2-core
+    """torch.compile the fused update step (1.25-1.5x faster per step on this project's 2-core
     CPU machine, after a one-off compile of 5-60 s): true, false, or null (default, auto): on
     when the run plans at least COMPILE_MIN_UPDATES gradient steps (the relay budget does; the
     direct budget, short runs and tests do not). Falls back to the eager step if compilation
