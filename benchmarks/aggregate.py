@@ -518,13 +518,13 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
         for label in sorted(labels, key=lambda lab: order.index(lab) if lab in order else 99):
             members = sorted(labels[label], key=lambda r: r.seed)
             for ax, key in zip(axes, (CURVE_KEY[task], TOTAL_KEY), strict=True):
-                drawn_runs = [r for r in members if read_curve(r.run_dir, key)[0].size]
-                curves = [read_curve(r.run_dir, key) for r in drawn_runs]
-                if not curves:
+                read = [(r, read_curve(r.run_dir, key)) for r in members]
+                read = [(r, c) for r, c in read if c[0].size]
+                if not read:
                     continue
-                mean, std, n = mean_band(curves, grid)
+                mean, std, n = mean_band([c for _, c in read], grid)
                 # Runs still training contribute up to where they are: say how many.
-                unfinished = sum(r.status != "done" for r in drawn_runs)
+                unfinished = sum(r.status != "done" for r, _ in read)
                 seeds = f"{n} seeds" + (f", {unfinished} unfinished" if unfinished else "")
                 style = "-" if label in PAPER_ALGOS else "--"
                 (line,) = ax.plot(grid, mean, style, label=f"{DISPLAY.get(label, label)} ({seeds})")

@@ -278,8 +278,9 @@ def run_plan(plan: Sequence[RunSpec], runs_dir: Path, jobs: int) -> dict[str, in
                 code = job.proc.returncode
                 job.log.close()  # type: ignore[attr-defined]
                 exits[job.spec.name] = code
-                _record(job.run_dir, job.spec, exit=code)
-                minutes = (time.monotonic() - job.started) / 60
+                wall = time.monotonic() - job.started
+                _record(job.run_dir, job.spec, exit=code, last_process_wall_s=round(wall, 3))
+                minutes = wall / 60
                 verdict = "ok" if code == 0 else f"FAILED (exit code {code})"
                 print(
                     f"[{verdict}] {job.spec.name} after {minutes:.1f} min; log: {job.run_dir / 'stdout.log'}",

@@ -19,15 +19,14 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from benchmarks import reproduce as rep  # noqa: E402
 from benchmarks._results import update_section  # noqa: E402
 
 VARIANTS = {
@@ -40,62 +39,48 @@ VARIANTS = {
 def run_batch(
     env: str, algo: str, seeds: list[int], variant: str, args: argparse.Namespace, scratch: Path
 ) -> list[dict[str, float]]:
-    """Start the runs of one variant, ``args.jobs`` at a time; return their measurements."""
-    pending = list(seeds)
-    running: list[tuple[int, subprocess.Popen[bytes], float, Path]] = []
+    """Run one variant's seeds with reproduce.py's scheduler (``args.jobs`` at a time, one thread
+    each, Ctrl-C checkpoints them); return their measurements."""
+    specs = [
+        rep.RunSpec(
+            label=algo,
+            env=env,
+            seed=seed,
+            episodes=args.episodes,
+            num_envs=args.num_envs,
+            extra=(*VARIANTS[variant], f"eval_episodes={args.eval_episodes}"),
+        )
+        for seed in seeds
+    ]
+    runs_dir = scratch / variant
+    exits = rep.run_plan(specs, runs_dir, args.jobs)
+    failed = {name: code for name, code in exits.items() if code != 0}
+    if failed:
+        raise RuntimeError(f"{variant} runs failed {failed}; logs under {runs_dir}")
     out: list[dict[str, float]] = []
-    while pending or running:
-        while pending and len(running) < args.jobs:
-            seed = pending.pop(0)
-            run_dir = scratch / f"{variant}-{env}-seed{seed}"
-            cmd = [
-                sys.executable,
-                "-m",
-                "hermpdqn.train",
-                f"env={env}",
-                f"algo={algo}",
-                f"seed={seed}",
-                f"num_envs={args.num_envs}",
-                "num_threads=1",
-                "logger=none",
-                "progress=false",
-                f"eval_episodes={args.eval_episodes}",
-                *VARIANTS[variant],
-                *([f"episodes={args.episodes}"] if args.episodes else []),
-                f"hydra.run.dir={run_dir}",
-            ]
-            log = open(scratch / f"{run_dir.name}.log", "wb")  # noqa: SIM115 (closed with the run)
-            proc = subprocess.Popen(cmd, cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
-            running.append((seed, proc, time.perf_counter(), run_dir))
-        time.sleep(0.5)
-        for item in list(running):
-            seed, proc, t0, run_dir = item
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            wall = time.perf_counter() - t0
-            if proc.returncode != 0:
-                raise RuntimeError(f"{variant} seed {seed} exited {proc.returncode}; see {run_dir}")
-            info = json.loads((run_dir / "run.json").read_text())
-            result = json.loads((run_dir / "eval.json").read_text())
-            out.append(
-                {
-                    "seed": seed,
-                    "process_s": wall,
-                    "train_s": info["wall_train_s"],
-                    "update_s": info["wall_update_s"],
-                    "updates": info["updates"],
-                    "env_steps": info["env_steps"],
-                    "success_rate": result["success_rate"],
-                }
-            )
-    return sorted(out, key=lambda r: r["seed"])
+    for spec in specs:
+        run_dir = runs_dir / spec.name
+        info = json.loads((run_dir / "run.json").read_text())
+        result = json.loads((run_dir / "eval.json").read_text())
+        record = json.loads((run_dir / "reproduce.json").read_text())
+        out.append(
+            {
+                "seed": spec.seed,
+                "process_s": record["last_process_wall_s"],
+                "train_s": info["wall_train_s"],
+                "update_s": info["wall_update_s"],
+                "updates": info["updates"],
+                "env_steps": info["env_steps"],
+                "success_rate": result["success_rate"],
+            }
+        )
+    return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--env", default="direct", help="conf/env preset (default: direct)")
-    parser.add_argument("--algo", default="hermpdqn")
+    parser.add_argument("--algo", default="hermpdqn", choices=list(rep.ALGO_VARIANTS))
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--jobs", type=int, default=2, help="runs side by side (default 2)")
     parser.add_argument("--num-envs", type=int, default=8)

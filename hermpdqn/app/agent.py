@@ -35,11 +35,7 @@ _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
 
 def planned_updates(cfg: TrainConfig) -> int:
     """Gradient steps a run plans at most: episodes x U (relay rule: U of a full-length episode)."""
-    if cfg.optim.updates_from_length:
-        per_episode = int(0.1 * (cfg.env.max_steps - 1)) + 1
-    else:
-        per_episode = cfg.optim.updates_per_episode
-    return cfg.episodes * per_episode
+    return cfg.episodes * cfg.optim.updates_for_episode(cfg.env.max_steps)
 
 
 def should_compile_update(cfg: TrainConfig) -> bool:

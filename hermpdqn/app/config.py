@@ -150,6 +150,12 @@ class OptimConfig:
     fails. Same maths, different float rounding: a compiled run does not reproduce an eager
     run's numbers."""
 
+    def updates_for_episode(self, length: int) -> int:
+        """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for T steps (relay)."""
+        if self.updates_from_length:
+            return int(0.1 * (length - 1)) + 1
+        return self.updates_per_episode
+
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
             value = getattr(self, key)

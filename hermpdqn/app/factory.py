@@ -91,7 +91,6 @@ def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
         trust_policy=True,
         # Policy, env and storage on the env's device: with any of them left unset the collector
         # re-casts the whole step TensorDict (.to) every step, a no-op costing ~10 % of a step.
-        device=None,
         env_device=env.device,
         policy_device=env.device,
         storing_device=env.device,

@@ -83,10 +83,8 @@ class TrainResult:
 
 
 def updates_for_episode(cfg: TrainConfig, length: int) -> int:
-    """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for an episode of T steps (relay)."""
-    if cfg.optim.updates_from_length:
-        return int(0.1 * (length - 1)) + 1
-    return cfg.optim.updates_per_episode
+    """U of Algorithm 1 for an episode of ``length`` steps (:meth:`OptimConfig.updates_for_episode`)."""
+    return cfg.optim.updates_for_episode(length)
 
 
 @dataclass

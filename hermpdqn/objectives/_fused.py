@@ -432,16 +432,7 @@ class FusedPDQNStep:
                 self._lrs_written = lrs
             if isinstance(loss.goal_features, GoalFeatures):
                 # Raw goal tensors: the features are computed inside the compiled graph.
-                feats = (
-                    batch.get(k.observation),
-                    batch.get(k.achieved_goal),
-                    batch.get(k.desired_goal),
-                )
-                next_feats = (
-                    nxt.get(k.observation),
-                    nxt.get(k.achieved_goal),
-                    nxt.get(k.desired_goal),
-                )
+                feats, next_feats = loss._goal_inputs(batch), loss._goal_inputs(nxt)
             else:
                 feats, next_feats = loss._features(batch), loss._features(nxt)
             args = (feats, next_feats, reward, terminated, action_type, stored_params, self._lrs)

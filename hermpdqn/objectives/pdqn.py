@@ -179,8 +179,13 @@ class PDQNLoss(LossModule):
         gf = self.goal_features
         if isinstance(gf, GoalFeatures):
             # Call the feature function on tensors; rebinding the keys of the batch is not needed.
-            return gf.module(td.get(k.observation), td.get(k.achieved_goal), td.get(k.desired_goal))
+            return gf.module(*self._goal_inputs(td))
         return gf(td.select(*gf.in_keys).clone(False)).get(gf.out_keys[0])
+
+    def _goal_inputs(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
+        """(observation, achieved goal, desired goal) of ``td``: what GoalFeatures reads."""
+        k = self.tensor_keys
+        return td.get(k.observation), td.get(k.achieved_goal), td.get(k.desired_goal)
 
     # ------------------------------------------------------------------ the losses
     @torch.no_grad()
