@@ -298,11 +298,14 @@ def test_custom_networks_use_the_autograd_path():
 def test_compiled_fused_step_equals_autograd_step():
     fast, ref = _updater_pair("multipass", RELAY)
     fast._fused.compile()  # what compile_step=True does
+    torch._dynamo.utils.counters.clear()
     for i in range(10):
         b = _batch(32, 5, 3, seed=i % 4)
         mf, mr = fast.step(b), ref.step(b)
         for key in sorted(mr.keys()):
             torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    # One graph for the whole run: a recompile would cost another full compilation.
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
     for key, value in ref.loss.state_dict().items():
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
 

@@ -8,6 +8,8 @@ are >= 1 apart (radius 0.5): a relabelled reward is 0 exactly when the goal step
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -338,6 +340,38 @@ def test_same_seed_same_batches() -> None:
         sa, sb, sc = a.sample(128), b.sample(128), c.sample(128)
         assert (sa == sb).all()
     assert not torch.equal(sa["index"], sc["index"])
+
+
+def test_sample_minibatches_is_one_sample_cut_into_minibatches() -> None:
+    """``sample_minibatches(b, n)`` is ``sample(n * b)`` cut into n minibatches of b rows (so
+    every row is an independent uniform, relabelled draw), without torchrl's batch-size warning."""
+    batches, _ = make_batches(3, 5, 12, seed=4)
+    a, b = make_buffer(seed=5), make_buffer(seed=5)
+    for rb in (a, b):
+        fill(rb, batches)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        pieces = a.sample_minibatches(64, 5)
+    whole = b.sample(5 * 64)
+    assert len(pieces) == 5
+    for i, piece in enumerate(pieces):
+        assert piece.batch_size == torch.Size([64])
+        assert (piece == whole[i * 64 : (i + 1) * 64]).all()
+        _check_future_goals(piece)
+    assert len(a.sample_minibatches(32, 1)) == 1
+    # The pieces differ from one another: independent draws, not one minibatch repeated.
+    assert not torch.equal(pieces[0]["index"], pieces[1]["index"])
+
+
+@pytest.mark.parametrize("bad", [{"batch_size": 0}, {"num_batches": -1}, {"num_batches": 2.0}])
+def test_sample_minibatches_rejects_bad_sizes(bad: dict) -> None:
+    batches, _ = make_batches(2, 5, 6, seed=4)
+    rb = make_buffer()
+    fill(rb, batches)
+    args = {"batch_size": 8, "num_batches": 2, **bad}
+    name = next(iter(bad))
+    with pytest.raises(ValueError, match=f"{name}=.*positive int"):
+        rb.sample_minibatches(**args)
 
 
 @pytest.mark.parametrize("how", ["state_dict", "dumps"])

@@ -136,6 +136,42 @@ def test_many_envs_finishing_together_never_overrun_the_budget(tmp_path: Path) -
     assert info["updates"] == last["counters/updates"] == 5 * 3
 
 
+COUNTING_BUFFERS = """
+from hermpdqn.data import HindsightReplayBuffer
+
+
+class CountingBuffer(HindsightReplayBuffer):
+    calls = 0
+
+    def sample(self, *args, **kwargs):
+        type(self).calls += 1
+        return super().sample(*args, **kwargs)
+
+
+class PerStepBuffer(CountingBuffer):
+    # A user's buffer without sample_minibatches: the trainer samples once per gradient step.
+    sample_minibatches = None
+    calls = 0
+"""
+
+
+def test_an_episodes_minibatches_come_from_one_draw(tmp_path: Path, monkeypatch) -> None:
+    """The trainer draws the U minibatches of an episode with one ``sample_minibatches`` call
+    (one ``sample`` of U x batch rows), and falls back to one ``sample`` per step for a buffer
+    without it; both make the same number of gradient steps."""
+    (tmp_path / "my_buffers.py").write_text(COUNTING_BUFFERS)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    import my_buffers
+
+    updates = {}
+    for name in ("CountingBuffer", "PerStepBuffer"):
+        _run(tmp_path / name, "episodes=6", f"replay._target_=my_buffers.{name}")
+        updates[name] = json.loads((tmp_path / name / "run.json").read_text())["updates"]
+    assert updates["CountingBuffer"] == updates["PerStepBuffer"] > 0
+    assert my_buffers.PerStepBuffer.calls == updates["PerStepBuffer"]
+    assert my_buffers.CountingBuffer.calls * 3 == updates["CountingBuffer"]  # U = 3 per episode
+
+
 @pytest.mark.parametrize(
     "overrides", [("num_envs=1",), ("num_envs=3", "env=relay", "steps_per_batch=2")]
 )

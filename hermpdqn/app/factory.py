@@ -54,7 +54,9 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     ``compute_reward, successes_terminate, goal_switching`` from the environment (with goal
     switching also ``gsm_subgoal`` from the config and the env's ``catch_radius``), and must offer
     ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
-    ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`.
+    ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`; where it also offers
+    ``sample_minibatches(batch_size, n)``, the trainer draws an episode's n minibatches with one
+    call of it.
     """
     cls = get_class(cfg.replay._target_)
     goal_switching = bool(getattr(env, "goal_switching", False))

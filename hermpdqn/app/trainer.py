@@ -26,13 +26,14 @@ import os
 import signal
 import sys
 import time
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict
+from tensordict import TensorDict, TensorDictBase
 
 from hermpdqn.app import factory
 from hermpdqn.app.checkpoint import (
@@ -241,6 +242,21 @@ class Trainer:
     def _signal(self, signum: int, frame: Any) -> None:
         self._pending_signal = signum
 
+    def _minibatches(self, num_updates: int) -> Iterable[TensorDictBase]:
+        """The minibatches of one episode's ``num_updates`` gradient steps (Algorithm 1's U).
+
+        Drawn in one call where the buffer offers ``sample_minibatches`` (same distribution as
+        one ``sample`` per step, since nothing is stored between the U steps; see
+        :meth:`HindsightReplayBuffer.sample_minibatches`), else one ``sample`` per step.
+        """
+        if num_updates <= 0:
+            return ()
+        batch_size = self.cfg.optim.batch_size
+        draw = getattr(self.replay, "sample_minibatches", None)
+        if draw is None:
+            return (self.replay.sample(batch_size) for _ in range(num_updates))
+        return draw(batch_size, num_updates)
+
     def train(self, logger: RunLogger) -> None:
         """Train until ``cfg.episodes`` episodes are complete; raise TrainingInterrupted on a signal."""
         cfg, c = self.cfg, self.counters
@@ -281,8 +297,8 @@ class Trainer:
                     if len(self.replay) >= max(cfg.optim.learning_starts, cfg.optim.batch_size):
                         t0 = time.perf_counter()
                         metrics = None
-                        for _ in range(updates_for_episode(cfg, int(length))):
-                            metrics = self.agent.update(self.replay.sample(cfg.optim.batch_size))
+                        for minibatch in self._minibatches(updates_for_episode(cfg, int(length))):
+                            metrics = self.agent.update(minibatch)
                             c.updates += 1
                         t_update += time.perf_counter() - t0
                         # The last update's losses stand for the episode's (no host sync per step).

@@ -22,6 +22,7 @@ storage at ``index + offset``. ``_sample`` has both; the rest of torchrl's sampl
 from __future__ import annotations
 
 import logging
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -539,6 +540,35 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             self.relabeller.relabel(data, achieved[goal_index], mask)
             data.set(GOAL_INDEX, goal_index)
         return data, info
+
+    def sample_minibatches(self, batch_size: int, num_batches: int) -> tuple[TensorDictBase, ...]:
+        """``num_batches`` independent relabelled minibatches of ``batch_size`` rows, in one draw.
+
+        Algorithm 1 runs its U gradient steps after an episode is stored, with nothing written
+        in between, so their U minibatches are i.i.d. draws from the same buffer: drawing
+        ``num_batches * batch_size`` rows at once (uniform indices with replacement, each row
+        relabelled independently) and cutting them into ``num_batches`` minibatches has exactly
+        the distribution of ``num_batches`` calls of :meth:`sample`, for one call's overhead.
+        This is why it exists: ``sample`` costs ~0.2-0.4 ms per call here, most of it per-op
+        overhead of the ~30 row gathers and the relabelling, not the rows themselves. The random
+        streams differ from ``num_batches`` separate calls, so runs are not bit-identical to
+        runs that sample one minibatch at a time.
+
+        Returns:
+            ``num_batches`` TensorDicts of batch size ``[batch_size]`` (contiguous views of one
+            sample).
+        """
+        for name, value in (("batch_size", batch_size), ("num_batches", num_batches)):
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r} must be a positive int")
+        with warnings.catch_warnings():
+            # torchrl warns when a sample size differs from the constructor's batch_size; here
+            # that is the point (num_batches minibatches at once), not a conflict.
+            warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
+            data = self.sample(batch_size * num_batches)
+        if num_batches == 1:
+            return (data,)
+        return data.reshape(num_batches, batch_size).unbind(0)
 
     # ---------------------------------------------------------------------------- persistence
     def _hindsight_state(self) -> dict[str, Any]:

@@ -435,6 +435,9 @@ class FusedPDQNStep:
                 feats, next_feats = loss._goal_inputs(batch), loss._goal_inputs(nxt)
             else:
                 feats, next_feats = loss._features(batch), loss._features(nxt)
+            # Fill the constant cache outside the graph: filling it while tracing would make the
+            # second call fail a guard on the cache and compile the whole step a second time.
+            self._dout_rows(b, reward.device)
             args = (feats, next_feats, reward, terminated, action_type, stored_params, self._lrs)
             if self._compiled_once:
                 return TensorDict(self._apply_fn(*args), batch_size=[])
