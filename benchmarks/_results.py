@@ -20,8 +20,9 @@ RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 _HEADER = "# Benchmark results\n\nEvery section below is written by the script it names; do not edit numbers by hand.\n"
 
 
-def provenance() -> str:
-    """Commit, date, machine and command of the current run, as a Markdown list."""
+def git_commit() -> str:
+    """Short commit of this checkout, with " (+ uncommitted changes)" when tracked files differ
+    from it, or "unknown" outside a git checkout."""
     root = Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(
@@ -41,6 +42,12 @@ def provenance() -> str:
             commit += " (+ uncommitted changes)"
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
+    return commit
+
+
+def provenance() -> str:
+    """Commit, date, machine and command of the current run, as a Markdown list."""
+    commit = git_commit()
     import torch
 
     machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or platform.system()}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)"

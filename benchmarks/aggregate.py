@@ -109,6 +109,8 @@ class Run:
     eval: dict[str, Any] | None = None
     run: dict[str, Any] | None = None
     exits: list[int] = field(default_factory=list)
+    commits: list[str] = field(default_factory=list)
+    """The code commit of each start of the run (reproduce.py records them; empty: unrecorded)."""
 
     @property
     def task(self) -> str:
@@ -171,6 +173,7 @@ def load_run(run_dir: Path) -> Run | None:
         eval=_read_json(run_dir / "eval.json"),
         run=info,
         exits=list(exits),
+        commits=list(spec.get("commits", [])) if spec is not None else [],
     )
 
 
@@ -262,6 +265,7 @@ def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
             "paper_budget": r.paper_budget,
             "eval": r.eval,
             "run": r.run,
+            "code_commits": r.commits,
         }
         path = results_dir / f"{r.name}.json"
         path.write_text(json.dumps(payload, indent=2) + "\n")
@@ -399,8 +403,8 @@ def _aggregate_iqm(runs: Sequence[Run]) -> str:
 
 def _wall_table(runs: Sequence[Run]) -> str:
     lines = [
-        "| run | status | episodes | env steps | updates | train (s) | of which updates (s) | ms / update | final eval (s) | success |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| run | status | episodes | env steps | updates | train (s) | of which updates (s) | ms / update | final eval (s) | success | code |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         info = r.run or {}
@@ -410,10 +414,12 @@ def _wall_table(runs: Sequence[Run]) -> str:
         if r.status == "failed":
             status += f" (exit code {r.exits[-1]})"
         sr = r.eval["success_rate"] if r.eval else None
+        # Distinct commits in order: a run resumed under newer code lists each one.
+        code = ", ".join(f"`{c}`" for c in dict.fromkeys(r.commits)) or "unrecorded"
         lines.append(
             f"| {r.name} | {status} | {info.get('episodes', '—')} | {info.get('env_steps', '—')} | "
             f"{upd if upd is not None else '—'} | {_fmt(info.get('wall_train_s'), 1)} | "
-            f"{_fmt(t_upd, 1)} | {_fmt(ms, 2)} | {_fmt(info.get('wall_final_eval_s'), 1)} | {_fmt(sr)} |"
+            f"{_fmt(t_upd, 1)} | {_fmt(ms, 2)} | {_fmt(info.get('wall_final_eval_s'), 1)} | {_fmt(sr)} | {code} |"
         )
     return "\n".join(lines)
 
@@ -460,7 +466,12 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         parts.append(agg)
     if figures:
         parts.append("### Figures\n\n" + "\n".join(f"- `{_rel(f, out_dir)}`" for f in figures))
-    parts += ["### Wall-clock of every run", _wall_table(runs)]
+    parts += [
+        "### Wall-clock of every run",
+        "`code`: the commit each start of the run ran, as reproduce.py recorded it (`unrecorded`: "
+        "started before reproduce.py recorded commits).",
+        _wall_table(runs),
+    ]
     return "\n\n".join(parts) + "\n"
 
 

@@ -186,17 +186,30 @@ def main() -> None:
             compute_reward, strategy="future", k=4, goal_switching=True
         ),
     }
-    times: dict[str, list[float]] = {name: [] for name in relabellers}
+    # Minibatches per call: 1 is sample(batch); U > 1 is sample_minibatches(batch, U), how the
+    # trainer draws an episode's U gradient steps (U = 10 for a 100-step relay episode, 40 direct).
+    per_call = (1, 10, 40)
+    times: dict[tuple[str, int], list[float]] = {
+        (name, u): [] for name in relabellers for u in per_call
+    }
     for _ in range(repeats):
         for name, relabeller in relabellers.items():
             rb.relabeller = relabeller
-            for _ in range(10):
-                rb.sample(batch)
-            t0 = time.perf_counter()
-            for _ in range(calls):
-                rb.sample(batch)
-            times[name].append((time.perf_counter() - t0) / calls)
-    med = {name: statistics.median(ts) for name, ts in times.items()}
+            for u in per_call:
+                draw = (
+                    (lambda: rb.sample(batch))
+                    if u == 1
+                    else (lambda u=u: rb.sample_minibatches(batch, u))
+                )
+                for _ in range(3):
+                    draw()
+                n = max(calls // u, 5)
+                t0 = time.perf_counter()
+                for _ in range(n):
+                    draw()
+                times[(name, u)].append((time.perf_counter() - t0) / (n * u))
+    med_all = {key: statistics.median(ts) for key, ts in times.items()}
+    med = {name: med_all[(name, 1)] for name in relabellers}
     plain = med["none (plain replay)"]
 
     lines = [
@@ -204,11 +217,22 @@ def main() -> None:
         f"{num_envs} envs x {frames} frames per write, relay-task keys), batch {batch}, "
         f"median of {repeats} repeats x {calls} samples.",
         "",
-        "| sampling | µs / batch | transitions / s | cost vs plain |",
-        "|---|---|---|---|",
+        "| sampling | µs / batch | transitions / s | cost vs plain | µs / batch, 10 per call "
+        "| µs / batch, 40 per call | 40 per call vs plain one per call |",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, m in med.items():
-        lines.append(f"| {name} | {m * 1e6:.0f} | {batch / m:,.0f} | {m / plain:.2f}x |")
+        m10, m40 = med_all[(name, 10)], med_all[(name, 40)]
+        lines.append(
+            f"| {name} | {m * 1e6:.0f} | {batch / m:,.0f} | {m / plain:.2f}x | {m10 * 1e6:.0f} "
+            f"| {m40 * 1e6:.0f} | {m40 / plain:.2f}x |"
+        )
+    lines += [
+        "",
+        '"n per call": `sample_minibatches(128, n)`, one draw of n minibatches, as the trainer '
+        "draws an episode's U gradient steps (U = 40 direct, 10 for a 100-step relay episode); "
+        "µs per minibatch.",
+    ]
     lines += [
         "",
         f"Write path (`extend_trajectories`, per-env episode assembly + bookkeeping + storage "

@@ -45,6 +45,8 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # `python benchmarks/reproduce.py` finds the benchmarks package
 DEFAULT_RUNS = ROOT / "benchmarks" / "runs"
 
+from benchmarks._results import git_commit  # noqa: E402 (after the sys.path line above)
+
 PAPER_SEEDS = (0, 1, 20, 40, 60, 80, 100)
 """The paper's seven seeds (§5)."""
 PAPER_EPISODES = {"direct": 2000, "relay": 30000}
@@ -211,6 +213,8 @@ def _record(run_dir: Path, spec: RunSpec, **fields: object) -> None:
     )
     if "exit" in fields:
         record["exits"].append(fields.pop("exit"))
+    if "commit" in fields:  # the code each start of the run ran (a resumed run may mix them)
+        record.setdefault("commits", []).append(fields.pop("commit"))
     record.update(fields)
     tmp = path.with_name(".reproduce.json.tmp")
     tmp.write_text(json.dumps(record, indent=2) + "\n")
@@ -231,7 +235,7 @@ def _start(spec: RunSpec, run_dir: Path) -> _Job:
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     log.write(f"\n=== {stamp} ({run_status(run_dir)}): {shlex.join(cmd)}\n".encode())
     log.flush()
-    _record(run_dir, spec, command=shlex.join(cmd))
+    _record(run_dir, spec, command=shlex.join(cmd), commit=git_commit())
     # A session of its own: a Ctrl-C in the terminal reaches only this script, which then
     # sends every child exactly one SIGTERM (they checkpoint on it) and waits for them.
     proc = subprocess.Popen(

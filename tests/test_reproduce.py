@@ -165,6 +165,8 @@ def test_run_plan_parallel_skip_failure_and_rerun(tmp_path: Path, fake_train, ca
     assert rep.run_plan(plan, runs, jobs=2) == {"hermpdqn-direct-seed1": 3}
     record = json.loads((runs / "hermpdqn-direct-seed1" / "reproduce.json").read_text())
     assert record["exits"] == [3, 3]
+    # Each start records the code it ran (a resumed run may span commits).
+    assert len(record["commits"]) == 2 and all(isinstance(c, str) and c for c in record["commits"])
     assert log in (runs / "hermpdqn-direct-seed1" / "stdout.log").read_text()  # appended
 
 
@@ -316,6 +318,7 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     r = json.loads((out / "results" / "hermpdqn-direct-seed1.json").read_text())
     assert r["eval"]["success_rate"] == 0.9 and r["run"]["wall_train_s"] == 12.5
     assert r["paper_budget"] is True
+    assert r["code_commits"] == []  # _fake_run records none
     assert (
         json.loads((out / "results" / "herpdqn-direct-seed0-ep100.json").read_text())[
             "paper_budget"
@@ -351,8 +354,8 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     assert "| hermpdqn-direct-seed60 | incomplete |" in md
     assert "| hermpdqn-direct-seed80 | interrupted |" in md
     assert (
-        "| hermpdqn-direct-seed0 | done | 2000 | 1000 | 400 | 12.5 | 10.0 | 25.00 | 1.5 | 0.800 |"
-        in md
+        "| hermpdqn-direct-seed0 | done | 2000 | 1000 | 400 | 12.5 | 10.0 | 25.00 | 1.5 | 0.800 "
+        "| unrecorded |" in md
     )
 
     figs = sorted(p.name for p in written["figures"])
@@ -397,6 +400,10 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     assert fig7.read_bytes()[:8] == PNG_MAGIC
     md = (out / "RESULTS.md").read_text()
     assert "3 (**reduced budget**, paper 30000), 2 envs; evaluated on 20 episodes, not 1000" in md
+    # The run's row names the commit it ran.
+    from benchmarks._results import git_commit
+
+    assert f"| {ev['success_rate']:.3f} | `{git_commit()}` |" in md
     # Finished: a second sweep runs nothing.
     assert (
         rep.run_plan(
