@@ -355,7 +355,7 @@ def test_sample_minibatches_is_one_sample_cut_into_minibatches() -> None:
     whole = b.sample(5 * 64)
     assert len(pieces) == 5
     for i, piece in enumerate(pieces):
-        assert piece.batch_size == torch.Size([64])
+        assert piece.batch_size == piece["next"].batch_size == torch.Size([64])
         assert (piece == whole[i * 64 : (i + 1) * 64]).all()
         _check_future_goals(piece)
     assert len(a.sample_minibatches(32, 1)) == 1

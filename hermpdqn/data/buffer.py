@@ -86,6 +86,31 @@ _NO_EPISODES = EpisodesWritten(
 )
 
 
+def _split_rows(data: TensorDictBase, size: int) -> tuple[TensorDictBase, ...]:
+    """``data`` [n * size] cut into n TensorDicts [size] of views, one ``split`` per leaf.
+
+    Deliberately not ``data.reshape(n, size).unbind(0)`` or ``data.split(size)``: those build
+    the n TensorDicts through TensorDict's generic per-leaf machinery, which measured slower
+    than drawing the rows themselves (130 vs 110 µs per minibatch of 128, relay keys).
+    """
+    keys = [
+        (k,) if isinstance(k, str) else tuple(k)
+        for k in data.keys(include_nested=True, leaves_only=True)
+    ]
+    pieces = [data.get(k).split(size) for k in keys]
+    out = []
+    for i in range(len(pieces[0]) if pieces else 0):
+        tree: dict[str, Any] = {}
+        for key, leaf_pieces in zip(keys, pieces, strict=True):
+            node = tree
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = leaf_pieces[i]
+        # _new_unsafe: every leaf is a row slice of an already validated TensorDict.
+        out.append(TensorDict._new_unsafe(tree, batch_size=torch.Size([size]), device=data.device))
+    return tuple(out)
+
+
 class EpisodeSampler(Sampler):
     """Uniform sampler over the transitions of intact episodes, with per-slot bookkeeping.
 
@@ -568,7 +593,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             data = self.sample(batch_size * num_batches)
         if num_batches == 1:
             return (data,)
-        return data.reshape(num_batches, batch_size).unbind(0)
+        return _split_rows(data, batch_size)
 
     # ---------------------------------------------------------------------------- persistence
     def _hindsight_state(self) -> dict[str, Any]:
