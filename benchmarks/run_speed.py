@@ -4,8 +4,8 @@ Issue 6's speed goals are for full runs on this machine with two seeds side by s
 authors' code takes about 376 s for a 2000-episode HER-MPDQN direct run and 31-33 min for a
 30 000-episode relay run. This script starts ``--jobs`` runs of ``python -m hermpdqn.train`` at
 a time (one torch thread each, no W&B, no progress bar) in a scratch directory, once per
-variant (``compiled``: the default ``optim.compile_update=null``, which compiles the update for
-the paper's budgets; ``eager``: ``optim.compile_update=false``), and reports per run the process
+variant (``compiled``: ``optim.compile_update=true``; ``eager``: ``optim.compile_update=false``;
+``auto``: the default ``null``, which compiles for the relay budget only), and reports per run the process
 wall-clock, the training loop's wall-clock split into gradient steps (sampling + update) and
 the rest (collection, inference, relabelling writes, logging), and the final success rate.
 
@@ -30,10 +30,12 @@ from benchmarks import reproduce as rep  # noqa: E402
 from benchmarks._results import update_section  # noqa: E402
 
 VARIANTS = {
-    "compiled": ("optim.compile_update=null",),
+    "compiled": ("optim.compile_update=true",),
     "eager": ("optim.compile_update=false",),
+    "auto": ("optim.compile_update=null",),
 }
-"""Variant name -> extra overrides."""
+"""Variant name -> extra overrides. ``auto`` is the app's default (compiled for >= 100 000
+planned gradient steps: the relay budget, not the direct one)."""
 
 
 def run_batch(
@@ -86,7 +88,9 @@ def main() -> None:
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--episodes", type=int, default=None, help="default: the paper's budget")
     parser.add_argument("--eval-episodes", type=int, default=1000)
-    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=list(VARIANTS))
+    parser.add_argument(
+        "--variants", nargs="+", choices=list(VARIANTS), default=["compiled", "eager"]
+    )
     args = parser.parse_args()
 
     rows = []
