@@ -555,14 +555,16 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         if self.relabeller.active:
             index = info["index"]
             sampler = self._sampler
+            # index_select rather than t[index]: advanced indexing measured 1.5-5x slower here
+            # (2.1 vs 1.1 µs for 128 int32 rows, 22.7 vs 4.8 µs for 1280 goal rows).
             offset, mask = self.relabeller.goal_offsets(
-                sampler.lo[index], sampler.hi[index], self._rng
+                sampler.lo.index_select(0, index), sampler.hi.index_select(0, index), self._rng
             )
             goal_index = (index + offset) % self.capacity
             # Gather the one goal tensor straight from the storage: a second TensorDict-level
             # storage.get would copy every key of the goal rows.
             achieved = self._storage._storage.get(NEXT_ACHIEVED_GOAL)
-            self.relabeller.relabel(data, achieved[goal_index], mask)
+            self.relabeller.relabel(data, achieved.index_select(0, goal_index), mask)
             data.set(GOAL_INDEX, goal_index)
         return data, info
 
