@@ -86,6 +86,32 @@ _NO_EPISODES = EpisodesWritten(
 )
 
 
+def _leaf_keys(td: TensorDictBase) -> list[tuple[str, ...]]:
+    """``td``'s leaf keys, each as a tuple."""
+    return [
+        (k,) if isinstance(k, str) else tuple(k)
+        for k in td.keys(include_nested=True, leaves_only=True)
+    ]
+
+
+def _rows_tensordict(
+    keys: list[tuple[str, ...]], leaves: list[torch.Tensor], rows: int, device: Any
+) -> TensorDict:
+    """A TensorDict [rows] with ``leaves`` at ``keys``, built without per-leaf validation.
+
+    Only for leaves that are rows of an already validated TensorDict (the storage, a sample),
+    so their batch dimension is right by construction: ``_new_unsafe`` skips the checks that
+    make ``TensorDict(...)`` cost several µs per leaf, and sampling runs once per update.
+    """
+    tree: dict[str, Any] = {}
+    for key, leaf in zip(keys, leaves, strict=True):
+        node = tree
+        for part in key[:-1]:
+            node = node.setdefault(part, {})
+        node[key[-1]] = leaf
+    return TensorDict._new_unsafe(tree, batch_size=torch.Size([rows]), device=device)
+
+
 def _split_rows(data: TensorDictBase, size: int) -> tuple[TensorDictBase, ...]:
     """``data`` [n * size] cut into n TensorDicts [size] of views, one ``split`` per leaf.
 
@@ -93,22 +119,12 @@ def _split_rows(data: TensorDictBase, size: int) -> tuple[TensorDictBase, ...]:
     the n TensorDicts through TensorDict's generic per-leaf machinery, which measured slower
     than drawing the rows themselves (130 vs 110 µs per minibatch of 128, relay keys).
     """
-    keys = [
-        (k,) if isinstance(k, str) else tuple(k)
-        for k in data.keys(include_nested=True, leaves_only=True)
-    ]
+    keys = _leaf_keys(data)
     pieces = [data.get(k).split(size) for k in keys]
-    out = []
-    for i in range(len(pieces[0]) if pieces else 0):
-        tree: dict[str, Any] = {}
-        for key, leaf_pieces in zip(keys, pieces, strict=True):
-            node = tree
-            for part in key[:-1]:
-                node = node.setdefault(part, {})
-            node[key[-1]] = leaf_pieces[i]
-        # _new_unsafe: every leaf is a row slice of an already validated TensorDict.
-        out.append(TensorDict._new_unsafe(tree, batch_size=torch.Size([size]), device=data.device))
-    return tuple(out)
+    n = data.batch_size[0] // size
+    return tuple(
+        _rows_tensordict(keys, [p[i] for p in pieces], size, data.device) for i in range(n)
+    )
 
 
 class EpisodeSampler(Sampler):
@@ -530,19 +546,11 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         """
         root = self._storage._storage
         if self._gather_root is not root:
-            leaf_keys = list(root.keys(include_nested=True, leaves_only=True))
-            self._gather_keys = [(k,) if isinstance(k, str) else tuple(k) for k in leaf_keys]
-            self._gather_leaves = [root.get(k) for k in leaf_keys]
+            self._gather_keys = _leaf_keys(root)
+            self._gather_leaves = [root.get(k) for k in self._gather_keys]
             self._gather_root = root
-        tree: dict[str, Any] = {}
-        for key, leaf in zip(self._gather_keys, self._gather_leaves, strict=True):
-            node = tree
-            for part in key[:-1]:
-                node = node.setdefault(part, {})
-            node[key[-1]] = leaf.index_select(0, index)
-        # _new_unsafe skips the per-leaf validation of TensorDict(...): the leaves are rows of
-        # the storage's own validated tensors, so their batch dimension is right by construction.
-        return TensorDict._new_unsafe(tree, batch_size=index.shape, device=root.device)
+        rows = [leaf.index_select(0, index) for leaf in self._gather_leaves]
+        return _rows_tensordict(self._gather_keys, rows, index.shape[0], root.device)
 
     def _sample(self, batch_size: int) -> tuple[Any, dict]:
         if self._can_gather_rows():
