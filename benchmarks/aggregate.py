@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import itertools
 import json
 import logging
 import math
@@ -240,6 +241,27 @@ def stratified_bootstrap_ci(
     return float(lo), float(hi)
 
 
+def bootstrap_difference_ci(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``mean(a) - mean(b)``, resampling the seeds of each group apart."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.size == 0 or y.size == 0:
+        raise ValueError("both groups need at least one score")
+    rng = np.random.default_rng(seed)
+    ix = rng.integers(0, x.size, (n_resamples, x.size))
+    iy = rng.integers(0, y.size, (n_resamples, y.size))
+    diffs = x[ix].mean(1) - y[iy].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
 def _mean_std(x: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
     a = np.asarray(x, dtype=np.float64)
@@ -369,6 +391,49 @@ def _table(runs: Sequence[Run], env: str, labels: Sequence[str], paper: bool) ->
     return "\n".join([_HEAD, *ours, *(_paper_rows(ENV_TASK[env], labels) if paper else [])])
 
 
+def _paper_budget_scores(runs: Sequence[Run], env: str, label: str) -> list[float]:
+    """Final success rates of ``label``'s finished paper-budget runs on ``env`` (the group with
+    the most of them, should runs of several ``num_envs`` exist)."""
+    groups: dict[int | None, list[float]] = {}
+    for r in runs:
+        if r.env == env and r.label == label and r.status == "done" and r.paper_budget:
+            groups.setdefault(r.num_envs, []).append(r.eval["success_rate"])  # type: ignore[index]
+    return max(groups.values(), key=len) if groups else []
+
+
+def _ordering(runs: Sequence[Run], task: str) -> str:
+    """The paper's ordering of the four algorithms on ``task``, checked pair by pair.
+
+    Pairs: each algorithm against the next one down the paper's table (on the relay task, where
+    the paper's baselines all score 0, HER-MPDQN against each baseline). Verdict from the 95 %
+    bootstrap interval of our difference of means: ``holds`` (above 0), ``reversed`` (below 0) or
+    ``not resolved`` (it spans 0 at this number of seeds).
+    """
+    labels = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
+    if task == "relay":
+        pairs = [("hermpdqn", b) for b in labels[1:]]
+    else:
+        ranked = sorted(labels, key=lambda lab: -PAPER[(task, lab)][0])
+        pairs = list(itertools.pairwise(ranked))
+    lines = []
+    for a, b in pairs:
+        xa, xb = _paper_budget_scores(runs, task, a), _paper_budget_scores(runs, task, b)
+        paper = PAPER[(task, a)][0] - PAPER[(task, b)][0]
+        if len(xa) < 2 or len(xb) < 2:
+            ours, ci, verdict = "—", "—", f"needs 2+ seeds each (have {len(xa)}, {len(xb)})"
+        else:
+            diff = float(np.mean(xa) - np.mean(xb))
+            lo, hi = bootstrap_difference_ci(xa, xb)
+            ours, ci = f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]"
+            verdict = "holds" if lo > 0 else "reversed" if hi < 0 else "not resolved"
+            verdict += f" ({len(xa)} vs {len(xb)} seeds)"
+        lines.append(f"| {DISPLAY[a]} > {DISPLAY[b]} | {paper:+.3f} | {ours} | {ci} | {verdict} |")
+    return (
+        "| paper's ordering | paper's difference | our difference | 95 % CI (bootstrap over seeds) "
+        "| verdict |\n|---|---|---|---|---|\n" + "\n".join(lines)
+    )
+
+
 def _aggregate_iqm(runs: Sequence[Run]) -> str:
     """IQM over both tasks per algorithm, stratified by task (paper budget only, both tasks done)."""
     lines = []
@@ -440,6 +505,13 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         _table(runs, "direct", paper_labels, paper=True),
         "### Table 2: relay navigation",
         _table(runs, "relay", paper_labels, paper=True),
+        "### The paper's ordering of the algorithms",
+        "Differences of mean final success rate, ours and the paper's; verdict from the 95 % "
+        "interval of the bootstrap over seeds (each group resampled apart, "
+        f"{BOOTSTRAP_RESAMPLES} resamples): holds (interval above 0), reversed (below 0), not "
+        "resolved (spans 0).",
+        "Direct:\n\n" + _ordering(runs, "direct"),
+        "Relay:\n\n" + _ordering(runs, "relay"),
         "### Original-code presets (the authors' code's dynamics, 200-step evaluation horizon)",
         "For comparison, not produced here: the authors' code, run unchanged on this machine "
         "(issue 6), evaluated 0.860 (seed 0) and 0.895 (seed 1) on the direct task.",

@@ -219,6 +219,41 @@ def test_stratified_bootstrap_keeps_task_sizes_and_is_deterministic() -> None:
         agg.stratified_bootstrap_ci([np.array([])])
 
 
+def test_bootstrap_difference_ci_hand_cases() -> None:
+    assert agg.bootstrap_difference_ci([1.0, 1.0], [0.0, 0.0]) == pytest.approx((1.0, 1.0))
+    assert agg.bootstrap_difference_ci([0.4] * 3, [0.4] * 5) == pytest.approx((0.0, 0.0))
+    # Two seeds each, 0/1 vs 0/1: the resampled difference of means spans -1 ... 1.
+    lo, hi = agg.bootstrap_difference_ci([0.0, 1.0], [0.0, 1.0], n_resamples=4000)
+    assert lo == pytest.approx(-1.0) and hi == pytest.approx(1.0)
+    with pytest.raises(ValueError, match="at least one"):
+        agg.bootstrap_difference_ci([], [1.0])
+
+
+def test_ordering_verdicts(tmp_path: Path) -> None:
+    """Holds / not resolved / reversed from the difference interval; the relay table compares
+    HER-MPDQN with each baseline; fewer than 2 seeds is said, not judged."""
+    runs_dir = tmp_path / "runs"
+    scores = {
+        "hermpdqn": (0.90, 0.92, 0.94),
+        "herpdqn": (0.50, 0.52, 0.54),  # clearly below HER-MPDQN: holds
+        "mpdqn": (0.20, 0.80, 0.50),  # spans HER-PDQN: not resolved
+        "pdqn": (0.95, 0.97, 0.99),  # clearly above MP-DQN: reversed
+    }
+    for label, values in scores.items():
+        for seed, sr in zip((0, 1, 20), values, strict=True):
+            _fake_run(runs_dir, label, "direct", seed, success=sr)
+    _fake_run(runs_dir, "hermpdqn", "relay", 0, success=0.9)
+    runs = agg.load_runs(runs_dir)
+    direct = agg._ordering(runs, "direct")
+    assert (
+        "| HER-MPDQN > HER-PDQN | +0.085 | +0.400 |" in direct and "holds (3 vs 3 seeds)" in direct
+    )
+    assert "| HER-PDQN > MP-DQN | +0.313 | +0.020 |" in direct and "not resolved" in direct
+    assert "| MP-DQN > P-DQN | +0.107 | -0.470 |" in direct and "reversed" in direct
+    relay = agg._ordering(runs, "relay")
+    assert relay.count("needs 2+ seeds each (have 1, 0)") == 3
+
+
 def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
     lines = [
         {"episode": 10, "train/success_rate_10": 0.1},
