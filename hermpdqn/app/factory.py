@@ -99,6 +99,9 @@ def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
         # The replay buffer copies what it keeps (extend_trajectories stages copies), so the
         # collector may hand out the same TensorDict each time instead of cloning it (~13 %).
         return_same_td=True,
+        # The buffer finds episode boundaries per env from the done flags (EpisodeStaging), so
+        # the collector's ("collector", "traj_ids") bookkeeping is not needed (~7 % of a step).
+        track_traj_ids=False,
     )
 
 
