@@ -122,10 +122,13 @@ def main() -> None:
     lines.append("")
     for variant in args.variants:
         walls = [r["process_s"] for v, r in rows if v == variant]
+        success = [r["success_rate"] for v, r in rows if v == variant]
         if walls:
+            spread = f" ± {statistics.stdev(success):.3f}" if len(success) > 1 else ""
             lines.append(
                 f"- {variant}: median process wall-clock {statistics.median(walls):.0f} s over "
-                f"{len(walls)} run(s)."
+                f"{len(walls)} run(s); final success rate {statistics.fmean(success):.3f}{spread} "
+                "(mean ± sample std over seeds)."
             )
     lines.append(
         "- For scale (issue 6): the authors' code, run unchanged here two seeds side by side, "
