@@ -470,3 +470,27 @@ def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch)
         assert process_s >= loop_s >= grad_s >= 0
         # U = 40 gradient steps per direct episode once learning starts, never past the budget
         assert 0 < int(cells[7]) <= 12 * 40 and int(cells[7]) % 40 == 0
+
+
+def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
+    """benchmarks/profile_run.py: a tiny real run; every part is timed, the parts and the rest
+    add up to the loop, and the counters are the run's."""
+    from benchmarks import profile_run
+
+    assert profile_run.main(["--episodes", "6", "--num-envs", "2", "--no-write"]) == 0
+    out = capsys.readouterr().out
+    rows = {
+        line.split(" | ")[0].strip("| "): line
+        for line in out.splitlines()
+        if line.startswith("| ") and not line.startswith("| part")
+    }
+    for part in ("update", "replay sampling + relabelling", "policy inference", "env step",
+                 "replay write", "collector and loop overhead (the rest)"):  # fmt: skip
+        assert part in rows, out
+    shares = [
+        float(line.split(" | ")[2].rstrip("%"))
+        for name, line in rows.items()
+        if not name.startswith("**")
+    ]
+    assert abs(sum(shares) - 100.0) < 0.5
+    assert "6 episodes" in out and "gradient steps." in out
