@@ -18,7 +18,7 @@ wrapped around the parts of Algorithm 1's loop:
 The timers add about a microsecond per call. Run:
 ``python benchmarks/profile_run.py [--env direct] [--algo hermpdqn] [--episodes N]
 [--num-envs 8] [--compile-update auto|true|false] [--no-write]``; writes its RESULTS.md section
-``profile_run`` (one section per env preset). A full direct run takes about 2 minutes alone on
+``profile_run_<env>`` (one per env preset and ``--compile-update`` other than auto). A full direct run takes about 2 minutes alone on
 the 2-core machine; use ``--episodes`` for the relay task (30 000 episodes take ~15 minutes).
 """
 
@@ -173,9 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(body)
     if not args.no_write:
-        update_section(
-            f"profile_run_{args.env}", f"Where a training run's time goes ({args.env})", body
-        )
+        suffix = "" if args.compile_update == "auto" else f"_compile_{args.compile_update}"
+        title = f"Where a training run's time goes ({args.env}"
+        title += ")" if not suffix else f", optim.compile_update={args.compile_update})"
+        update_section(f"profile_run_{args.env}{suffix}", title, body)
     return 0
 
 
