@@ -21,8 +21,8 @@ _HEADER = "# Benchmark results\n\nEvery section below is written by the script i
 
 
 def git_commit() -> str:
-    """Short commit of this checkout, with " (+ uncommitted changes)" when tracked files differ
-    from it, or "unknown" outside a git checkout."""
+    """Short commit of this checkout, with " (+ uncommitted changes)" when tracked files other
+    than the benchmarks' outputs differ from it, or "unknown" outside a git checkout."""
     root = Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(
@@ -32,12 +32,17 @@ def git_commit() -> str:
             text=True,
             check=True,
         ).stdout.strip()
-        dirty = subprocess.run(
+        # The benchmarks' own outputs do not count as changes to the code that produced them
+        # (a script run after another has rewritten RESULTS.md is still the committed code).
+        outputs = ("benchmarks/RESULTS.md", "benchmarks/results/", "benchmarks/figures/",
+                   "benchmarks/checkpoints/")  # fmt: skip
+        status = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
             cwd=root,
             capture_output=True,
             text=True,
-        ).stdout.strip()
+        ).stdout.splitlines()
+        dirty = [line for line in status if not line[3:].startswith(outputs)]
         if dirty:
             commit += " (+ uncommitted changes)"
     except (OSError, subprocess.CalledProcessError):
