@@ -165,8 +165,8 @@ def main(argv: list[str] | None = None) -> int:
         [
             f"`{args.algo}` on `{args.env}`, {counters['episodes']} episodes, "
             f"`num_envs={args.num_envs}`, `optim.compile_update={COMPILE[args.compile_update]}`, "
-            "seed {}, one process, one torch thread. Wall-clock of the training loop (final "
-            "evaluation excluded) split by part.".format(args.seed),
+            f"seed {args.seed}, one process, one torch thread. Wall-clock of the training loop "
+            "(final evaluation excluded) split by part.",
             "",
             *table(counters, timers, loop_s),
         ]
