@@ -71,6 +71,10 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # Goal switching with the original code's stage-1 sub-goal rule: a hindsight goal is reached
     # by flying through it, whatever the action (hermpdqn/data/hindsight.py, "Why catch").
     "hermpdqn-reach": ("hermpdqn", ("replay.gsm_subgoal=reach",)),
+    # Beyond the paper: both learning rates annealed linearly to 10 % of their base over the
+    # training budget (hermpdqn/objectives/lr_schedule.py), against the late-training swings
+    # of the greedy policy.
+    "hermpdqn-lrdecay": ("hermpdqn", ("optim.lr_schedule=linear",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
 PAPER_ALGOS = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")

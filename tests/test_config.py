@@ -73,6 +73,11 @@ def test_original_presets_flip_the_disagreements() -> None:
         ("replay.gsm_subgoal=touch", "replay.gsm_subgoal='touch': allowed values are catch, reach"),
         ("episodes=0", "episodes=0"),
         ("device=tpu", "device='tpu': allowed values are cpu, cuda"),
+        (
+            "optim.lr_schedule=step",
+            "optim.lr_schedule='step': allowed values are constant, linear, cosine",
+        ),
+        ("optim.lr_final_fraction=1.5", "optim.lr_final_fraction=1.5: must be in [0, 1]"),
     ],
 )
 def test_bad_values_name_the_key(override: str, message: str) -> None:

@@ -397,3 +397,46 @@ def test_submitit_local_launcher(tmp_path: Path) -> None:
     for seed in (0, 1):
         ev = json.loads((tmp_path / "s" / f"hermpdqn-direct-seed{seed}" / "eval.json").read_text())
         assert ev["episodes"] == 20
+
+
+def test_lr_schedule_anneals_both_learning_rates_and_survives_resume(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """optim.lr_schedule=linear: the logged learning rates follow base x factor(episode) (the last
+    log is at the budget, so at lr_final_fraction of the base), and a run stopped half way and
+    resumed (same budget) ends bit for bit where the straight run does."""
+    sched = (
+        "optim.lr_schedule=linear",
+        "optim.lr_final_fraction=0.2",
+        "log_interval_episodes=2",
+        "checkpoint.interval_episodes=4",
+    )
+    _run(tmp_path / "straight", "episodes=8", *sched)
+    logged = [r for r in _records(tmp_path / "straight") if "train/lr_qvalue" in r]
+    assert len(logged) >= 4 and logged[-1]["episode"] == 8
+    for r in logged:
+        factor = 1.0 - 0.8 * r["episode"] / 8
+        assert r["train/lr_qvalue"] == pytest.approx(1e-2 * factor)
+        assert r["train/lr_actor"] == pytest.approx(1e-3 * factor)
+    a = load_checkpoint(tmp_path / "straight" / "checkpoints" / "last.pt")
+    assert a["agent"]["qvalue_optim"]["param_groups"][0]["lr"] == pytest.approx(2e-3)
+
+    from hermpdqn.app.trainer import Trainer
+
+    save = Trainer.save
+
+    def save_then_stop(self, name: str = "last.pt"):  # a SIGTERM right after episode 4's save
+        path = save(self, name)
+        if self.counters.episodes == 4:
+            self._pending_signal = signal.SIGTERM
+        return path
+
+    monkeypatch.setattr(Trainer, "save", save_then_stop)
+    first = _run(tmp_path / "split", "episodes=8", *sched)
+    assert first.interrupted and first.episodes == 4
+    monkeypatch.setattr(Trainer, "save", save)
+    _run(tmp_path / "split", "episodes=8", *sched)
+    b = load_checkpoint(tmp_path / "split" / "checkpoints" / "last.pt")
+    assert a["counters"] == b["counters"]
+    for key, value in a["agent"]["loss"].items():
+        assert torch.equal(value, b["agent"]["loss"][key]), key

@@ -28,6 +28,7 @@ from hermpdqn import keys
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
 from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
 from hermpdqn.objectives import PDQNUpdater
+from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
@@ -53,6 +54,7 @@ class Agent:
         exploration: the ε-greedy module (its generator is part of the agent's state).
         loss: the loss module (holds the target networks).
         updater: one gradient step of a sampled batch.
+        lr_schedule: sets the updater's learning rates per finished episode (``None``: constant).
     """
 
     def __init__(
@@ -62,9 +64,11 @@ class Agent:
         exploration: PDQNExploration,
         loss: Any,
         updater: PDQNUpdater,
+        lr_schedule: EpisodeLRSchedule | None = None,
     ) -> None:
         self.actor, self.qnet, self.exploration = actor, qnet, exploration
         self.loss, self.updater = loss, updater
+        self.lr_schedule = lr_schedule
         # The fused form of make_policy(actor, qnet[, exploration]): same modules and actions,
         # one module call per step (see FusedPDQNPolicy for why).
         #: greedy policy (evaluation): goal features -> params -> Q -> argmax
@@ -122,7 +126,15 @@ class Agent:
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
         )
-        agent = cls(actor, qnet, exploration, loss, updater)
+        schedule = None
+        if cfg.optim.lr_schedule != "constant":
+            schedule = EpisodeLRSchedule(
+                [updater.actor_optim, updater.qvalue_optim],
+                cfg.optim.lr_schedule,
+                total_episodes=cfg.episodes,
+                final_fraction=cfg.optim.lr_final_fraction,
+            )
+        agent = cls(actor, qnet, exploration, loss, updater, schedule)
         agent.to(torch.device(cfg.device))
         return agent
 
@@ -139,8 +151,18 @@ class Agent:
         return self.updater.step(batch)
 
     def set_episode(self, episode: int) -> None:
-        """Move the per-episode ε schedule to ``episode`` finished episodes."""
+        """Move the per-episode ε (and learning-rate) schedules to ``episode`` finished episodes."""
         self.exploration.set_episode(episode)
+        if self.lr_schedule is not None:
+            self.lr_schedule.set_episode(episode)
+
+    @property
+    def learning_rates(self) -> dict[str, float]:
+        """The current learning rates of both optimisers (first param group of each)."""
+        return {
+            "actor": float(self.updater.actor_optim.param_groups[0]["lr"]),
+            "qvalue": float(self.updater.qvalue_optim.param_groups[0]["lr"]),
+        }
 
     @property
     def epsilon(self) -> float:
@@ -166,7 +188,7 @@ class Agent:
         self.updater.actor_optim.load_state_dict(state["actor_optim"])
         self.updater.qvalue_optim.load_state_dict(state["qvalue_optim"])
         ex = state["exploration"]
-        self.exploration.set_episode(int(ex["episode"]))
+        self.set_episode(int(ex["episode"]))
         self.exploration.generator.set_state(ex["generator"])
         self.exploration._ou_state = ex["ou_state"]
 

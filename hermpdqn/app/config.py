@@ -21,6 +21,8 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
+
 ENV_NAMES = ("direct", "relay")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
 GSM_SUBGOALS = ("catch", "reach")
@@ -142,6 +144,12 @@ class OptimConfig:
     """Relay rule: U = floor(0.1·(T - 1)) + 1 for an episode of T steps."""
     learning_starts: int = 128
     """Stored transitions before the first update."""
+    lr_schedule: str = "constant"
+    """Learning rates over the training episodes: constant (paper), linear or cosine annealing of
+    both from their base values down to lr_final_fraction of them at the last episode
+    (hermpdqn.objectives.lr_schedule)."""
+    lr_final_fraction: float = 0.1
+    """Factor of the base learning rates at the last episode (linear / cosine only)."""
     compile_update: bool | None = None
     """torch.compile the fused update step (1.25-1.5x faster per step on this project's 2-core
     CPU machine, after a one-off compile of 5-60 s): true, false, or null (default, auto): on
@@ -166,6 +174,13 @@ class OptimConfig:
                 "must be a positive number",
             )
         _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
+        _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        _check(
+            0.0 <= self.lr_final_fraction <= 1.0,
+            "optim.lr_final_fraction",
+            self.lr_final_fraction,
+            "must be in [0, 1]",
+        )
         _check(
             self.batch_size > 0, "optim.batch_size", self.batch_size, "must be a positive integer"
         )

@@ -355,6 +355,8 @@ class Trainer:
             "train/length_100": sum(c.recent_length) / max(len(c.recent_length), 1),
             "train/success_rate_total": c.successes / max(c.episodes, 1),
             "train/epsilon": self.agent.epsilon,
+            "train/lr_qvalue": self.agent.learning_rates["qvalue"],
+            "train/lr_actor": self.agent.learning_rates["actor"],
             "counters/env_steps": c.env_steps,
             "counters/updates": c.updates,
             "counters/replay_size": len(self.replay),
