@@ -88,6 +88,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [(a, "relay") for a in ABLATION]
     grid += [("hermpdqn-eq14", e) for e in ("direct", "relay")]
     grid += [("hermpdqn-reach", "relay")]
+    grid += [("hermpdqn-lrdecay", "direct")]
     return grid
 
 
