@@ -110,7 +110,8 @@ def main(argv: list[str] | None = None) -> int:
     result = out["result"]
     print(
         f"greedy evaluation over {result['episodes']} episodes: success rate "
-        f"{result['success_rate']:.3f}, mean reward {result['mean_reward']:.2f}, "
+        f"{result['success_rate']:.3f} (failed terminal {result['failure_rate']:.3f}, timeout "
+        f"{result['timeout_rate']:.3f}), mean reward {result['mean_reward']:.2f}, "
         f"mean length {result['mean_length']:.1f}"
     )
     if args.output:

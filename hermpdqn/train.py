@@ -86,7 +86,8 @@ def main(cfg: DictConfig) -> float:
     if final is not None:
         print(
             f"[{cfg.algo} {cfg.env.name} seed {cfg.seed}] final greedy evaluation over "
-            f"{final['episodes']} episodes: success rate {final['success_rate']:.3f}, "
+            f"{final['episodes']} episodes: success rate {final['success_rate']:.3f} "
+            f"(failed terminal {final['failure_rate']:.3f}, timeout {final['timeout_rate']:.3f}), "
             f"mean reward {final['mean_reward']:.2f}, mean length {final['mean_length']:.1f}"
         )
     print(f"run directory: {result.run_dir}")

@@ -22,6 +22,7 @@ from hydra import compose, initialize_config_dir
 
 from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint
 from hermpdqn.app.config import register_configs
+from hermpdqn.app.evaluation import EVAL_KEYS
 from hermpdqn.app.trainer import run_training
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -95,7 +96,7 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
     assert len(runs) == 16, [r.name for r in runs]
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
-        assert set(ev) == {"success_rate", "mean_reward", "mean_length", "episodes"}
+        assert set(ev) == set(EVAL_KEYS)
         assert ev["episodes"] == 5 and 0.0 <= ev["success_rate"] <= 1.0
         assert (run / "metrics.jsonl").stat().st_size > 0
         assert (run / "checkpoints" / "last.pt").is_file()
@@ -346,10 +347,7 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     ev = json.loads(out_json.read_text())
-    assert (
-        set(ev) == {"success_rate", "mean_reward", "mean_length", "episodes"}
-        and ev["episodes"] == 30
-    )
+    assert set(ev) == set(EVAL_KEYS) and ev["episodes"] == 30
     assert "success rate" in proc.stdout
     assert png.stat().st_size > 1000
     policy = tmp_path / "run" / "policy.pt"

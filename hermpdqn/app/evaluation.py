@@ -20,7 +20,14 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from hermpdqn import keys
 from hermpdqn.plotting import Episode, episode_from_rollout
 
-EVAL_KEYS = ("success_rate", "mean_reward", "mean_length", "episodes")
+EVAL_KEYS = (
+    "success_rate",
+    "failure_rate",
+    "timeout_rate",
+    "mean_reward",
+    "mean_length",
+    "episodes",
+)
 
 
 @torch.no_grad()
@@ -46,7 +53,8 @@ def evaluate_policy(
             for plots of trajectories (paper Fig. 7).
 
     Returns:
-        ``{"success_rate", "mean_reward", "mean_length", "episodes"}`` and, if asked,
+        ``{"success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length",
+        "episodes"}`` and, if asked,
         ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
     if episodes <= 0:
@@ -57,6 +65,8 @@ def evaluate_policy(
     successes: list[torch.Tensor] = []
     returns: list[torch.Tensor] = []
     lengths: list[torch.Tensor] = []
+    failures: list[torch.Tensor] = []
+    timeouts: list[torch.Tensor] = []
     trajectories: list[Episode] = []
     rounds = math.ceil(episodes / num_envs)
     with set_exploration_type(ExplorationType.DETERMINISTIC):
@@ -73,7 +83,14 @@ def evaluate_policy(
             before = done.long().cumsum(-1) - done.long() == 0
             reward = rollout["next", keys.REWARD].squeeze(-1)
             success = rollout["next", keys.SUCCESS].squeeze(-1)
-            successes.append((success & before).any(-1))
+            won = (success & before).any(-1)
+            successes.append(won)
+            # How the other episodes ended, at their first done step: a terminal state that is
+            # not the goal (leaving the arena) or the horizon.
+            first_done = done & before
+            terminated = rollout["next", keys.TERMINATED].squeeze(-1)
+            failures.append((first_done & terminated).any(-1) & ~won)
+            timeouts.append((first_done & ~terminated).any(-1) & ~won)
             returns.append((reward * before).sum(-1))
             lengths.append(before.sum(-1))
             if len(trajectories) < return_trajectories:
@@ -81,6 +98,8 @@ def evaluate_policy(
     # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
     result: dict[str, Any] = {
         "success_rate": float(torch.cat(successes)[:episodes].double().mean()),
+        "failure_rate": float(torch.cat(failures)[:episodes].double().mean()),
+        "timeout_rate": float(torch.cat(timeouts)[:episodes].double().mean()),
         "mean_reward": float(torch.cat(returns)[:episodes].double().mean()),
         "mean_length": float(torch.cat(lengths)[:episodes].double().mean()),
         "episodes": int(episodes),

@@ -1,0 +1,67 @@
+"""The greedy evaluation protocol: how episodes end (success, failed terminal, timeout)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from hermpdqn import keys
+from hermpdqn.app import factory
+from hermpdqn.app.config import register_configs, validate
+from hermpdqn.app.evaluation import EVAL_KEYS, evaluate_policy
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+class ConstantPolicy(TensorDictModuleBase):
+    """The same discrete action and parameters at every step."""
+
+    def __init__(self, action: int, param: float, param_dim: int) -> None:
+        super().__init__()
+        self.in_keys = [keys.OBSERVATION]
+        self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
+        self.action, self.param, self.param_dim = action, param, param_dim
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        n = td.batch_size
+        td.set(keys.ACTION_TYPE, torch.full(n, self.action, dtype=torch.long))
+        td.set(keys.ACTION_PARAMS, torch.full((*n, self.param_dim), self.param))
+        return td
+
+
+def _evaluate(action: int, param: float) -> dict:
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = validate(compose("config", overrides=["env=direct", "logger=none"]))
+
+    def make(n: int):
+        return factory.make_env(cfg, num_envs=n, training=False)
+
+    policy = ConstantPolicy(action, param, make(1).param_dim)
+    return evaluate_policy(policy, make, episodes=200, seed=cfg.eval.seed, num_envs=100)
+
+
+@pytest.mark.parametrize(
+    ("action", "param", "mostly"),
+    [
+        # Full throttle straight ahead: the UAV leaves the arena unless the goal is on its line
+        # (measured: 94 % out of bounds, 6 % successes).
+        (0, 1.0, "failure_rate"),
+        # Turning on the spot: it stays inside and runs into the 100-step horizon.
+        (1, 0.0, "timeout_rate"),
+    ],
+)
+def test_outcomes_partition_the_episodes(action: int, param: float, mostly: str) -> None:
+    ev = _evaluate(action, param)
+    assert set(ev) == set(EVAL_KEYS)
+    assert ev["success_rate"] + ev["failure_rate"] + ev["timeout_rate"] == pytest.approx(1.0)
+    assert ev[mostly] >= 0.9
+    other = "timeout_rate" if mostly == "failure_rate" else "failure_rate"
+    assert ev[other] == 0.0
+    if mostly == "timeout_rate":  # timed-out episodes last the whole horizon
+        assert ev["mean_length"] >= 0.9 * 100
