@@ -3,7 +3,8 @@
 Greedy evaluation of a trained policy with the paper's protocol (success rate eq. 18, mean
 reward, mean length), on a checkpoint alone: the environment and the networks are rebuilt from
 the resolved config stored in it, and it is loaded with ``weights_only=True``. ``plot=true``
-draws the first episodes' flight paths like the paper's Figure 7.
+draws the first episodes' flight paths like the paper's Figure 7. ``networks=online|target``
+chooses the acting weights of a training checkpoint (default: the run's ``eval.networks``).
 """
 
 from __future__ import annotations
@@ -46,6 +47,9 @@ class EvaluateArgs:
     """Episode horizon (default: the run's env.eval_max_steps)."""
     num_envs: int | None = None
     """Episodes run side by side (default: the run's eval.num_envs)."""
+    networks: str | None = None
+    """online or target networks (default: the run's eval.networks). A training checkpoint holds
+    both; a policy file holds the one it was exported with."""
 
 
 def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
@@ -66,17 +70,28 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     agent = Agent.from_config(cfg, env)
     if "agent" in state:  # a training checkpoint
         agent.load_state_dict(state["agent"])
+        networks = args.networks or cfg.eval.networks
+        policy = agent.greedy_policy(networks)
     else:  # a policy file (networks and config only, see Trainer.export_policy)
         agent.load_policy_state_dict(state["policy"])
+        networks = state.get("networks", "online")  # files written before eval.networks: online
+        if args.networks not in (None, networks):
+            raise CheckpointError(
+                f"{path} is a policy file with the {networks} networks only, not the "
+                f"{args.networks} ones; evaluate a training checkpoint (checkpoints/last.pt) "
+                "for those"
+            )
+        policy = agent.policy
     n_plot = args.plot_episodes if args.plot else 0
     result = evaluate_policy(
-        agent.policy,
+        policy,
         lambda n: factory.make_env(cfg, num_envs=n, training=False),
         episodes=args.episodes,
         seed=cfg.eval.seed if args.seed is None else args.seed,
         num_envs=args.num_envs or cfg.eval.num_envs,
         return_trajectories=n_plot,
     )
+    result["networks"] = networks
     episodes = result.pop("trajectories", [])
     if args.plot:
         png = Path(args.plot_file) if args.plot_file else path.parent.parent / "trajectories.png"
@@ -99,6 +114,12 @@ def main(argv: list[str] | None = None) -> int:
         assert isinstance(args, EvaluateArgs)
         if args.episodes <= 0:
             raise ValueError(f"episodes must be a positive integer, got {args.episodes}")
+        from hermpdqn.app.config import EVAL_NETWORKS
+
+        if args.networks not in (None, *EVAL_NETWORKS):
+            raise ValueError(
+                f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"
+            )
     except (OmegaConfBaseException, ValueError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -109,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     result = out["result"]
     print(
-        f"greedy evaluation over {result['episodes']} episodes: success rate "
+        f"greedy evaluation ({result['networks']} networks) over {result['episodes']} episodes: "
+        "success rate "
         f"{result['success_rate']:.3f} (failed terminal {result['failure_rate']:.3f}, timeout "
         f"{result['timeout_rate']:.3f}), mean reward {result['mean_reward']:.2f}, "
         f"mean length {result['mean_length']:.1f}"

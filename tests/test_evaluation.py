@@ -65,3 +65,34 @@ def test_outcomes_partition_the_episodes(action: int, param: float, mostly: str)
     assert ev[other] == 0.0
     if mostly == "timeout_rate":  # timed-out episodes last the whole horizon
         assert ev["mean_length"] >= 0.9 * 100
+
+
+def test_target_policy_acts_with_a_snapshot_of_the_target_weights() -> None:
+    """greedy_policy("target") carries the loss's target weights (not the online ones), as a copy
+    that later soft updates do not move; "online" is the live policy itself."""
+    from hermpdqn.app.agent import Agent
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = validate(compose("config", overrides=["env=relay", "logger=none"]))
+    env = factory.make_env(cfg, num_envs=4, training=True)
+    agent = Agent.from_config(cfg, env)
+    assert agent.greedy_policy("online") is agent.policy
+    with torch.no_grad():  # make the targets differ from the online weights
+        for p in agent.loss.target_qvalue_network_params.values(True, True):
+            p.add_(torch.randn_like(p))
+    policy = agent.greedy_policy("target")
+    target = agent.loss.target_qvalue_network_params.flatten_keys(".")
+    for name, w in policy.qnet_net.named_parameters():
+        assert torch.equal(w, target[f"module.{name}"]), name
+        online = dict(agent.qnet.module.named_parameters())[name]
+        assert not torch.equal(w, online), name
+    # A snapshot: moving the targets afterwards leaves the policy's weights alone.
+    before = {n: w.clone() for n, w in policy.qnet_net.named_parameters()}
+    with torch.no_grad():
+        for p in agent.loss.target_qvalue_network_params.values(True, True):
+            p.mul_(0.5)
+    assert all(torch.equal(w, before[n]) for n, w in policy.qnet_net.named_parameters())
+    # It acts: same greedy interface as the online policy.
+    td = policy(env.reset())
+    assert td[keys.ACTION_TYPE].shape == (4,)

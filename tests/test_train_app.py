@@ -96,7 +96,10 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
     assert len(runs) == 16, [r.name for r in runs]
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
-        assert set(ev) == set(EVAL_KEYS)
+        assert set(ev) == {*EVAL_KEYS, "networks", "by_networks"}
+        assert ev["networks"] == "target" and set(ev["by_networks"]) == {"online", "target"}
+        assert {k: ev[k] for k in EVAL_KEYS} == ev["by_networks"]["target"]
+        assert set(ev["by_networks"]["online"]) == set(EVAL_KEYS)
         assert ev["episodes"] == 5 and 0.0 <= ev["success_rate"] <= 1.0
         assert (run / "metrics.jsonl").stat().st_size > 0
         assert (run / "checkpoints" / "last.pt").is_file()
@@ -347,7 +350,8 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     ev = json.loads(out_json.read_text())
-    assert set(ev) == set(EVAL_KEYS) and ev["episodes"] == 30
+    assert set(ev) == {*EVAL_KEYS, "networks"} and ev["episodes"] == 30
+    assert ev["networks"] == "target"  # the run's eval.networks
     assert "success rate" in proc.stdout
     assert png.stat().st_size > 1000
     policy = tmp_path / "run" / "policy.pt"
@@ -363,6 +367,27 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )
     assert proc2.returncode == 0, proc2.stderr[-3000:]
     assert json.loads((tmp_path / "ev2.json").read_text()) == ev  # same weights, same seeds
+    assert exported["networks"] == "target"
+    # The training checkpoint holds both kinds of networks; each reproduces the final
+    # evaluation of the training run (same weights, same evaluation seed, 20 episodes).
+    final = json.loads((tmp_path / "run" / "eval.json").read_text())
+    for networks in ("online", "target"):
+        out = tmp_path / f"ev-{networks}.json"
+        proc3 = _cli(
+            f"checkpoint={ckpt}", "episodes=20", f"networks={networks}", f"output={out}",
+            cwd=tmp_path, module="hermpdqn.evaluate",
+        )  # fmt: skip
+        assert proc3.returncode == 0, proc3.stderr[-3000:]
+        assert f"({networks} networks)" in proc3.stdout
+        got = json.loads(out.read_text())
+        assert got.pop("networks") == networks
+        assert got == final["by_networks"][networks]
+    # A policy file holds one kind only: asking it for the other is an error naming both.
+    proc4 = _cli(
+        f"checkpoint={policy}", "networks=online", cwd=tmp_path, module="hermpdqn.evaluate"
+    )
+    assert proc4.returncode == 1
+    assert "target networks only, not the online ones" in proc4.stderr
 
 
 def test_joblib_launcher_finishes_each_wandb_run(tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ user's own Q-network, actor or loss plugs in from their own module. What each re
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import torch
@@ -192,9 +193,40 @@ class Agent:
         self.exploration.generator.set_state(ex["generator"])
         self.exploration._ou_state = ex["ou_state"]
 
-    def policy_state_dict(self) -> dict[str, Any]:
-        """The acting networks only (for a small exported policy)."""
-        return {"actor": self.actor.state_dict(), "qnet": self.qnet.state_dict()}
+    def greedy_policy(self, networks: str = "online") -> FusedPDQNPolicy:
+        """The greedy policy acting with the ``online`` networks (:attr:`policy`, live weights) or
+        with a snapshot of the ``target`` networks (the Polyak average the soft updates keep)."""
+        if networks == "online":
+            return self.policy
+        actor, qnet = self._target_networks()
+        return FusedPDQNPolicy(actor, qnet)
+
+    def _target_networks(self) -> tuple[TensorDictModule, TensorDictModule]:
+        """Copies of the actor and Q-network carrying the loss's target weights (a snapshot)."""
+        out = []
+        for module, name in ((self.actor, "actor_network"), (self.qnet, "qvalue_network")):
+            target = getattr(self.loss, f"target_{name}_params", None)
+            if target is None:
+                raise AttributeError(
+                    f"the loss {type(self.loss).__name__} has no target_{name}_params, so there "
+                    "are no target networks to act with; use eval.networks=online"
+                )
+            twin = copy.deepcopy(module)
+            state = {k: v.detach().clone() for k, v in target.flatten_keys(".").items()}
+            twin.load_state_dict(state)
+            twin.requires_grad_(False)
+            out.append(twin)
+        return out[0], out[1]
+
+    def policy_state_dict(self, networks: str = "online") -> dict[str, Any]:
+        """The acting networks only (for a small exported policy): ``online`` or ``target``."""
+        if networks == "online":
+            actor, qnet = self.actor, self.qnet
+        elif networks == "target":
+            actor, qnet = self._target_networks()
+        else:
+            raise ValueError(f"networks must be online or target, got {networks!r}")
+        return {"actor": actor.state_dict(), "qnet": qnet.state_dict()}
 
     def load_policy_state_dict(self, state: dict[str, Any]) -> None:
         """Inverse of :meth:`policy_state_dict` (the networks share their weights with the loss)."""

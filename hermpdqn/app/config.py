@@ -32,6 +32,7 @@ PARAM_NOISES = ("none", "gaussian", "ou")
 LOGGER_BACKENDS = ("wandb", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 DEVICES = ("cpu", "cuda")
+EVAL_NETWORKS = ("target", "online")
 COMPILE_MIN_UPDATES = 100_000
 """optim.compile_update=null compiles the update of runs planning at least this many gradient
 steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
@@ -258,8 +259,17 @@ class EvalConfig:
     """Seed of the evaluation environments (fixed, independent of the training seed)."""
     num_envs: int = 100
     """Evaluation episodes run side by side."""
+    networks: str = "target"
+    """Which weights act greedily in evaluations and in the exported policy.pt: target (default),
+    the target networks, i.e. the Polyak average (τ-EMA) of the online weights the soft updates
+    maintain, or online, the networks being trained (what the paper's numbers presumably use).
+    Averaging smooths the late-training swings of the online networks; measured on the finished
+    runs of benchmarks/RESULTS.md it raised the final success of every HER-MPDQN seed (direct
+    0.792 -> 0.872, relay 0.852 -> 0.906, 7 seeds each). The final evaluation scores both (eval.json
+    ``by_networks``)."""
 
     def __post_init__(self) -> None:
+        _check_choice("eval.networks", self.networks, EVAL_NETWORKS)
         _check(
             self.interval_episodes >= 0,
             "eval.interval_episodes",

@@ -42,12 +42,14 @@ from hermpdqn.app.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from hermpdqn.app.config import ConfigError, TrainConfig, validate
+from hermpdqn.app.config import EVAL_NETWORKS, ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 
 log = logging.getLogger(__name__)
+# The periodic evaluation's keys logged as eval/<key> (for eval.networks).
+_EVAL_LOGGED = ("success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length")
 
 # Keys of a resumed run that come from the current command line rather than the checkpoint:
 # they change how long to train and how to report, never what is being trained.
@@ -216,10 +218,14 @@ class Trainer:
     def export_policy(self, path: str | os.PathLike[str] | None = None) -> Path:
         """Write the greedy policy alone (networks + resolved config, no buffer): ``policy.pt``.
 
+        The networks are those of ``eval.networks`` (by default the target networks), stored as
+        the policy's actor and Q-network, so a user loading it acts as the evaluation did.
+
         Small enough to commit; ``python -m hermpdqn.evaluate checkpoint=policy.pt`` reads it.
         """
         payload = {
-            "policy": self.agent.policy_state_dict(),
+            "policy": self.agent.policy_state_dict(self.cfg.eval.networks),
+            "networks": self.cfg.eval.networks,
             "config": self.resolved_config,
             "versions": factory.package_versions(),
             "counters": self.counters.state_dict(),
@@ -227,10 +233,13 @@ class Trainer:
         return save_checkpoint(payload, self.run_dir / "policy.pt" if path is None else path)
 
     # ------------------------------------------------------------------ evaluation
-    def evaluate(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:
-        """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000)."""
+    def evaluate(
+        self, episodes: int, *, trajectories: int = 0, networks: str | None = None
+    ) -> dict[str, Any]:
+        """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000),
+        acting with ``networks`` (online or target; default ``eval.networks``)."""
         return evaluate_policy(
-            self.agent.policy,
+            self.agent.greedy_policy(networks or self.cfg.eval.networks),
             lambda n: factory.make_env(self.cfg, num_envs=n, training=False),
             episodes=episodes,
             seed=self.cfg.eval.seed,
@@ -321,15 +330,7 @@ class Trainer:
                     logger.log(record, step=c.episodes)
                     c.next_log = c.episodes + cfg.log_interval_episodes
                 if cfg.eval.interval_episodes and c.episodes >= c.next_eval:
-                    ev = self.evaluate(cfg.eval.episodes)
-                    logger.log(
-                        {
-                            "eval/success_rate": ev["success_rate"],
-                            "eval/mean_reward": ev["mean_reward"],
-                            "eval/mean_length": ev["mean_length"],
-                        },
-                        step=c.episodes,
-                    )
+                    logger.log(self._periodic_eval(), step=c.episodes)
                     c.next_eval = (
                         c.episodes // cfg.eval.interval_episodes + 1
                     ) * cfg.eval.interval_episodes
@@ -344,6 +345,29 @@ class Trainer:
                     raise TrainingInterrupted(self._pending_signal)
         finally:
             progress.close()
+
+    def _periodic_eval(self) -> dict[str, float]:
+        """``eval/*`` of ``eval.networks``, plus the success rate of both kinds of networks."""
+        chosen = self.cfg.eval.networks
+        record: dict[str, float] = {}
+        for networks in (chosen, *(n for n in EVAL_NETWORKS if n != chosen)):
+            ev = self.evaluate(self.cfg.eval.episodes, networks=networks)
+            record[f"eval/success_rate_{networks}"] = ev["success_rate"]
+            if networks == chosen:
+                record.update({f"eval/{k}": ev[k] for k in _EVAL_LOGGED})
+        return record
+
+    def final_evaluation(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:
+        """The final protocol: ``episodes`` greedy episodes with ``eval.networks`` (top-level
+        keys, the eval.json of the paper's protocol) and with the other networks too, both under
+        ``by_networks``."""
+        chosen = self.cfg.eval.networks
+        result = self.evaluate(episodes, trajectories=trajectories, networks=chosen)
+        by_networks = {chosen: {k: v for k, v in result.items() if k != "trajectories"}}
+        for networks in EVAL_NETWORKS:
+            if networks != chosen:
+                by_networks[networks] = self.evaluate(episodes, networks=networks)
+        return {**result, "networks": chosen, "by_networks": by_networks}
 
     def _train_metrics(self) -> dict[str, Any]:
         c = self.counters
@@ -468,10 +492,13 @@ def run_training(
         trainer.export_policy()
         if schema.eval_episodes > 0:
             t_eval = time.perf_counter()
-            final = trainer.evaluate(schema.eval_episodes, trajectories=4)
+            final = trainer.final_evaluation(schema.eval_episodes, trajectories=4)
             trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
             result.plots = _draw_run_plots(run_dir, final.pop("trajectories"), schema)
-            logger.log({f"final/{k}": v for k, v in final.items()}, step=trainer.counters.episodes)
+            logged = {f"final/{k}": v for k, v in final.items() if isinstance(v, int | float)}
+            for networks, ev in final["by_networks"].items():
+                logged[f"final/success_rate_{networks}"] = ev["success_rate"]
+            logger.log(logged, step=trainer.counters.episodes)
             _write_json_atomic(run_dir / "eval.json", final)
             result.final_eval = final
         _write_json_atomic(
