@@ -7,7 +7,8 @@ reproduce.py): ``eval.json`` (final greedy evaluation, 1000 episodes on fixed se
 (default ``benchmarks/``):
 
 - ``results/<run>.json``: per-seed raw numbers (eval.json + run.json fields) of finished runs;
-- ``RESULTS.md`` section ``reproduction``: Tables 1 and 2 in the paper's format (success rate and
+- ``RESULTS.md`` section ``reproduction`` (scores: the top level of eval.json, i.e. the run's
+  ``eval.networks``; the online-vs-target table reads ``by_networks``): Tables 1 and 2 in the paper's format (success rate and
   mean reward, mean ± sample std over seeds, seeds done / planned, budget) beside the paper's
   numbers, the IQM with a 95 % stratified-bootstrap interval, the original presets, the relay
   ablation, and the wall-clock of every run;
@@ -134,6 +135,21 @@ class Run:
         if self.exits and self.exits[-1] != 0:
             return "failed"
         return "incomplete"
+
+    @property
+    def networks(self) -> str | None:
+        """Which networks the top level of eval.json scores (runs from before eval.networks
+        existed: online); None if not finished."""
+        return None if self.eval is None else self.eval.get("networks", "online")
+
+    def score(self, networks: str) -> float | None:
+        """Final success rate of ``networks`` (online / target), None where not evaluated."""
+        if self.eval is None:
+            return None
+        if "by_networks" in self.eval:
+            ev = self.eval["by_networks"].get(networks)
+            return None if ev is None else float(ev["success_rate"])
+        return float(self.eval["success_rate"]) if self.networks == networks else None
 
     @property
     def group(self) -> tuple[str, str, int, int | None]:
@@ -263,6 +279,56 @@ def bootstrap_difference_ci(
     return float(lo), float(hi)
 
 
+def paired_difference_ci(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``mean(a - b)`` for paired scores (the same seeds), resampling seeds."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if d.size == 0:
+        raise ValueError("need at least one pair of scores")
+    rng = np.random.default_rng(seed)
+    diffs = d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def _networks_table(runs: Sequence[Run]) -> str:
+    """Per group (paper budget): final success of the online networks and of their targets, on
+    the same runs."""
+    groups: dict[tuple[str, str], list[Run]] = {}
+    for r in runs:
+        scored = r.score("online") is not None and r.score("target") is not None
+        if r.status == "done" and r.paper_budget and scored:
+            groups.setdefault((r.env, r.label), []).append(r)
+    lines = []
+    for (env, label), members in sorted(groups.items()):
+        on = [r.score("online") for r in members]
+        tg = [r.score("target") for r in members]
+        diff = float(np.mean(tg) - np.mean(on))
+        ci = paired_difference_ci(tg, on) if len(members) > 1 else None
+        wins = sum(t > o for t, o in zip(tg, on, strict=True))
+        ties = sum(t == o for t, o in zip(tg, on, strict=True))
+        lines.append(
+            f"| {DISPLAY.get(label, label)} | {env} | {len(members)} | {np.mean(on):.3f} | "
+            f"{np.mean(tg):.3f} | {diff:+.3f} | "
+            + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)")
+            + f" | {wins} / {ties} / {len(members) - wins - ties} |"
+        )
+    if not lines:
+        return "(no run scored with both networks yet)"
+    return (
+        "| algorithm | env | seeds | online | target | target - online | 95 % CI (paired "
+        "bootstrap) | seeds better / equal / worse |\n|---|---|---|---|---|---|---|---|\n"
+        + "\n".join(lines)
+    )
+
+
 def _mean_std(x: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
     a = np.asarray(x, dtype=np.float64)
@@ -360,6 +426,9 @@ def _group_rows(runs: Sequence[Run], env: str, labels: Sequence[str]) -> list[st
         eval_eps = sorted({r.eval["episodes"] for r in done})  # type: ignore[index]
         if eval_eps and eval_eps != [1000]:
             budget_text += f"; evaluated on {'/'.join(map(str, eval_eps))} episodes, not 1000"
+        online_only = sum(r.networks == "online" for r in done)
+        if online_only:  # the top level is the online networks (not re-evaluated yet)
+            budget_text += f"; {online_only} of {len(done)} scored with the online networks"
         rows.append(
             f"| {DISPLAY.get(label, label)} (ours) | {' | '.join(cells)} | {seeds} | "
             f"{budget_text} |"
@@ -497,7 +566,8 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
     n_done = sum(r.status == "done" for r in runs)
     parts = [
         f"{n_done} of {len(runs)} run directories finished. Our rows: mean ± sample std (ddof = 1) "
-        "over seeds of the final greedy evaluation (1000 episodes on fixed evaluation seeds); "
+        "over seeds of the final greedy evaluation (1000 episodes on fixed evaluation seeds; "
+        "target networks, see 'Online networks vs their targets'); "
         f"IQM with a 95 % percentile interval of the bootstrap over seeds ({BOOTSTRAP_RESAMPLES} "
         f"resamples, seed {BOOTSTRAP_SEED}). Rows marked (paper) are the paper's published "
         "numbers, copied from its Tables 1-2, not ours. A group with fewer than 7/7 seeds is "
@@ -533,6 +603,17 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "any step ending within the goal radius; the agent learns to circle the supply "
         "(hermpdqn/data/hindsight.py, 'Why catch').",
         _table(runs, "relay", ("hermpdqn", "hermpdqn-reach"), paper=False),
+    ]
+    parts += [
+        "### Online networks vs their targets (`eval.networks`)",
+        "The same finished runs, scored with the online networks and with their target "
+        "networks, the Polyak average (τ = 0.001 per gradient step) the soft updates keep; same "
+        "final protocol (1000 greedy episodes, fixed evaluation seeds). The tables above use the "
+        "target networks (`eval.networks=target`, the default) wherever a run has been scored "
+        "with both; runs trained before that option were re-scored from their last checkpoint "
+        "by `benchmarks/reevaluate.py` (which checks that the online networks reproduce the "
+        "stored evaluation exactly). The paper presumably scored the online networks.",
+        _networks_table(runs),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -388,8 +388,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_aggregate:
         print(f"aggregate with: python benchmarks/aggregate.py {shlex.join(agg_args)}")
     else:
-        from benchmarks import aggregate
+        from benchmarks import aggregate, reevaluate
 
+        # Runs of code from before eval.networks are scored with both networks first (a no-op
+        # for runs of today's code, which write both themselves).
+        reevaluate.main(["--runs-dir", str(runs_dir)])
         aggregate.main(agg_args)
     return 1 if failed else 0
 

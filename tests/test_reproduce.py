@@ -230,6 +230,46 @@ def test_bootstrap_difference_ci_hand_cases() -> None:
         agg.bootstrap_difference_ci([], [1.0])
 
 
+def test_paired_difference_ci_hand_cases() -> None:
+    # Every seed gains exactly 0.1: no spread at all.
+    assert agg.paired_difference_ci([0.6, 0.8, 0.9], [0.5, 0.7, 0.8]) == pytest.approx((0.1, 0.1))
+    # Gains of 0 and 1: resampled means span 0 ... 1 (the unpaired interval would too, but a
+    # common per-seed offset cancels only when paired).
+    lo, hi = agg.paired_difference_ci([0.0, 1.0], [0.0, 0.0], n_resamples=4000)
+    assert lo == pytest.approx(0.0) and hi == pytest.approx(1.0)
+    a, b = [0.1, 0.5, 0.9], [0.0, 0.4, 0.8]  # large seed spread, constant gain of 0.1
+    assert agg.paired_difference_ci(a, b) == pytest.approx((0.1, 0.1))
+    assert agg.bootstrap_difference_ci(a, b)[0] < 0.0  # unpaired: not resolved
+    with pytest.raises(ValueError, match="at least one"):
+        agg.paired_difference_ci([], [])
+
+
+def test_online_vs_target_table_and_legacy_runs(tmp_path: Path) -> None:
+    """Runs scored with both networks feed the online-vs-target table; a run that holds the
+    online score only is flagged in its group's row instead of being mixed in silently."""
+    runs_dir = tmp_path / "runs"
+    for seed, (target, online) in zip(
+        (0, 1, 20), ((0.9, 0.8), (0.85, 0.85), (0.7, 0.75)), strict=True
+    ):
+        _fake_run(runs_dir, "hermpdqn", "direct", seed, success=target, online=online)
+    _fake_run(runs_dir, "herpdqn", "direct", 0, success=0.6)  # before eval.networks: online only
+    runs = {r.name: r for r in agg.load_runs(runs_dir)}
+    r0 = runs["hermpdqn-direct-seed0"]
+    assert (r0.networks, r0.score("target"), r0.score("online")) == ("target", 0.9, 0.8)
+    legacy = runs["herpdqn-direct-seed0"]
+    assert (legacy.networks, legacy.score("online"), legacy.score("target")) == (
+        "online",
+        0.6,
+        None,
+    )
+    table = agg._networks_table(list(runs.values()))
+    assert "| HER-MPDQN | direct | 3 | 0.800 | 0.817 | +0.017 |" in table
+    assert "| 1 / 1 / 1 |" in table
+    assert "HER-PDQN" not in table
+    rows = agg._group_rows(list(runs.values()), "direct", ("herpdqn",))
+    assert "1 of 1 scored with the online networks" in rows[0]
+
+
 def test_ordering_verdicts(tmp_path: Path) -> None:
     """Holds / not resolved / reversed from the difference interval; the relay table compares
     HER-MPDQN with each baseline; fewer than 2 seeds is said, not judged."""
@@ -290,6 +330,7 @@ def _fake_run(
     reward: float = -40.0,
     episodes: int | None = None,
     exits: tuple[int, ...] = (0,),
+    online: float | None = None,
 ) -> Path:
     spec = rep.RunSpec(label, env, seed, episodes=episodes)
     d = runs / spec.name
@@ -311,6 +352,12 @@ def _fake_run(
     (d / "metrics.jsonl").write_text("".join(json.dumps(m) + "\n" for m in metrics))
     if success is not None:
         ev = {"success_rate": success, "mean_reward": reward, "mean_length": 30.0, "episodes": 1000}
+        if online is not None:  # today's format: top level = target, both under by_networks
+            ev = {
+                **ev,
+                "networks": "target",
+                "by_networks": {"target": dict(ev), "online": {**ev, "success_rate": online}},
+            }
         (d / "eval.json").write_text(json.dumps(ev))
         info = {
             "algo": spec.algo,
@@ -378,7 +425,7 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     # mean 0.9, sample std 0.1 (ddof = 1); rewards -30 ± 10; 3 of 7 seeds, one failed;
     # IQM of 3 values cuts none: 0.9.
     assert "| HER-MPDQN (ours) | 0.900 ± 0.100 | -30.00 ± 10.00 | 0.900 [" in md
-    assert "| 3/7 (1 failed) | 2000 (paper) |" in md
+    assert "| 3/7 (1 failed) | 2000 (paper); 3 of 3 scored with the online networks |" in md
     assert "| HER-MPDQN (paper) | 0.810 ± 0.030 | -40.09 ± 4.86 |" in md
     assert "| P-DQN (ours) | 0.300 (1 seed, std n/a) | -80.00 | 0.300 (1 seed, no CI) | 1/7 |" in md
     assert (
@@ -440,6 +487,23 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     from benchmarks._results import git_commit
 
     assert f"| {ev['success_rate']:.3f} | `{git_commit()}` |" in md
+    # The run scored both networks itself; turned into a run of older code (eval.json of the
+    # online networks only), reevaluate.py restores exactly today's eval.json from last.pt.
+    from benchmarks import reevaluate
+
+    assert ev["networks"] == "target" and set(ev["by_networks"]) == {"online", "target"}
+    assert not reevaluate.needs_reevaluation(run)
+    (run / "eval.json").write_text(json.dumps(ev["by_networks"]["online"]))
+    assert reevaluate.needs_reevaluation(run)
+    assert reevaluate.main(["--runs-dir", str(runs)]) == 0
+    redone = json.loads((run / "eval.json").read_text())
+    assert set(redone.pop("reevaluated")) == {"commit", "date", "command", "note"}
+    assert redone == ev
+    # A stored evaluation the online networks do not reproduce is reported and left alone.
+    tampered = {**ev["by_networks"]["online"], "success_rate": 2.0}
+    (run / "eval.json").write_text(json.dumps(tampered))
+    assert reevaluate.main(["--runs-dir", str(runs)]) == 1
+    assert json.loads((run / "eval.json").read_text()) == tampered
     # Finished: a second sweep runs nothing.
     assert (
         rep.run_plan(
