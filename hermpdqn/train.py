@@ -85,8 +85,9 @@ def main(cfg: DictConfig) -> float:
     final = result.final_eval
     if final is not None:
         print(
-            f"[{cfg.algo} {cfg.env.name} seed {cfg.seed}] final greedy evaluation over "
-            f"{final['episodes']} episodes: success rate {final['success_rate']:.3f} "
+            f"[{cfg.algo} {cfg.env.name} seed {cfg.seed}] final greedy evaluation "
+            f"({final['networks']} networks) over {final['episodes']} episodes: success rate "
+            f"{final['success_rate']:.3f} "
             f"(failed terminal {final['failure_rate']:.3f}, timeout {final['timeout_rate']:.3f}), "
             f"mean reward {final['mean_reward']:.2f}, mean length {final['mean_length']:.1f}"
         )

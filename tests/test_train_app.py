@@ -105,7 +105,7 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
         assert (run / "checkpoints" / "last.pt").is_file()
         for png in ("trajectories.png", "training_curve.png"):
             assert (run / png).stat().st_size > 1000
-    assert proc.stdout.count("final greedy evaluation over 5 episodes") == 16
+    assert proc.stdout.count("final greedy evaluation (target networks) over 5 episodes") == 16
     assert proc.stdout.count("training_curve.png") == 16
 
 
