@@ -297,14 +297,21 @@ def plot_training_curve(
     title: str = "",
 ) -> Path:
     """Training success rate (last 10 and last 100 episodes) and greedy evaluation success rate
-    against training episodes, from ``metrics.jsonl`` records (paper Figs. 5 and 6, one run)."""
+    (online and target networks) against training episodes, from ``metrics.jsonl`` records (paper Figs. 5 and 6, one run)."""
     fig = Figure(figsize=(6, 4), dpi=100)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot(1, 1, 1)
     for key, style in (
         ("train/success_rate_10", dict(lw=0.8, alpha=0.6)),
         ("train/success_rate_100", dict(lw=1.8)),
-        ("eval/success_rate", dict(marker="o", ms=3, lw=1.2)),
+        # Greedy evaluations of both kinds of networks (runs of older code: eval/success_rate).
+        ("eval/success_rate_online", dict(marker="o", ms=3, lw=1.2)),
+        ("eval/success_rate_target", dict(marker="s", ms=3, lw=1.2)),
+        *(
+            [("eval/success_rate", dict(marker="o", ms=3, lw=1.2))]
+            if not any("eval/success_rate_online" in r for r in records)
+            else []
+        ),
     ):
         pts = [(r["episode"], r[key]) for r in records if r.get(key) is not None]
         if pts:

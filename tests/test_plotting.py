@@ -43,3 +43,37 @@ def test_render_frame_is_rgb() -> None:
     assert frame.shape == (320, 320, 3) and frame.dtype == np.uint8 and frame.std() > 0
     ep = Episode(positions=np.zeros((2, 2)), target=np.zeros(2))
     assert ep.success is False
+
+
+def test_training_curve_draws_both_networks_evaluations(tmp_path: Path, monkeypatch) -> None:
+    """Runs of today's code log eval/success_rate_{online,target}: both are drawn, the plain
+    eval/success_rate only for runs that lack them."""
+    from matplotlib.axes import Axes
+
+    from hermpdqn.plotting import plot_training_curve
+
+    labels: list[str] = []
+    plot = Axes.plot
+
+    def spy(self, *args, **kwargs):
+        labels.append(kwargs.get("label"))
+        return plot(self, *args, **kwargs)
+
+    monkeypatch.setattr(Axes, "plot", spy)
+    new = [
+        {"episode": 10, "train/success_rate_10": 0.1, "train/success_rate_100": 0.1},
+        {"episode": 20, "eval/success_rate": 0.3, "eval/success_rate_online": 0.2,
+         "eval/success_rate_target": 0.3},
+    ]  # fmt: skip
+    png = plot_training_curve(tmp_path / "a.png", new)
+    assert png.stat().st_size > 1000
+    assert labels == [
+        "train/success_rate_10",
+        "train/success_rate_100",
+        "eval/success_rate_online",
+        "eval/success_rate_target",
+    ]
+    labels.clear()
+    old = [{"episode": 10, "train/success_rate_10": 0.1}, {"episode": 20, "eval/success_rate": 0.3}]
+    plot_training_curve(tmp_path / "b.png", old)
+    assert labels == ["train/success_rate_10", "eval/success_rate"]
