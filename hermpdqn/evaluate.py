@@ -3,7 +3,7 @@
 Greedy evaluation of a trained policy with the paper's protocol (success rate eq. 18, mean
 reward, mean length), on a checkpoint alone: the environment and the networks are rebuilt from
 the resolved config stored in it, and it is loaded with ``weights_only=True``. ``plot=true``
-draws the first episodes' flight paths like the paper's Figure 7. ``networks=online|target``
+draws the first episodes' flight paths like the paper's Figure 7. ``networks=online|target|average``
 chooses the acting weights of a training checkpoint (default: the run's ``eval.networks``).
 """
 
@@ -48,8 +48,9 @@ class EvaluateArgs:
     num_envs: int | None = None
     """Episodes run side by side (default: the run's eval.num_envs)."""
     networks: str | None = None
-    """online or target networks (default: the run's eval.networks). A training checkpoint holds
-    both; a policy file holds the one it was exported with."""
+    """online, target or average networks (default: the run's eval.networks). A training
+    checkpoint holds online and target (and average where the run kept one); a policy file holds
+    the one it was exported with."""
 
 
 def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
@@ -71,6 +72,11 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     if "agent" in state:  # a training checkpoint
         agent.load_state_dict(state["agent"])
         networks = args.networks or cfg.eval.networks
+        if networks not in agent.available_networks:
+            raise CheckpointError(
+                f"{path} holds the {', '.join(agent.available_networks)} networks, not "
+                f"{networks!r} (an average is kept only by runs with eval.networks=average)"
+            )
         policy = agent.greedy_policy(networks)
     else:  # a policy file (networks and config only, see Trainer.export_policy)
         agent.load_policy_state_dict(state["policy"])

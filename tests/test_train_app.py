@@ -177,7 +177,12 @@ def test_an_episodes_minibatches_come_from_one_draw(tmp_path: Path, monkeypatch)
 
 
 @pytest.mark.parametrize(
-    "overrides", [("num_envs=1",), ("num_envs=3", "env=relay", "steps_per_batch=2")]
+    "overrides",
+    [
+        ("num_envs=1",),
+        ("num_envs=3", "env=relay", "steps_per_batch=2"),
+        ("num_envs=2", "eval.networks=average", "eval.average_tau=0.1"),
+    ],
 )
 def test_resume_equals_training_straight(tmp_path: Path, overrides: tuple[str, ...]) -> None:
     _run(tmp_path / "straight", "episodes=8", *overrides)
@@ -188,6 +193,10 @@ def test_resume_equals_training_straight(tmp_path: Path, overrides: tuple[str, .
     assert a["counters"] == b["counters"]
     for key, value in a["agent"]["loss"].items():
         assert torch.equal(value, b["agent"]["loss"][key]), key
+    assert ("average" in a["agent"]) == ("eval.networks=average" in overrides)
+    for name, tensors in a["agent"].get("average", {}).items():
+        for key, value in tensors.items():
+            assert torch.equal(value, b["agent"]["average"][name][key]), (name, key)
     train = [r for r in _records(tmp_path / "straight") if "train/return_100" in r]
     resumed = [r for r in _records(tmp_path / "split") if "train/return_100" in r]
     assert train[-1] == resumed[-1]
@@ -463,3 +472,42 @@ def test_lr_schedule_anneals_both_learning_rates_and_survives_resume(
     assert a["counters"] == b["counters"]
     for key, value in a["agent"]["loss"].items():
         assert torch.equal(value, b["agent"]["loss"][key]), key
+
+
+def test_evaluation_average_leaves_training_untouched(tmp_path: Path) -> None:
+    """eval.networks=average keeps a Polyak average for evaluation only: the run trains bit for
+    bit as the default one (same weights, targets, counters and training metrics), its eval.json
+    scores all three kinds of networks with the average at the top level, and its policy.pt
+    carries the average."""
+    _run(tmp_path / "default", "episodes=6")
+    _run(tmp_path / "avg", "episodes=6", "eval.networks=average", "eval.average_tau=0.05")
+    a = load_checkpoint(tmp_path / "default" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "avg" / "checkpoints" / "last.pt")
+    assert a["counters"] == b["counters"]
+    for key, value in a["agent"]["loss"].items():
+        assert torch.equal(value, b["agent"]["loss"][key]), key
+    train_a = [r for r in _records(tmp_path / "default") if "train/return_100" in r]
+    train_b = [r for r in _records(tmp_path / "avg") if "train/return_100" in r]
+    assert train_a == train_b
+    ev_a = json.loads((tmp_path / "default" / "eval.json").read_text())
+    ev_b = json.loads((tmp_path / "avg" / "eval.json").read_text())
+    assert set(ev_a["by_networks"]) == {"online", "target"}
+    assert set(ev_b["by_networks"]) == {"online", "target", "average"}
+    assert ev_b["networks"] == "average"
+    assert {k: ev_b[k] for k in EVAL_KEYS} == ev_b["by_networks"]["average"]
+    for networks in ("online", "target"):  # same weights, same evaluation
+        assert ev_b["by_networks"][networks] == ev_a["by_networks"][networks]
+    # The average is neither the online nor the target weights, and it is what policy.pt holds.
+    avg_w = b["agent"]["average"]["qvalue"]["module.hidden.0.weight"]
+    online_w = b["agent"]["loss"]["qvalue_network_params.module.hidden.0.weight"]
+    target_w = b["agent"]["loss"]["target_qvalue_network_params.module.hidden.0.weight"]
+    assert not torch.equal(avg_w, online_w) and not torch.equal(avg_w, target_w)
+    policy = load_checkpoint(tmp_path / "avg" / "policy.pt")
+    assert policy["networks"] == "average"
+    assert torch.equal(policy["policy"]["qnet"]["module.hidden.0.weight"], avg_w)
+    # A checkpoint of a run that kept no average says so.
+    proc = _cli(
+        f"checkpoint={tmp_path / 'default' / 'checkpoints' / 'last.pt'}", "networks=average",
+        cwd=tmp_path, module="hermpdqn.evaluate",
+    )  # fmt: skip
+    assert proc.returncode == 1 and "not 'average'" in proc.stderr

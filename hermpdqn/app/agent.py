@@ -126,6 +126,7 @@ class Agent:
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
+            average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,
         )
         schedule = None
         if cfg.optim.lr_schedule != "constant":
@@ -177,6 +178,11 @@ class Agent:
             "loss": self.loss.state_dict(),
             "actor_optim": self.updater.actor_optim.state_dict(),
             "qvalue_optim": self.updater.qvalue_optim.state_dict(),
+            **(
+                {"average": self.updater.average.state_dict()}
+                if self.updater.average is not None
+                else {}
+            ),
             "exploration": {
                 "episode": ex.episode,
                 "generator": ex.generator.get_state(),
@@ -188,44 +194,65 @@ class Agent:
         self.loss.load_state_dict(state["loss"])
         self.updater.actor_optim.load_state_dict(state["actor_optim"])
         self.updater.qvalue_optim.load_state_dict(state["qvalue_optim"])
+        if self.updater.average is not None:
+            if "average" not in state:
+                raise ValueError(
+                    "this checkpoint keeps no average of the weights (trained without "
+                    "eval.networks=average); resume it with the eval.networks it was trained with"
+                )
+            self.updater.average.load_state_dict(state["average"])
         ex = state["exploration"]
         self.set_episode(int(ex["episode"]))
         self.exploration.generator.set_state(ex["generator"])
         self.exploration._ou_state = ex["ou_state"]
 
+    @property
+    def available_networks(self) -> tuple[str, ...]:
+        """The kinds of weights this agent can act with: online, target and, if kept, average."""
+        return ("online", "target") + (("average",) if self.updater.average is not None else ())
+
     def greedy_policy(self, networks: str = "online") -> FusedPDQNPolicy:
-        """The greedy policy acting with the ``online`` networks (:attr:`policy`, live weights) or
-        with a snapshot of the ``target`` networks (the Polyak average the soft updates keep)."""
+        """The greedy policy acting with the ``online`` networks (:attr:`policy`, live weights),
+        or with a snapshot of the ``target`` networks (the Polyak average the soft updates keep)
+        or of the evaluation-only ``average`` (``eval.networks=average``)."""
         if networks == "online":
             return self.policy
-        actor, qnet = self._target_networks()
-        return FusedPDQNPolicy(actor, qnet)
+        return FusedPDQNPolicy(*self._snapshot_networks(networks))
 
-    def _target_networks(self) -> tuple[TensorDictModule, TensorDictModule]:
-        """Copies of the actor and Q-network carrying the loss's target weights (a snapshot)."""
-        out = []
-        for module, name in ((self.actor, "actor_network"), (self.qnet, "qvalue_network")):
-            target = getattr(self.loss, f"target_{name}_params", None)
-            if target is None:
-                raise AttributeError(
-                    f"the loss {type(self.loss).__name__} has no target_{name}_params, so there "
-                    "are no target networks to act with; use eval.networks=online"
+    def _snapshot_networks(self, networks: str) -> tuple[TensorDictModule, TensorDictModule]:
+        """Copies of the actor and Q-network carrying the ``target`` or ``average`` weights."""
+        if networks == "target":
+            sources = []
+            for name in ("actor_network", "qvalue_network"):
+                target = getattr(self.loss, f"target_{name}_params", None)
+                if target is None:
+                    raise AttributeError(
+                        f"the loss {type(self.loss).__name__} has no target_{name}_params, so "
+                        "there are no target networks to act with; use eval.networks=online"
+                    )
+                sources.append(target.flatten_keys("."))
+        elif networks == "average":
+            if self.updater.average is None:
+                raise ValueError(
+                    "no average of the weights was kept: train with eval.networks=average"
                 )
+            sources = [self.updater.average.params["actor"], self.updater.average.params["qvalue"]]
+        else:
+            raise ValueError(f"networks must be one of online, target, average, got {networks!r}")
+        out = []
+        for module, weights in zip((self.actor, self.qnet), sources, strict=True):
             twin = copy.deepcopy(module)
-            state = {k: v.detach().clone() for k, v in target.flatten_keys(".").items()}
-            twin.load_state_dict(state)
+            twin.load_state_dict({k: v.detach().clone() for k, v in weights.items()})
             twin.requires_grad_(False)
             out.append(twin)
         return out[0], out[1]
 
     def policy_state_dict(self, networks: str = "online") -> dict[str, Any]:
-        """The acting networks only (for a small exported policy): ``online`` or ``target``."""
+        """The acting networks only (for a small exported policy): online, target or average."""
         if networks == "online":
             actor, qnet = self.actor, self.qnet
-        elif networks == "target":
-            actor, qnet = self._target_networks()
         else:
-            raise ValueError(f"networks must be online or target, got {networks!r}")
+            actor, qnet = self._snapshot_networks(networks)
         return {"actor": actor.state_dict(), "qnet": qnet.state_dict()}
 
     def load_policy_state_dict(self, state: dict[str, Any]) -> None:

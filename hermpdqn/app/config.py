@@ -32,7 +32,7 @@ PARAM_NOISES = ("none", "gaussian", "ou")
 LOGGER_BACKENDS = ("wandb", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 DEVICES = ("cpu", "cuda")
-EVAL_NETWORKS = ("target", "online")
+EVAL_NETWORKS = ("target", "online", "average")
 COMPILE_MIN_UPDATES = 100_000
 """optim.compile_update=null compiles the update of runs planning at least this many gradient
 steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
@@ -266,10 +266,20 @@ class EvalConfig:
     Averaging smooths the late-training swings of the online networks; measured on the finished
     runs of benchmarks/RESULTS.md it raised the final success of every HER-MPDQN seed (direct
     0.792 -> 0.872, relay 0.852 -> 0.906, 7 seeds each). The final evaluation scores both (eval.json
-    ``by_networks``)."""
+    ``by_networks``). average: a Polyak average of the online weights at a rate of its own
+    (eval.average_tau), kept for evaluation only, so it does not change training."""
+    average_tau: float = 3e-4
+    """Rate per gradient step of the evaluation-only average (eval.networks=average): it spans
+    about 1/average_tau gradient steps (3e-4: ~3300 steps, 83 direct episodes)."""
 
     def __post_init__(self) -> None:
         _check_choice("eval.networks", self.networks, EVAL_NETWORKS)
+        _check(
+            0.0 < self.average_tau <= 1.0,
+            "eval.average_tau",
+            self.average_tau,
+            "must be in (0, 1]",
+        )
         _check(
             self.interval_episodes >= 0,
             "eval.interval_episodes",

@@ -42,7 +42,7 @@ from hermpdqn.app.checkpoint import (
     resolve_checkpoint,
     save_checkpoint,
 )
-from hermpdqn.app.config import EVAL_NETWORKS, ConfigError, TrainConfig, validate
+from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
@@ -237,7 +237,7 @@ class Trainer:
         self, episodes: int, *, trajectories: int = 0, networks: str | None = None
     ) -> dict[str, Any]:
         """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000),
-        acting with ``networks`` (online or target; default ``eval.networks``)."""
+        acting with ``networks`` (online, target or average; default ``eval.networks``)."""
         return evaluate_policy(
             self.agent.greedy_policy(networks or self.cfg.eval.networks),
             lambda n: factory.make_env(self.cfg, num_envs=n, training=False),
@@ -350,7 +350,8 @@ class Trainer:
         """``eval/*`` of ``eval.networks``, plus the success rate of both kinds of networks."""
         chosen = self.cfg.eval.networks
         record: dict[str, float] = {}
-        for networks in (chosen, *(n for n in EVAL_NETWORKS if n != chosen)):
+        others = [n for n in self.agent.available_networks if n != chosen]
+        for networks in (chosen, *others):
             ev = self.evaluate(self.cfg.eval.episodes, networks=networks)
             record[f"eval/success_rate_{networks}"] = ev["success_rate"]
             if networks == chosen:
@@ -364,7 +365,7 @@ class Trainer:
         chosen = self.cfg.eval.networks
         result = self.evaluate(episodes, trajectories=trajectories, networks=chosen)
         by_networks = {chosen: {k: v for k, v in result.items() if k != "trajectories"}}
-        for networks in EVAL_NETWORKS:
+        for networks in self.agent.available_networks:
             if networks != chosen:
                 by_networks[networks] = self.evaluate(episodes, networks=networks)
         return {**result, "networks": chosen, "by_networks": by_networks}

@@ -36,6 +36,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 from hermpdqn import keys
 from hermpdqn.modules.goal_features import GoalFeatures
 from hermpdqn.objectives._fused import FusedPDQNStep, fused_supported
+from hermpdqn.objectives.averaging import PolyakAverage
 
 
 def _tuple_key(name: str) -> tuple[str, ...]:
@@ -276,6 +277,8 @@ class PDQNUpdater:
             rounding; falls back to the eager step if compilation fails). Costs a first step
             of 10-60 s here and a recompile per new batch size; off by default here, on in the
             training app for long runs (``optim.compile_update``; see benchmarks/RESULTS.md).
+        average_tau: also keep a :class:`~hermpdqn.objectives.averaging.PolyakAverage` of the
+            online weights at this rate (:attr:`average`; read by evaluation only).
     """
 
     def __init__(
@@ -290,6 +293,7 @@ class PDQNUpdater:
         fused: bool = True,
         fast: bool = True,
         compile_step: bool = False,
+        average_tau: float | None = None,
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
@@ -340,6 +344,12 @@ class PDQNUpdater:
             )
             if compile_step:
                 self._fused.compile()
+        #: Polyak average of the online weights for evaluation only (None: not kept).
+        self.average: PolyakAverage | None = None
+        if average_tau is not None:
+            self.average = PolyakAverage(
+                loss.actor_network_params, loss.qvalue_network_params, average_tau
+            )
 
     @property
     def is_fast(self) -> bool:
@@ -353,6 +363,12 @@ class PDQNUpdater:
         ``target_value``, ``td_error`` and, where clipping is on, ``grad_norm_qvalue`` /
         ``grad_norm_actor`` (the norms before clipping).
         """
+        metrics = self._step(batch)
+        if self.average is not None:
+            self.average.update()
+        return metrics
+
+    def _step(self, batch: TensorDictBase) -> TensorDict:
         if self._fused is not None:
             return self._fused.step(batch)
         out = self.loss(batch)
