@@ -70,6 +70,7 @@ DISPLAY = {
     "hermpdqn-eq14": "HER-MPDQN, failed terminals from 0 (eq. 14 literally)",
     "hermpdqn-reach": "HER-MPDQN, GSM sub-goals reached by flying through (original rule)",
     "hermpdqn-lrdecay": "HER-MPDQN, learning rates annealed linearly to 10 %",
+    "hermpdqn-avg": "HER-MPDQN, scored with an evaluation-only average (τ = 3e-4)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
