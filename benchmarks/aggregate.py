@@ -299,32 +299,32 @@ def paired_difference_ci(
     return float(lo), float(hi)
 
 
-def _networks_table(runs: Sequence[Run]) -> str:
-    """Per group (paper budget): final success of the online networks and of their targets, on
-    the same runs."""
+def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "target") -> str:
+    """Per group (paper budget): final success of the ``base`` and the ``other`` networks
+    (online / target / average), on the same runs."""
     groups: dict[tuple[str, str], list[Run]] = {}
     for r in runs:
-        scored = r.score("online") is not None and r.score("target") is not None
+        scored = r.score(base) is not None and r.score(other) is not None
         if r.status == "done" and r.paper_budget and scored:
             groups.setdefault((r.env, r.label), []).append(r)
     lines = []
     for (env, label), members in sorted(groups.items()):
-        on = [r.score("online") for r in members]
-        tg = [r.score("target") for r in members]
-        diff = float(np.mean(tg) - np.mean(on))
-        ci = paired_difference_ci(tg, on) if len(members) > 1 else None
-        wins = sum(t > o for t, o in zip(tg, on, strict=True))
-        ties = sum(t == o for t, o in zip(tg, on, strict=True))
+        x = [r.score(base) for r in members]
+        y = [r.score(other) for r in members]
+        diff = float(np.mean(y) - np.mean(x))
+        ci = paired_difference_ci(y, x) if len(members) > 1 else None
+        wins = sum(b > a for b, a in zip(y, x, strict=True))
+        ties = sum(b == a for b, a in zip(y, x, strict=True))
         lines.append(
-            f"| {DISPLAY.get(label, label)} | {env} | {len(members)} | {np.mean(on):.3f} | "
-            f"{np.mean(tg):.3f} | {diff:+.3f} | "
+            f"| {DISPLAY.get(label, label)} | {env} | {len(members)} | {np.mean(x):.3f} | "
+            f"{np.mean(y):.3f} | {diff:+.3f} | "
             + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)")
             + f" | {wins} / {ties} / {len(members) - wins - ties} |"
         )
     if not lines:
-        return "(no run scored with both networks yet)"
+        return f"(no run scored with both the {base} and the {other} networks yet)"
     return (
-        "| algorithm | env | seeds | online | target | target - online | 95 % CI (paired "
+        f"| algorithm | env | seeds | {base} | {other} | {other} - {base} | 95 % CI (paired "
         "bootstrap) | seeds better / equal / worse |\n|---|---|---|---|---|---|---|---|\n"
         + "\n".join(lines)
     )
@@ -615,6 +615,12 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "by `benchmarks/reevaluate.py` (which checks that the online networks reproduce the "
         "stored evaluation exactly). The paper presumably scored the online networks.",
         _networks_table(runs),
+        "Runs that also kept the evaluation-only average of the online weights "
+        "(`eval.networks=average`, `hermpdqn/objectives/averaging.py`): it leaves training "
+        "untouched, so their online and target scores are the default runs' of the same seeds. "
+        "Its rate (τ = 3e-4 per step, ~3300 steps) was picked from a probe of τ in {3e-3, 1e-3, "
+        "3e-4, 1e-4} on seeds 0 and 1, two of the seven seeds below.",
+        _networks_table(runs, "target", "average"),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -269,6 +269,16 @@ def test_online_vs_target_table_and_legacy_runs(tmp_path: Path) -> None:
     assert "HER-PDQN" not in table
     rows = agg._group_rows(list(runs.values()), "direct", ("herpdqn",))
     assert "1 of 1 scored with the online networks" in rows[0]
+    # The target-vs-average table lists only runs that kept an average.
+    assert "no run scored with both the target and the average" in agg._networks_table(
+        list(runs.values()), "target", "average"
+    )
+    ev_path = runs_dir / "hermpdqn-direct-seed0" / "eval.json"
+    ev = json.loads(ev_path.read_text())
+    ev["by_networks"]["average"] = {**ev["by_networks"]["target"], "success_rate": 0.95}
+    ev_path.write_text(json.dumps(ev))
+    table = agg._networks_table(agg.load_runs(runs_dir), "target", "average")
+    assert "| HER-MPDQN | direct | 1 | 0.900 | 0.950 | +0.050 | (1 seed) | 1 / 0 / 0 |" in table
 
 
 def test_ordering_verdicts(tmp_path: Path) -> None:
