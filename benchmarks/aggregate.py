@@ -621,11 +621,12 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "Its rate (τ = 3e-4 per step, ~3300 steps) was picked from a probe of τ in {3e-3, 1e-3, "
         "3e-4, 1e-4} on seeds 0 and 1, two of the seven seeds below.",
         _networks_table(runs, "target", "average"),
-        "### Beyond the paper on the direct task: scoring an average, annealing the rates",
+        "### Beyond the paper: scoring an average, annealing the rates",
         "Each row at its own top-level score: HER-MPDQN (target networks), the same training "
         "scored with the evaluation-only average, and a run with both learning rates annealed "
         "linearly to 10 % (`optim.lr_schedule=linear`, target networks).",
         _table(runs, "direct", ("hermpdqn", "hermpdqn-avg", "hermpdqn-lrdecay"), paper=False),
+        "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg"), paper=False),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

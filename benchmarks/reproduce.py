@@ -76,7 +76,7 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # of the greedy policy.
     "hermpdqn-lrdecay": ("hermpdqn", ("optim.lr_schedule=linear",)),
     # Beyond the paper: scored with an evaluation-only Polyak average of the online weights
-    # (eval.average_tau = 3e-4 per step, ~83 direct episodes) instead of the target networks;
+    # (eval.average_tau = 3e-4 per step, ~83 direct / ~330 relay episodes) instead of the target networks;
     # training is bit for bit the default run's.
     "hermpdqn-avg": ("hermpdqn", ("eval.networks=average", "eval.average_tau=3e-4")),
 }
@@ -92,7 +92,8 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [(a, "relay") for a in ABLATION]
     grid += [("hermpdqn-eq14", e) for e in ("direct", "relay")]
     grid += [("hermpdqn-reach", "relay")]
-    grid += [("hermpdqn-lrdecay", "direct"), ("hermpdqn-avg", "direct")]
+    grid += [("hermpdqn-lrdecay", "direct")]
+    grid += [("hermpdqn-avg", e) for e in ("direct", "relay")]
     return grid
 
 

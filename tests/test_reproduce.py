@@ -27,8 +27,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 2) * 7 == 119
-    assert len({s.name for s in plan}) == 119
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3) * 7 == 126
+    assert len({s.name for s in plan}) == 126
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -36,7 +36,7 @@ def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     assert ("hermpdqn-nogsm", "direct") not in pairs
     assert ("hermpdqn-reach", "relay") in pairs and ("hermpdqn-reach", "direct") not in pairs
     assert ("hermpdqn-lrdecay", "direct") in pairs and ("hermpdqn-lrdecay", "relay") not in pairs
-    assert ("hermpdqn-avg", "direct") in pairs
+    assert ("hermpdqn-avg", "direct") in pairs and ("hermpdqn-avg", "relay") in pairs
     assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
     assert all(s.paper_budget for s in plan)
 
