@@ -71,7 +71,7 @@ def reevaluate_run(run_dir: Path) -> dict[str, Any]:
     from hermpdqn.app import factory
     from hermpdqn.app.agent import Agent
     from hermpdqn.app.checkpoint import load_checkpoint, save_checkpoint
-    from hermpdqn.app.config import EVAL_NETWORKS, TrainConfig, register_configs, validate
+    from hermpdqn.app.config import TrainConfig, register_configs, validate
     from hermpdqn.app.evaluation import evaluate_policy
 
     register_configs()
@@ -82,7 +82,7 @@ def reevaluate_run(run_dir: Path) -> dict[str, Any]:
     agent.load_state_dict(state["agent"])
     by_networks = {}
     with torch.inference_mode():
-        for networks in EVAL_NETWORKS:
+        for networks in agent.available_networks:
             by_networks[networks] = evaluate_policy(
                 agent.greedy_policy(networks),
                 lambda n: factory.make_env(cfg, num_envs=n, training=False),
