@@ -274,9 +274,13 @@ def bootstrap_difference_ci(
     rng = np.random.default_rng(seed)
     ix = rng.integers(0, x.size, (n_resamples, x.size))
     iy = rng.integers(0, y.size, (n_resamples, y.size))
-    diffs = x[ix].mean(1) - y[iy].mean(1)
+    return _percentile_interval(x[ix].mean(1) - y[iy].mean(1), confidence)
+
+
+def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    """The central ``confidence`` percentile interval of bootstrap statistics."""
     alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
 
 
@@ -293,10 +297,9 @@ def paired_difference_ci(
     if d.size == 0:
         raise ValueError("need at least one pair of scores")
     rng = np.random.default_rng(seed)
-    diffs = d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1)
-    alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(diffs, [alpha, 1.0 - alpha])
-    return float(lo), float(hi)
+    return _percentile_interval(
+        d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1), confidence
+    )
 
 
 def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "target") -> str:
