@@ -28,9 +28,14 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 from benchmarks._results import update_section
-from benchmarks.update_throughput import BATCH, SETUPS, make_batch, timeit_many
-from hermpdqn.modules import make_agent
-from hermpdqn.objectives import PDQNLoss, PDQNUpdater
+from benchmarks.update_throughput import (
+    BATCH,
+    SETUPS,
+    make_batch,
+    make_updater,
+    timeit,
+    timeit_many,
+)
 
 # Gradient steps of a full run at the paper's budgets when no finished run is at hand: direct
 # 2000 episodes x U = 40; relay at most 30 000 x 10 (U = ⌊0.1·(T − 1)⌋ + 1 for a T-step
@@ -122,28 +127,16 @@ def main() -> None:
 
     big = torch.randn(512, 512)
     big_out = torch.empty(512, 512)
-    (t_big,) = timeit_many([lambda: torch.mm(big, big, out=big_out)], max(n // 10, 5), repeats)
+    t_big = timeit(lambda: torch.mm(big, big, out=big_out), max(n // 10, 5), repeats)
     peak = 2 * 512**3 / t_big / 1e9
 
     rows = []
     for task, cfg in SETUPS.items():
         k = len(cfg["slots"])
         batch = make_batch(BATCH, cfg["obs_dim"], k)
-        updaters = {}
         variants = {"eager": {}, **({"compiled": {"compile_step": True}} if args.compile else {})}
-        for name, kw in variants.items():
-            torch.manual_seed(0)
-            agent = make_agent(
-                obs_dim=cfg["obs_dim"],
-                num_actions=k,
-                action_param_slots=cfg["slots"],
-                hidden_sizes=cfg["hidden"],
-                qnet_kind="multipass",
-            )
-            lr_a, lr_q = cfg["lr"]
-            updaters[name] = PDQNUpdater(
-                PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kw
-            )
+        updaters = {name: make_updater(task, **kw) for name, kw in variants.items()}
+        for name in updaters:
             updaters[name].step(batch)  # warm-up; compiles the compiled one
         recorder = GemmRecorder()
         with recorder:

@@ -68,6 +68,21 @@ def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[f
     return [statistics.median(ts) for ts in times]
 
 
+def make_updater(task: str, qnet_kind: str = "multipass", **kwargs: object) -> PDQNUpdater:
+    """A seeded ``PDQNUpdater`` over fresh networks of ``SETUPS[task]`` (``kwargs`` go to it)."""
+    cfg = SETUPS[task]
+    torch.manual_seed(0)
+    agent = make_agent(
+        obs_dim=cfg["obs_dim"],
+        num_actions=len(cfg["slots"]),
+        action_param_slots=cfg["slots"],
+        hidden_sizes=cfg["hidden"],
+        qnet_kind=qnet_kind,
+    )
+    lr_a, lr_q = cfg["lr"]
+    return PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
+
+
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
     def obs() -> dict[str, torch.Tensor]:
         return {
@@ -197,19 +212,7 @@ def main() -> None:
             variants = {"fast": {}, "autograd": {"fast": False}}
             if args.compile and kind == "multipass":
                 variants["compiled"] = {"compile_step": True}
-            updaters = {}
-            for name, kw in variants.items():
-                torch.manual_seed(0)
-                agent = make_agent(
-                    obs_dim=obs_dim,
-                    num_actions=k,
-                    action_param_slots=slots,
-                    hidden_sizes=hidden,
-                    qnet_kind=kind,
-                )
-                updaters[name] = PDQNUpdater(
-                    PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kw
-                )
+            updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
             t_compile = float("nan")
             if "compiled" in updaters:
                 t0 = time.perf_counter()
