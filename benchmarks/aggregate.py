@@ -32,7 +32,6 @@ import json
 import logging
 import math
 import shutil
-import signal
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -49,6 +48,7 @@ from benchmarks import _results  # noqa: E402
 from benchmarks.reproduce import (  # noqa: E402
     ALGO_VARIANTS,
     ENV_TASK,
+    INTERRUPTED_EXITS,
     PAPER_ALGOS,
     PAPER_EPISODES,
     PAPER_SEEDS,
@@ -87,13 +87,6 @@ PAPER: dict[tuple[str, str], tuple[float, float, float | None, float | None]] = 
 }
 CURVE_KEY = {"direct": "train/success_rate_10", "relay": "train/success_rate_100"}
 """Paper Figs. 5 and 6, left panels: success of the last 10 (direct) / 100 (relay) episodes."""
-INTERRUPTED_EXITS = {
-    128 + int(signal.SIGINT),
-    128 + int(signal.SIGTERM),
-    -int(signal.SIGINT),
-    -int(signal.SIGTERM),
-}
-"""Exit codes of a stopped run: hermpdqn.train's 128 + signal, or a child killed before its handler."""
 TOTAL_KEY = "train/success_rate_total"
 """Right panels: the success rate over the whole training so far."""
 
@@ -465,23 +458,73 @@ def _table(runs: Sequence[Run], env: str, labels: Sequence[str], paper: bool) ->
     return "\n".join([_HEAD, *ours, *(_paper_rows(ENV_TASK[env], labels) if paper else [])])
 
 
-def _paper_budget_scores(runs: Sequence[Run], env: str, label: str) -> list[float]:
+def _paper_budget_scores(
+    runs: Sequence[Run], env: str, label: str, networks: str | None = None
+) -> list[float]:
     """Final success rates of ``label``'s finished paper-budget runs on ``env`` (the group with
-    the most of them, should runs of several ``num_envs`` exist)."""
+    the most of them, should runs of several ``num_envs`` exist).
+
+    ``networks``: None for each run's top-level score (its ``eval.networks``), else that kind
+    of networks' score (runs not scored with it are left out).
+    """
     groups: dict[int | None, list[float]] = {}
     for r in runs:
         if r.env == env and r.label == label and r.status == "done" and r.paper_budget:
-            groups.setdefault(r.num_envs, []).append(r.eval["success_rate"])  # type: ignore[index]
+            x = r.eval["success_rate"] if networks is None else r.score(networks)  # type: ignore[index]
+            if x is not None:
+                groups.setdefault(r.num_envs, []).append(float(x))
     return max(groups.values(), key=len) if groups else []
 
 
-def _ordering(runs: Sequence[Run], task: str) -> str:
+POWER_Z = 1.959963984540054 + 0.8416212335729143
+"""z of a two-sided 5 % test plus z of 80 % power (normal approximation)."""
+
+
+POWER_MAX_SEEDS = 1000
+"""Beyond this many seeds a power estimate is reported as 'over' it (the difference is ~0)."""
+
+
+def seeds_for_power(a: Sequence[float], b: Sequence[float]) -> int | None:
+    """Seeds per group a two-sided 5 % test needs to detect ``mean(a) - mean(b)`` with 80 % power.
+
+    Normal approximation with the observed difference and sample variances:
+    n = (z_0.975 + z_0.8)^2 (s_a^2 + s_b^2) / d^2. None where the difference is 0.
+    """
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.size < 2 or y.size < 2:
+        raise ValueError(f"need 2+ scores per group, got {x.size} and {y.size}")
+    d = float(x.mean() - y.mean())
+    if d == 0.0:
+        return None
+    return max(2, math.ceil(POWER_Z**2 * (x.var(ddof=1) + y.var(ddof=1)) / d**2))
+
+
+def _difference_row(xa: Sequence[float], xb: Sequence[float]) -> tuple[str, str, str]:
+    """(our difference, its 95 % CI, verdict) of ``mean(xa) - mean(xb)``, bootstrap over seeds."""
+    if len(xa) < 2 or len(xb) < 2:
+        return "—", "—", f"needs 2+ seeds each (have {len(xa)}, {len(xb)})"
+    diff = float(np.mean(xa) - np.mean(xb))
+    lo, hi = bootstrap_difference_ci(xa, xb)
+    verdict = "holds" if lo > 0 else "reversed" if hi < 0 else "not resolved"
+    verdict += f" ({len(xa)} vs {len(xb)} seeds"
+    if verdict.startswith("not resolved"):
+        n = seeds_for_power(xa, xb)
+        if n is None or n > POWER_MAX_SEEDS:
+            verdict += f"; over {POWER_MAX_SEEDS} seeds each to resolve a difference this small"
+        else:
+            verdict += f"; ~{n} seeds each for 80 % power at this difference"
+    return f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]", verdict + ")"
+
+
+def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> str:
     """The paper's ordering of the four algorithms on ``task``, checked pair by pair.
 
     Pairs: each algorithm against the next one down the paper's table (on the relay task, where
     the paper's baselines all score 0, HER-MPDQN against each baseline). Verdict from the 95 %
     bootstrap interval of our difference of means: ``holds`` (above 0), ``reversed`` (below 0) or
-    ``not resolved`` (it spans 0 at this number of seeds).
+    ``not resolved`` (it spans 0 at this number of seeds; with the seeds a normal-approximation
+    power calculation says would resolve the observed difference). ``networks``: which score
+    (see :func:`_paper_budget_scores`).
     """
     labels = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
     if task == "relay":
@@ -491,20 +534,37 @@ def _ordering(runs: Sequence[Run], task: str) -> str:
         pairs = list(itertools.pairwise(ranked))
     lines = []
     for a, b in pairs:
-        xa, xb = _paper_budget_scores(runs, task, a), _paper_budget_scores(runs, task, b)
+        xa = _paper_budget_scores(runs, task, a, networks)
+        xb = _paper_budget_scores(runs, task, b, networks)
         paper = PAPER[(task, a)][0] - PAPER[(task, b)][0]
-        if len(xa) < 2 or len(xb) < 2:
-            ours, ci, verdict = "—", "—", f"needs 2+ seeds each (have {len(xa)}, {len(xb)})"
-        else:
-            diff = float(np.mean(xa) - np.mean(xb))
-            lo, hi = bootstrap_difference_ci(xa, xb)
-            ours, ci = f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]"
-            verdict = "holds" if lo > 0 else "reversed" if hi < 0 else "not resolved"
-            verdict += f" ({len(xa)} vs {len(xb)} seeds)"
+        ours, ci, verdict = _difference_row(xa, xb)
         lines.append(f"| {DISPLAY[a]} > {DISPLAY[b]} | {paper:+.3f} | {ours} | {ci} | {verdict} |")
     return (
         "| paper's ordering | paper's difference | our difference | 95 % CI (bootstrap over seeds) "
         "| verdict |\n|---|---|---|---|---|\n" + "\n".join(lines)
+    )
+
+
+ABLATION_EFFECTS = (
+    ("goal switching, multi-pass", "hermpdqn", "hermpdqn-nogsm"),
+    ("goal switching, single pass", "herpdqn-gsm", "herpdqn"),
+    ("multi-pass, with goal switching", "hermpdqn", "herpdqn-gsm"),
+    ("multi-pass, without goal switching", "hermpdqn-nogsm", "herpdqn"),
+)
+"""The relay ablation's four effects: (what, with it, without it)."""
+
+
+def _effects(runs: Sequence[Run], env: str = "relay") -> str:
+    """Each ablation effect as a difference of mean success with its bootstrap interval."""
+    lines = []
+    for what, a, b in ABLATION_EFFECTS:
+        ours, ci, verdict = _difference_row(
+            _paper_budget_scores(runs, env, a), _paper_budget_scores(runs, env, b)
+        )
+        lines.append(f"| {what} | {DISPLAY[a]} - {DISPLAY[b]} | {ours} | {ci} | {verdict} |")
+    return (
+        "| effect of | comparison | difference | 95 % CI (bootstrap over seeds) | verdict |\n"
+        "|---|---|---|---|---|\n" + "\n".join(lines)
     )
 
 
@@ -587,6 +647,9 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "resolved (spans 0).",
         "Direct:\n\n" + _ordering(runs, "direct"),
         "Relay:\n\n" + _ordering(runs, "relay"),
+        "The same comparison scored with the online networks (the paper presumably scored "
+        "those; the tables above use the target networks):",
+        "Direct, online networks:\n\n" + _ordering(runs, "direct", "online"),
         "### Original-code presets (the authors' code's dynamics, 200-step evaluation horizon)",
         "For comparison, not produced here: the authors' code, run unchanged on this machine "
         "(issue 6), evaluated 0.860 (seed 0) and 0.895 (seed 1) on the direct task.",
@@ -594,6 +657,9 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "`relay_original`:\n\n" + _table(runs, "relay_original", ("hermpdqn",), paper=False),
         "### Relay ablation: multi-pass vs single pass, with and without goal switching",
         _table(runs, "relay", ablation, paper=False),
+        "Each effect as a difference of mean success rates (holds: the 95 % interval of the "
+        "bootstrap over seeds lies above 0):",
+        _effects(runs),
         "### Failed terminals: bootstrapped from -1/(1-γ) (default) or from 0 (eq. 14 literally)",
         "Under the paper's sparse reward, leaving the arena ends an episode with a higher return "
         "than trying for the goal; bootstrapped from 0 (`loss.absorbing_failure=false`), "

@@ -81,6 +81,13 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "hermpdqn-avg": ("hermpdqn", ("eval.networks=average", "eval.average_tau=3e-4")),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
+INTERRUPTED_EXITS = {
+    128 + int(signal.SIGINT),
+    128 + int(signal.SIGTERM),
+    -int(signal.SIGINT),
+    -int(signal.SIGTERM),
+}
+"""Exit codes of a stopped run: hermpdqn.train's 128 + signal, or a child killed before its handler."""
 PAPER_ALGOS = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
 ABLATION = ("hermpdqn-nogsm", "herpdqn-gsm")
 
@@ -295,7 +302,15 @@ def run_plan(plan: Sequence[RunSpec], runs_dir: Path, jobs: int) -> dict[str, in
                 wall = time.monotonic() - job.started
                 _record(job.run_dir, job.spec, exit=code, last_process_wall_s=round(wall, 3))
                 minutes = wall / 60
-                verdict = "ok" if code == 0 else f"FAILED (exit code {code})"
+                # A child stopped by a signal from outside (a session ending, a kill of its
+                # process group) checkpointed: it resumes, so it is not reported as failed.
+                verdict = (
+                    "ok"
+                    if code == 0
+                    else f"stopped (exit code {code}); re-run to resume"
+                    if code in INTERRUPTED_EXITS
+                    else f"FAILED (exit code {code})"
+                )
                 print(
                     f"[{verdict}] {job.spec.name} after {minutes:.1f} min; log: {job.run_dir / 'stdout.log'}",
                     flush=True,
@@ -383,8 +398,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         exits = run_plan(plan, runs_dir, args.jobs)
     except KeyboardInterrupt:
         return 130
-    failed = {n: c for n, c in exits.items() if c != 0}
-    print(f"{len(exits) - len(failed)} run(s) finished, {len(failed)} failed")
+    stopped = {n: c for n, c in exits.items() if c in INTERRUPTED_EXITS}
+    failed = {n: c for n, c in exits.items() if c != 0 and n not in stopped}
+    print(
+        f"{len(exits) - len(failed) - len(stopped)} run(s) finished, {len(stopped)} stopped "
+        f"(re-run to resume), {len(failed)} failed"
+    )
     for name, code in failed.items():
         print(f"  FAILED {name}: exit code {code}; see {runs_dir / name / 'stdout.log'}")
     agg_args = ["--runs-dir", str(runs_dir)]
@@ -399,7 +418,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # for runs of today's code, which write both themselves).
         reevaluate.main(["--runs-dir", str(runs_dir)])
         aggregate.main(agg_args)
-    return 1 if failed else 0
+    return 1 if failed or stopped else 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,8 @@ import os
 import signal
 import sys
 import textwrap
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -108,8 +110,9 @@ FAKE_TRAIN = textwrap.dedent(
         sys.exit(128 + signum)
     signal.signal(signal.SIGTERM, on_term)
     open(os.path.join(run_dir, "started"), "w").write(str(time.time()))
+    open(os.path.join(run_dir, "pid"), "w").write(str(os.getpid()))
     print("training", seed, flush=True)
-    if mode == "hang":
+    if mode == "hang" or (mode == "hang0" and seed == 0):
         time.sleep(60)
     time.sleep(1.0)
     open(os.path.join(run_dir, "ended"), "w").write(str(time.time()))
@@ -195,6 +198,40 @@ def test_interrupt_forwards_sigterm_to_children(
         rec = json.loads((runs / name / "reproduce.json").read_text())
         assert rec["exits"] == [128 + int(signal.SIGTERM)]
     assert not (runs / "pdqn-direct-seed40").exists()  # never started
+
+
+def test_child_stopped_from_outside_is_reported_stopped_not_failed(
+    tmp_path: Path, fake_train, capsys
+) -> None:
+    """A run killed by SIGTERM from outside (a session ending) checkpointed and resumes: it is
+    reported as stopped, the plan goes on, and main() does not call it a failure."""
+    fake_train("hang0")
+    runs = tmp_path / "runs"
+    pid_file = runs / "pdqn-direct-seed0" / "pid"
+
+    def stop_first_child() -> None:
+        for _ in range(200):
+            if pid_file.is_file() and pid_file.read_text():
+                os.kill(int(pid_file.read_text()), signal.SIGTERM)
+                return
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=stop_first_child)
+    killer.start()
+    code = rep.main(
+        ["--envs", "direct", "--algos", "pdqn", "--seeds", "0", "20", "--jobs", "1",
+         "--runs-dir", str(runs), "--no-aggregate"]
+    )  # fmt: skip
+    killer.join()
+    out = capsys.readouterr().out
+    assert (
+        f"[stopped (exit code {128 + int(signal.SIGTERM)}); re-run to resume] pdqn-direct-seed0"
+        in out
+    )
+    assert "[ok] pdqn-direct-seed20" in out
+    assert "1 run(s) finished, 1 stopped (re-run to resume), 0 failed" in out
+    assert "FAILED" not in out and code == 1  # not all done yet
+    assert (runs / "pdqn-direct-seed0" / "checkpointed").is_file()
 
 
 # ---------------------------------------------------------------------------------- statistics
@@ -304,6 +341,49 @@ def test_ordering_verdicts(tmp_path: Path) -> None:
     assert "| MP-DQN > P-DQN | +0.107 | -0.470 |" in direct and "reversed" in direct
     relay = agg._ordering(runs, "relay")
     assert relay.count("needs 2+ seeds each (have 1, 0)") == 3
+
+
+def test_seeds_for_power_hand_case() -> None:
+    # d = 0.2, s_a^2 = s_b^2 = 0.02: n = (1.960 + 0.842)^2 * 0.04 / 0.04 = 7.85 -> 8 seeds each.
+    assert agg.seeds_for_power([0.6, 0.8], [0.4, 0.6]) == 8
+    # Halving the difference quadruples the seeds (31.4 -> 32).
+    assert agg.seeds_for_power([0.6, 0.8], [0.5, 0.7]) == 32
+    assert agg.seeds_for_power([0.5, 0.7], [0.5, 0.7]) is None
+    with pytest.raises(ValueError, match="2\\+ scores"):
+        agg.seeds_for_power([0.5], [0.5, 0.7])
+
+
+def test_ordering_with_online_networks_and_ablation_effects(tmp_path: Path) -> None:
+    """The ordering can be read off the online networks' scores; the ablation's four effects
+    are differences of group means with a verdict, a too-small group is said."""
+    runs_dir = tmp_path / "runs"
+    for label, target, online in (
+        ("hermpdqn", (0.90, 0.92, 0.94), (0.30, 0.32, 0.34)),
+        ("herpdqn", (0.50, 0.52, 0.54), (0.60, 0.62, 0.64)),
+    ):
+        for seed, t, o in zip((0, 1, 20), target, online, strict=True):
+            _fake_run(runs_dir, label, "direct", seed, success=t, online=o)
+    for label, values in (
+        ("hermpdqn", (0.90, 0.92, 0.94)),
+        ("hermpdqn-nogsm", (0.00, 0.01, 0.02)),
+        ("herpdqn-gsm", (0.80, 0.95, 0.90)),
+    ):
+        for seed, sr in zip((0, 1, 20), values, strict=True):
+            _fake_run(runs_dir, label, "relay", seed, success=sr)
+    runs = agg.load_runs(runs_dir)
+    assert "| HER-MPDQN > HER-PDQN | +0.085 | +0.400 |" in agg._ordering(runs, "direct")
+    online = agg._ordering(runs, "direct", "online")
+    assert "| HER-MPDQN > HER-PDQN | +0.085 | -0.300 |" in online and "reversed" in online
+    effects = agg._effects(runs)
+    assert "| goal switching, multi-pass | HER-MPDQN - HER-MPDQN, no goal switching | +0.910 |" in (
+        effects
+    )
+    assert "holds (3 vs 3 seeds)" in effects
+    row = next(x for x in effects.splitlines() if x.startswith("| multi-pass, with goal"))
+    assert "| +0.037 |" in row and "not resolved (3 vs 3 seeds; ~" in row
+    assert "needs 2+ seeds each (have 3, 0)" in effects  # HER-PDQN has no relay runs
+    # A difference of ~0 is not given an absurd seed count.
+    assert "over 1000 seeds each" in agg._difference_row([0.5, 0.7], [0.5, 0.7001])[2]
 
 
 def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
