@@ -686,7 +686,9 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         _networks_table(runs),
         "Runs that also kept the evaluation-only average of the online weights "
         "(`eval.networks=average`, `hermpdqn/objectives/averaging.py`): it leaves training "
-        "untouched, so their online and target scores are the default runs' of the same seeds. "
+        "untouched, so a run of the same code and seed trains as the default run does (the "
+        "direct runs here match the default runs' online and target scores exactly); the relay "
+        "default seeds 0 and 1 were trained by older code, so their scores differ from these. "
         "Its rate (τ = 3e-4 per step, ~3300 steps) was picked from a probe of τ in {3e-3, 1e-3, "
         "3e-4, 1e-4} on seeds 0 and 1, two of the seven seeds below.",
         _networks_table(runs, "target", "average"),

@@ -376,3 +376,19 @@ def test_failure_value_bootstraps_failed_terminals_only() -> None:
     a, c = fused.step(b.clone()), slow.step(b.clone())
     torch.testing.assert_close(a["target_value"], c["target_value"])
     torch.testing.assert_close(a["loss_qvalue"], c["loss_qvalue"], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_fused_step_is_deterministic():
+    """Same seed, same batches: two compiled updaters end bit for bit equal (the relay runs
+    compile their update, and a seed must give the same numbers on CPU)."""
+    states = []
+    for _ in range(2):
+        fast, _ref = _updater_pair("multipass", RELAY)
+        fast._fused.compile()
+        for i in range(10):
+            fast.step(_batch(32, 5, 3, seed=i % 4))
+        states.append(fast.loss.state_dict())
+    assert states[0].keys() == states[1].keys()
+    for key, value in states[0].items():
+        assert torch.equal(value, states[1][key]), key
