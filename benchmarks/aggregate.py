@@ -326,6 +326,31 @@ def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "tar
     )
 
 
+def _same_training_text(runs: Sequence[Run], label: str, base: str) -> str:
+    """Per env: how many of ``label``'s finished runs score exactly as ``base``'s run of the same
+    seed with the online and the target networks (i.e. trained identically), and which do not."""
+    by_key = {(r.label, r.env, r.seed, r.num_envs): r for r in runs if r.status == "done"}
+    parts = []
+    for env in sorted({r.env for r in runs if r.label == label and r.status == "done"}):
+        same, differ = 0, []
+        for r in sorted(runs, key=lambda r: r.seed):
+            if r.label != label or r.env != env or r.status != "done":
+                continue
+            b = by_key.get((base, env, r.seed, r.num_envs))
+            if b is None:
+                continue
+            scores = [(x.score("online"), x.score("target")) for x in (r, b)]
+            if None not in scores[0] and scores[0] == scores[1]:
+                same += 1
+            else:
+                commits = "/".join(",".join(x.commits) or "unrecorded" for x in (r, b))
+                differ.append(f"seed {r.seed} (code {commits})")
+        if same or differ:
+            text = f"{env}: {same} of {same + len(differ)} seeds score exactly as the default runs"
+            parts.append(text + (f"; not {', '.join(differ)}" if differ else ""))
+    return "; ".join(parts) or "no pairs of runs to compare yet"
+
+
 def _mean_std(x: Sequence[float]) -> tuple[float, float]:
     """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
     a = np.asarray(x, dtype=np.float64)
@@ -686,9 +711,8 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         _networks_table(runs),
         "Runs that also kept the evaluation-only average of the online weights "
         "(`eval.networks=average`, `hermpdqn/objectives/averaging.py`): it leaves training "
-        "untouched, so a run of the same code and seed trains as the default run does (the "
-        "direct runs here match the default runs' online and target scores exactly); the relay "
-        "default seeds 0 and 1 were trained by older code, so their scores differ from these. "
+        "untouched, so a run of the same code and seed trains as the default run does "
+        f"({_same_training_text(runs, 'hermpdqn-avg', 'hermpdqn')}). "
         "Its rate (τ = 3e-4 per step, ~3300 steps) was picked from a probe of τ in {3e-3, 1e-3, "
         "3e-4, 1e-4} on seeds 0 and 1, two of the seven seeds below.",
         _networks_table(runs, "target", "average"),

@@ -386,6 +386,19 @@ def test_ordering_with_online_networks_and_ablation_effects(tmp_path: Path) -> N
     assert "over 1000 seeds each" in agg._difference_row([0.5, 0.7], [0.5, 0.7001])[2]
 
 
+def test_same_training_text_pairs_average_runs_with_default_runs(tmp_path: Path) -> None:
+    runs_dir = tmp_path / "runs"
+    for seed, (t, o) in zip((0, 1), ((0.9, 0.8), (0.7, 0.6)), strict=True):
+        _fake_run(runs_dir, "hermpdqn", "direct", seed, success=t, online=o)
+    _fake_run(runs_dir, "hermpdqn-avg", "direct", 0, success=0.9, online=0.8)  # same training
+    _fake_run(runs_dir, "hermpdqn-avg", "direct", 1, success=0.75, online=0.6)  # other training
+    text = agg._same_training_text(agg.load_runs(runs_dir), "hermpdqn-avg", "hermpdqn")
+    assert text.startswith("direct: 1 of 2 seeds score exactly as the default runs; not seed 1")
+    assert (
+        agg._same_training_text([], "hermpdqn-avg", "hermpdqn") == "no pairs of runs to compare yet"
+    )
+
+
 def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
     lines = [
         {"episode": 10, "train/success_rate_10": 0.1},
