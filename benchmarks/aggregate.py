@@ -71,6 +71,7 @@ DISPLAY = {
     "hermpdqn-reach": "HER-MPDQN, GSM sub-goals reached by flying through (original rule)",
     "hermpdqn-lrdecay": "HER-MPDQN, learning rates annealed linearly to 10 %",
     "hermpdqn-avg": "HER-MPDQN, scored with an evaluation-only average (τ = 3e-4)",
+    "hermpdqn-lrq1e-3": "HER-MPDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -716,11 +717,18 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "Its rate (τ = 3e-4 per step, ~3300 steps) was picked from a probe of τ in {3e-3, 1e-3, "
         "3e-4, 1e-4} on seeds 0 and 1, two of the seven seeds below.",
         _networks_table(runs, "target", "average"),
-        "### Beyond the paper: scoring an average, annealing the rates",
+        "### Beyond the paper: scoring an average, annealing the rates, a lower Q learning rate",
         "Each row at its own top-level score: HER-MPDQN (target networks), the same training "
-        "scored with the evaluation-only average, and a run with both learning rates annealed "
-        "linearly to 10 % (`optim.lr_schedule=linear`, target networks).",
-        _table(runs, "direct", ("hermpdqn", "hermpdqn-avg", "hermpdqn-lrdecay"), paper=False),
+        "scored with the evaluation-only average, a run with both learning rates annealed "
+        "linearly to 10 % (`optim.lr_schedule=linear`, target networks), and a run with the "
+        "direct task's Q-network learning rate at 1e-3 instead of the paper's 1e-2 "
+        "(`optim.lr_qvalue=1e-3`, the relay task's rate; target networks).",
+        _table(
+            runs,
+            "direct",
+            ("hermpdqn", "hermpdqn-avg", "hermpdqn-lrdecay", "hermpdqn-lrq1e-3"),
+            paper=False,
+        ),
         "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg"), paper=False),
     ]
     agg = _aggregate_iqm(runs)

@@ -79,6 +79,10 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # (eval.average_tau = 3e-4 per step, ~83 direct / ~330 relay episodes) instead of the target networks;
     # training is bit for bit the default run's.
     "hermpdqn-avg": ("hermpdqn", ("eval.networks=average", "eval.average_tau=3e-4")),
+    # Beyond the paper: the direct task's Q-network learning rate at 1e-3 (the paper's and the
+    # authors' code's 1e-2 makes the greedy policy swing late in training; 1e-3 is the relay
+    # task's rate). A probe on seeds 0 and 20 scored 0.931 / 0.964 against 0.674 / 0.867.
+    "hermpdqn-lrq1e-3": ("hermpdqn", ("optim.lr_qvalue=1e-3",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
 INTERRUPTED_EXITS = {
@@ -101,6 +105,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-reach", "relay")]
     grid += [("hermpdqn-lrdecay", "direct")]
     grid += [("hermpdqn-avg", e) for e in ("direct", "relay")]
+    grid += [("hermpdqn-lrq1e-3", "direct")]
     return grid
 
 

@@ -29,8 +29,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3) * 7 == 126
-    assert len({s.name for s in plan}) == 126
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 1) * 7 == 133
+    assert len({s.name for s in plan}) == 133
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -39,6 +39,9 @@ def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     assert ("hermpdqn-reach", "relay") in pairs and ("hermpdqn-reach", "direct") not in pairs
     assert ("hermpdqn-lrdecay", "direct") in pairs and ("hermpdqn-lrdecay", "relay") not in pairs
     assert ("hermpdqn-avg", "direct") in pairs and ("hermpdqn-avg", "relay") in pairs
+    assert ("hermpdqn-lrq1e-3", "direct") in pairs and ("hermpdqn-lrq1e-3", "relay") not in pairs
+    lrq = next(s for s in plan if s.label == "hermpdqn-lrq1e-3")
+    assert "optim.lr_qvalue=1e-3" in lrq.overrides(Path("r")) and lrq.algo == "hermpdqn"
     assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
     assert all(s.paper_budget for s in plan)
 
