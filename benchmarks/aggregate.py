@@ -72,6 +72,7 @@ DISPLAY = {
     "hermpdqn-lrdecay": "HER-MPDQN, learning rates annealed linearly to 10 %",
     "hermpdqn-avg": "HER-MPDQN, scored with an evaluation-only average (τ = 3e-4)",
     "hermpdqn-lrq1e-3": "HER-MPDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
+    "herpdqn-lrq1e-3": "HER-PDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -571,6 +572,14 @@ def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> st
     )
 
 
+def _pair_line(runs: Sequence[Run], env: str, a: str, b: str) -> str:
+    """One sentence: ``mean(a) - mean(b)`` on ``env`` with its bootstrap interval and verdict."""
+    ours, ci, verdict = _difference_row(
+        _paper_budget_scores(runs, env, a), _paper_budget_scores(runs, env, b)
+    )
+    return f"{DISPLAY[a]} - {DISPLAY[b]}: {ours} {ci}: {verdict}."
+
+
 ABLATION_EFFECTS = (
     ("goal switching, multi-pass", "hermpdqn", "hermpdqn-nogsm"),
     ("goal switching, single pass", "herpdqn-gsm", "herpdqn"),
@@ -730,6 +739,11 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
             paper=False,
         ),
         "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg"), paper=False),
+        "### Multi-pass vs single pass at the lower Q learning rate (direct)",
+        "The paper's first ordering (HER-MPDQN > HER-PDQN) with both algorithms at "
+        "`optim.lr_qvalue=1e-3`, so that the comparison does not hang on one learning rate.",
+        _table(runs, "direct", ("hermpdqn-lrq1e-3", "herpdqn-lrq1e-3"), paper=False),
+        _pair_line(runs, "direct", "hermpdqn-lrq1e-3", "herpdqn-lrq1e-3"),
     ]
     agg = _aggregate_iqm(runs)
     if agg:
