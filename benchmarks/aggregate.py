@@ -73,6 +73,8 @@ DISPLAY = {
     "hermpdqn-avg": "HER-MPDQN, scored with an evaluation-only average (τ = 3e-4)",
     "hermpdqn-lrq1e-3": "HER-MPDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "herpdqn-lrq1e-3": "HER-PDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
+    "mpdqn-lrq1e-3": "MP-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
+    "pdqn-lrq1e-3": "P-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -543,7 +545,9 @@ def _difference_row(xa: Sequence[float], xb: Sequence[float]) -> tuple[str, str,
     return f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]", verdict + ")"
 
 
-def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> str:
+def _ordering(
+    runs: Sequence[Run], task: str, networks: str | None = None, variant: str = ""
+) -> str:
     """The paper's ordering of the four algorithms on ``task``, checked pair by pair.
 
     Pairs: each algorithm against the next one down the paper's table (on the relay task, where
@@ -551,7 +555,8 @@ def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> st
     bootstrap interval of our difference of means: ``holds`` (above 0), ``reversed`` (below 0) or
     ``not resolved`` (it spans 0 at this number of seeds; with the seeds a normal-approximation
     power calculation says would resolve the observed difference). ``networks``: which score
-    (see :func:`_paper_budget_scores`).
+    (see :func:`_paper_budget_scores`). ``variant``: a label suffix (``"-lrq1e-3"``: the four
+    algorithms' runs of that variant; the paper's difference is still the paper's).
     """
     labels = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
     if task == "relay":
@@ -561,8 +566,8 @@ def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> st
         pairs = list(itertools.pairwise(ranked))
     lines = []
     for a, b in pairs:
-        xa = _paper_budget_scores(runs, task, a, networks)
-        xb = _paper_budget_scores(runs, task, b, networks)
+        xa = _paper_budget_scores(runs, task, a + variant, networks)
+        xb = _paper_budget_scores(runs, task, b + variant, networks)
         paper = PAPER[(task, a)][0] - PAPER[(task, b)][0]
         ours, ci, verdict = _difference_row(xa, xb)
         lines.append(f"| {DISPLAY[a]} > {DISPLAY[b]} | {paper:+.3f} | {ours} | {ci} | {verdict} |")
@@ -570,14 +575,6 @@ def _ordering(runs: Sequence[Run], task: str, networks: str | None = None) -> st
         "| paper's ordering | paper's difference | our difference | 95 % CI (bootstrap over seeds) "
         "| verdict |\n|---|---|---|---|---|\n" + "\n".join(lines)
     )
-
-
-def _pair_line(runs: Sequence[Run], env: str, a: str, b: str) -> str:
-    """One sentence: ``mean(a) - mean(b)`` on ``env`` with its bootstrap interval and verdict."""
-    ours, ci, verdict = _difference_row(
-        _paper_budget_scores(runs, env, a), _paper_budget_scores(runs, env, b)
-    )
-    return f"{DISPLAY[a]} - {DISPLAY[b]}: {ours} {ci}: {verdict}."
 
 
 ABLATION_EFFECTS = (
@@ -739,11 +736,12 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
             paper=False,
         ),
         "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg"), paper=False),
-        "### Multi-pass vs single pass at the lower Q learning rate (direct)",
-        "The paper's first ordering (HER-MPDQN > HER-PDQN) with both algorithms at "
-        "`optim.lr_qvalue=1e-3`, so that the comparison does not hang on one learning rate.",
-        _table(runs, "direct", ("hermpdqn-lrq1e-3", "herpdqn-lrq1e-3"), paper=False),
-        _pair_line(runs, "direct", "hermpdqn-lrq1e-3", "herpdqn-lrq1e-3"),
+        "### The paper's ordering at the lower Q learning rate (direct)",
+        "The four algorithms with `optim.lr_qvalue=1e-3` instead of the paper's 1e-2 (all else "
+        "the paper's), so that the comparison does not hang on one learning rate; target "
+        "networks, verdicts as above.",
+        _table(runs, "direct", tuple(f"{a}-lrq1e-3" for a in paper_labels), paper=False),
+        _ordering(runs, "direct", variant="-lrq1e-3"),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

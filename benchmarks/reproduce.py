@@ -83,8 +83,8 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # authors' code's 1e-2 makes the greedy policy swing late in training; 1e-3 is the relay
     # task's rate). A probe on seeds 0 and 20 scored 0.931 / 0.964 against 0.674 / 0.867.
     "hermpdqn-lrq1e-3": ("hermpdqn", ("optim.lr_qvalue=1e-3",)),
-    # The same rate for the single-pass HER-PDQN: is multi-pass still ahead once both are tuned?
-    "herpdqn-lrq1e-3": ("herpdqn", ("optim.lr_qvalue=1e-3",)),
+    # The same rate for the three baselines: does the paper's ordering hold once all are tuned?
+    **{f"{a}-lrq1e-3": (a, ("optim.lr_qvalue=1e-3",)) for a in ("herpdqn", "mpdqn", "pdqn")},
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
 INTERRUPTED_EXITS = {
@@ -107,7 +107,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-reach", "relay")]
     grid += [("hermpdqn-lrdecay", "direct")]
     grid += [("hermpdqn-avg", e) for e in ("direct", "relay")]
-    grid += [(a, "direct") for a in ("hermpdqn-lrq1e-3", "herpdqn-lrq1e-3")]
+    grid += [(f"{a}-lrq1e-3", "direct") for a in PAPER_ALGOS]
     return grid
 
 

@@ -29,8 +29,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 2) * 7 == 140
-    assert len({s.name for s in plan}) == 140
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4) * 7 == 154
+    assert len({s.name for s in plan}) == 154
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -40,7 +40,7 @@ def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     assert ("hermpdqn-lrdecay", "direct") in pairs and ("hermpdqn-lrdecay", "relay") not in pairs
     assert ("hermpdqn-avg", "direct") in pairs and ("hermpdqn-avg", "relay") in pairs
     assert ("hermpdqn-lrq1e-3", "direct") in pairs and ("hermpdqn-lrq1e-3", "relay") not in pairs
-    assert ("herpdqn-lrq1e-3", "direct") in pairs
+    assert {(f"{a}-lrq1e-3", "direct") for a in rep.PAPER_ALGOS} <= pairs
     lrq = next(s for s in plan if s.label == "hermpdqn-lrq1e-3")
     assert "optim.lr_qvalue=1e-3" in lrq.overrides(Path("r")) and lrq.algo == "hermpdqn"
     assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
@@ -386,8 +386,16 @@ def test_ordering_with_online_networks_and_ablation_effects(tmp_path: Path) -> N
     row = next(x for x in effects.splitlines() if x.startswith("| multi-pass, with goal"))
     assert "| +0.037 |" in row and "not resolved (3 vs 3 seeds; ~" in row
     assert "needs 2+ seeds each (have 3, 0)" in effects  # HER-PDQN has no relay runs
-    line = agg._pair_line(runs, "direct", "hermpdqn", "herpdqn")
-    assert line.startswith("HER-MPDQN - HER-PDQN: +0.400 [") and "holds (3 vs 3 seeds)" in line
+    # The same ordering over a variant's runs (label suffix), here only two of the four.
+    for label, values in (
+        ("hermpdqn-lrq1e-3", (0.95, 0.96, 0.97)),
+        ("herpdqn-lrq1e-3", (0.9,) * 3),
+    ):
+        for seed, sr in zip((0, 1, 20), values, strict=True):
+            _fake_run(runs_dir, label, "direct", seed, success=sr)
+    lrq = agg._ordering(agg.load_runs(runs_dir), "direct", variant="-lrq1e-3")
+    assert "| HER-MPDQN > HER-PDQN | +0.085 | +0.060 |" in lrq and "holds (3 vs 3 seeds)" in lrq
+    assert "needs 2+ seeds each (have 3, 0)" in lrq and "needs 2+ seeds each (have 0, 0)" in lrq
     # A difference of ~0 is not given an absurd seed count.
     assert "over 1000 seeds each" in agg._difference_row([0.5, 0.7], [0.5, 0.7001])[2]
 
