@@ -37,6 +37,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from statistics import NormalDist
 from typing import Any
 
 import numpy as np
@@ -505,10 +506,8 @@ def _paper_budget_scores(
     return max(groups.values(), key=len) if groups else []
 
 
-POWER_Z = 1.959963984540054 + 0.8416212335729143
+POWER_Z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
 """z of a two-sided 5 % test plus z of 80 % power (normal approximation)."""
-
-
 POWER_MAX_SEEDS = 1000
 """Beyond this many seeds a power estimate is reported as 'over' it (the difference is ~0)."""
 
@@ -534,15 +533,18 @@ def _difference_row(xa: Sequence[float], xb: Sequence[float]) -> tuple[str, str,
         return "—", "—", f"needs 2+ seeds each (have {len(xa)}, {len(xb)})"
     diff = float(np.mean(xa) - np.mean(xb))
     lo, hi = bootstrap_difference_ci(xa, xb)
-    verdict = "holds" if lo > 0 else "reversed" if hi < 0 else "not resolved"
-    verdict += f" ({len(xa)} vs {len(xb)} seeds"
-    if verdict.startswith("not resolved"):
+    seeds = f"{len(xa)} vs {len(xb)} seeds"
+    if lo > 0 or hi < 0:
+        verdict = f"{'holds' if lo > 0 else 'reversed'} ({seeds})"
+    else:
         n = seeds_for_power(xa, xb)
-        if n is None or n > POWER_MAX_SEEDS:
-            verdict += f"; over {POWER_MAX_SEEDS} seeds each to resolve a difference this small"
-        else:
-            verdict += f"; ~{n} seeds each for 80 % power at this difference"
-    return f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]", verdict + ")"
+        power = (
+            f"over {POWER_MAX_SEEDS} seeds each to resolve a difference this small"
+            if n is None or n > POWER_MAX_SEEDS
+            else f"~{n} seeds each for 80 % power at this difference"
+        )
+        verdict = f"not resolved ({seeds}; {power})"
+    return f"{diff:+.3f}", f"[{lo:+.3f}, {hi:+.3f}]", verdict
 
 
 def _ordering(

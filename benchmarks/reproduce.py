@@ -79,14 +79,17 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # (eval.average_tau = 3e-4 per step, ~83 direct / ~330 relay episodes) instead of the target networks;
     # training is bit for bit the default run's.
     "hermpdqn-avg": ("hermpdqn", ("eval.networks=average", "eval.average_tau=3e-4")),
-    # Beyond the paper: the direct task's Q-network learning rate at 1e-3 (the paper's and the
-    # authors' code's 1e-2 makes the greedy policy swing late in training; 1e-3 is the relay
-    # task's rate). A probe on seeds 0 and 20 scored 0.931 / 0.964 against 0.674 / 0.867.
-    "hermpdqn-lrq1e-3": ("hermpdqn", ("optim.lr_qvalue=1e-3",)),
-    # The same rate for the three baselines: does the paper's ordering hold once all are tuned?
-    **{f"{a}-lrq1e-3": (a, ("optim.lr_qvalue=1e-3",)) for a in ("herpdqn", "mpdqn", "pdqn")},
+    # Beyond the paper: the direct task's Q-network learning rate at 1e-3 for all four algorithms
+    # (the paper's and the authors' code's 1e-2 makes the greedy policy swing late in training;
+    # 1e-3 is the relay task's rate). A HER-MPDQN probe on seeds 0 and 20 scored 0.931 / 0.964
+    # against 0.674 / 0.867; the baselines check whether the paper's ordering holds at this rate.
+    **{
+        f"{a}-lrq1e-3": (a, ("optim.lr_qvalue=1e-3",))
+        for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
+    },
 }
-"""Label of a plan row -> (conf/algo preset, extra overrides): the relay ablation (nogsm, gsm), eq14, reach."""
+"""Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
+ablation (nogsm, gsm), eq14, reach, lrdecay, avg and the lrq1e-3 rows."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
