@@ -76,6 +76,7 @@ DISPLAY = {
     "herpdqn-lrq1e-3": "HER-PDQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "mpdqn-lrq1e-3": "MP-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "pdqn-lrq1e-3": "P-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
+    "hermpdqn-lrq3e-4": "HER-MPDQN, Q-network learning rate 3e-4 (paper: 1e-3)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is

@@ -87,9 +87,14 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
         f"{a}-lrq1e-3": (a, ("optim.lr_qvalue=1e-3",))
         for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
     },
+    # Beyond the paper: the relay task's Q-network learning rate at 3e-4 (paper: 1e-3). The
+    # relay agent's periodic evaluations plateau at 0.75-0.92 from about episode 10 000 on and
+    # swing between evaluations; most failures leave the arena before the catch, the supply near
+    # the edge. Probe of the same lever that lifted the direct task.
+    "hermpdqn-lrq3e-4": ("hermpdqn", ("optim.lr_qvalue=3e-4",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
-ablation (nogsm, gsm), eq14, reach, lrdecay, avg and the lrq1e-3 rows."""
+ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows and relay lrq3e-4."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
@@ -111,6 +116,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-lrdecay", "direct")]
     grid += [("hermpdqn-avg", e) for e in ("direct", "relay")]
     grid += [(f"{a}-lrq1e-3", "direct") for a in PAPER_ALGOS]
+    grid += [("hermpdqn-lrq3e-4", "relay")]
     return grid
 
 
