@@ -32,6 +32,7 @@ import json
 import logging
 import math
 import shutil
+import statistics
 import sys
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -504,7 +505,69 @@ def _paper_budget_scores(
             x = r.eval["success_rate"] if networks is None else r.score(networks)  # type: ignore[index]
             if x is not None:
                 groups.setdefault(r.num_envs, []).append(float(x))
-    return max(groups.values(), key=len) if groups else []
+    if not groups:
+        return []
+    # The largest group; on a tie the narrower collection (the reference runs, 8 envs, before
+    # e.g. a 32-env comparison group of as many seeds).
+    return max(groups.items(), key=lambda kv: (len(kv[1]), -(kv[0] or 0)))[1]
+
+
+def _num_envs_comparison(
+    runs: Sequence[Run], label: str = "hermpdqn", base: int = 8, wide: int = 32
+) -> str:
+    """``label`` trained with ``wide`` environments side by side against ``base``, per env:
+    final success (mean ± std), the paired difference over the seeds both have, and the
+    training loop's wall-clock (median over runs; whatever load the runs shared the cores with)."""
+    lines = []
+    for env in ("direct", "relay"):
+        by = {
+            n: {
+                r.seed: r
+                for r in runs
+                if r.label == label
+                and r.env == env
+                and r.num_envs == n
+                and r.status == "done"
+                and r.paper_budget
+            }
+            for n in (base, wide)
+        }
+        if not by[wide]:
+            continue
+        seeds = sorted(set(by[base]) & set(by[wide]))
+        cells = []
+        for n in (base, wide):
+            sr = [float(r.eval["success_rate"]) for r in by[n].values()]  # type: ignore[index]
+            m, sd = _mean_std(sr)
+            walls = [r.run.get("wall_train_s") for r in by[n].values() if r.run]
+            walls = [w for w in walls if w is not None]
+            wall = f"{statistics.median(walls):.0f}" if walls else "—"
+            cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
+        if seeds:
+            xa = [float(by[wide][s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
+            xb = [float(by[base][s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
+            diff = float(np.mean(np.subtract(xa, xb)))
+            ci = paired_difference_ci(xa, xb) if len(seeds) > 1 else None
+            wins = sum(x > y for x, y in zip(xa, xb, strict=True))
+            diff_cells = (
+                f"{diff:+.3f}",
+                f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)",
+                f"{wins} / {len(seeds) - wins}",
+            )
+        else:
+            diff_cells = ("—", "—", "—")
+        lines.append(
+            f"| {env} | {cells[0][0]} | {cells[1][0]} | {' | '.join(diff_cells)} | "
+            f"{cells[0][1]} | {cells[1][1]} |"
+        )
+    if not lines:
+        return f"(no {label} runs with {wide} environments yet)"
+    return (
+        f"| env | {base} envs: success | {wide} envs: success | {wide} - {base} (paired, "
+        f"same seeds) | 95 % CI (paired bootstrap) | seeds better / not | {base} envs: training "
+        f"loop (s, median) | {wide} envs: training loop (s, median) |\n"
+        "|---|---|---|---|---|---|---|---|\n" + "\n".join(lines)
+    )
 
 
 POWER_Z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
@@ -738,13 +801,26 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
             ("hermpdqn", "hermpdqn-avg", "hermpdqn-lrdecay", "hermpdqn-lrq1e-3"),
             paper=False,
         ),
-        "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg"), paper=False),
+        "Relay (`hermpdqn-lrq3e-4`: the relay task's Q-network learning rate at 3e-4 instead "
+        "of the paper's 1e-3; target networks):\n\n"
+        + _table(runs, "relay", ("hermpdqn", "hermpdqn-avg", "hermpdqn-lrq3e-4"), paper=False),
         "### The paper's ordering at the lower Q learning rate (direct)",
         "The four algorithms with `optim.lr_qvalue=1e-3` instead of the paper's 1e-2 (all else "
         "the paper's), so that the comparison does not hang on one learning rate; target "
         "networks, verdicts as above.",
         _table(runs, "direct", tuple(f"{a}-lrq1e-3" for a in paper_labels), paper=False),
         _ordering(runs, "direct", variant="-lrq1e-3"),
+    ]
+    parts += [
+        "### Collection width: 32 environments side by side instead of 8",
+        "HER-MPDQN with `num_envs=32`: the same episodes, the same U gradient steps after each "
+        "finished episode, the same replay and schedules; only more UAVs are stepped (and their "
+        "actions inferred) in one batch, so a collector iteration costs about the same while "
+        "bringing 4x the transitions, and a finished episode's updates land while 31 other "
+        "episodes are in flight instead of 7. Wall-clock here is each run's training loop under "
+        "whatever load it shared the 2 cores with (see 'Wall-clock of every run' and the "
+        "run_speed sections for timings of idle pairs).",
+        _num_envs_comparison(runs),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -416,6 +416,27 @@ def test_same_training_text_pairs_average_runs_with_default_runs(tmp_path: Path)
     )
 
 
+def test_num_envs_comparison_pairs_seeds_and_orderings_prefer_the_reference_width(
+    tmp_path: Path,
+) -> None:
+    runs_dir = tmp_path / "runs"
+    for seed, (a, b) in zip((0, 1, 20), ((0.8, 0.9), (0.7, 0.75), (0.6, 0.5)), strict=True):
+        _fake_run(runs_dir, "hermpdqn", "direct", seed, success=a, num_envs=8, wall_train_s=100)
+        _fake_run(runs_dir, "hermpdqn", "direct", seed, success=b, num_envs=32, wall_train_s=60)
+    _fake_run(runs_dir, "hermpdqn", "relay", 0, success=0.9, num_envs=8)  # no 32-env run
+    runs = agg.load_runs(runs_dir)
+    text = agg._num_envs_comparison(runs)
+    rows = [line for line in text.splitlines() if line.startswith("| direct")]
+    assert len(rows) == 1 and "| relay" not in text
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[1] == "0.700 ± 0.100 (3 seeds)" and cells[2] == "0.717 ± 0.202 (3 seeds)"
+    assert cells[3] == "+0.017"  # mean of (+0.1, +0.05, -0.1)
+    assert cells[5] == "2 / 1" and cells[6:] == ["100", "60"]
+    # Groups of equal size: the orderings use the 8-env runs, not the 32-env ones.
+    assert agg._paper_budget_scores(runs, "direct", "hermpdqn") == [0.8, 0.7, 0.6]
+    assert "no hermpdqn runs with 32 environments" in agg._num_envs_comparison(runs[-1:])
+
+
 def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
     lines = [
         {"episode": 10, "train/success_rate_10": 0.1},
@@ -452,8 +473,10 @@ def _fake_run(
     episodes: int | None = None,
     exits: tuple[int, ...] = (0,),
     online: float | None = None,
+    num_envs: int | None = None,
+    wall_train_s: float = 12.5,
 ) -> Path:
-    spec = rep.RunSpec(label, env, seed, episodes=episodes)
+    spec = rep.RunSpec(label, env, seed, episodes=episodes, num_envs=num_envs)
     d = runs / spec.name
     d.mkdir(parents=True)
     rep._record(d, spec)
@@ -488,7 +511,7 @@ def _fake_run(
             "env_steps": 1000,
             "updates": 400,
             "num_envs": 1,
-            "wall_train_s": 12.5,
+            "wall_train_s": wall_train_s,
             "wall_update_s": 10.0,
             "wall_final_eval_s": 1.5,
         }
