@@ -135,7 +135,20 @@ def main() -> None:
         "takes about 376 s per 2000-episode direct run and 31-33 min per 30 000-episode relay "
         "run; the goals are < 95 s and < 10 min."
     )
-    update_section("run_speed", "Whole training runs: wall-clock", "\n".join(lines))
+    name, title = section_name(args.env, args.num_envs)
+    update_section(name, title, "\n".join(lines))
+
+
+def section_name(env: str, num_envs: int) -> tuple[str, str]:
+    """RESULTS.md section (name, title) of a run_speed measurement: ``run_speed`` for the
+    reference setting (direct, 8 envs), else one per env and collection width, so that a
+    measurement of another setting does not overwrite it."""
+    if (env, num_envs) == ("direct", 8):
+        return "run_speed", "Whole training runs: wall-clock"
+    return (
+        f"run_speed_{env}_ne{num_envs}",
+        f"Whole training runs: wall-clock ({env}, {num_envs} envs)",
+    )
 
 
 if __name__ == "__main__":
