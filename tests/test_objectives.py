@@ -250,6 +250,41 @@ def test_fused_step_updates_the_policy_weights_in_place():
     assert torch.equal(up.loss.actor_network_params.get(("module", "out", "weight")), weight)
 
 
+@pytest.mark.parametrize("fast", [True, False])
+def test_loss_in_keys_are_all_a_batch_needs(fast: bool) -> None:
+    """PDQNLoss.in_keys lists what the loss and the updater read: a batch cut down to exactly
+    those keys updates identically to the full batch (what lean replay samples rely on)."""
+    a0 = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY)
+    assert set(map(str, PDQNLoss(a0.actor, a0.qnet).in_keys)) == set(
+        map(
+            str,
+            [
+                "observation",
+                "achieved_goal",
+                "desired_goal",
+                ("next", "observation"),
+                ("next", "achieved_goal"),
+                ("next", "desired_goal"),
+                keys.ACTION_TYPE,
+                keys.ACTION_PARAMS,
+                ("next", "reward"),
+                ("next", "terminated"),
+            ],
+        )
+    )
+    ups = []
+    for _ in range(2):
+        torch.manual_seed(0)
+        agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
+        ups.append(PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=1e-2, fast=fast))
+    for i in range(3):
+        b = _batch(16, 5, 3, seed=i)
+        ma = ups[0].step(b)
+        mb = ups[1].step(b.select(*ups[1].loss.in_keys))
+        for key in sorted(ma.keys(), key=str):
+            assert torch.equal(ma[key], mb[key]), key
+
+
 def test_fused_optimizer_state_dict_round_trip_and_torch_format():
     fast, ref = _updater_pair("multipass", RELAY)
     for i in range(5):

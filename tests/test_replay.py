@@ -764,3 +764,66 @@ def test_memmap_storage_samples_through_torchrl(tmp_path) -> None:
     fill(rb, batches)
     assert not rb._can_gather_rows()
     assert rb.sample(16).batch_size == torch.Size([16])
+
+
+@pytest.mark.parametrize("gsm", [False, True])
+def test_restricted_sample_keys_give_the_same_rows_of_fewer_leaves(gsm: bool) -> None:
+    """restrict_sample_keys drops unread leaves from samples and changes nothing else: same
+    indices, same relabelling, the same values at every kept key."""
+    from hermpdqn import keys
+
+    batches, _ = make_batches(3, 6, 12, seed=4, gsm=gsm)
+    full, lean = make_buffer(goal_switching=gsm), make_buffer(goal_switching=gsm)
+    for rb in (full, lean):
+        fill(rb, batches)
+    loss_keys = ["observation", ("next", "observation"), keys.ACTION_PARAMS]
+    lean.restrict_sample_keys(loss_keys)
+    expected = {("observation",), ("next", "observation"), tuple(keys.ACTION_PARAMS)}
+    expected |= set(lean.relabeller.in_keys)
+    assert lean.sample_keys == sorted(expected)
+    assert ("state", "position") not in expected and ("next", "done") not in expected
+
+    def leaves(td: TensorDict) -> set[tuple[str, ...]]:
+        return {(k,) if isinstance(k, str) else tuple(k) for k in td.keys(True, True)}
+
+    # written by the sampler / the relabeller, whatever was gathered
+    written = {
+        ("index",),
+        tuple(GOAL_INDEX),
+        tuple(RELABELLED),
+        ("next", "done"),
+        ("next", "reward"),
+    }
+    present = expected - {("reward",)}  # optional: these batches have no root reward
+    for _ in range(3):
+        a, b = full.sample_minibatches(32, 3), lean.sample_minibatches(32, 3)
+        for sa, sb in zip(a, b, strict=True):
+            assert leaves(sb) == present | written
+            assert leaves(sa) - leaves(sb) >= {("state", "position"), ("next", "state", "position")}
+            for key in leaves(sb):
+                assert torch.equal(sa.get(key), sb.get(key)), key
+    lean.restrict_sample_keys(None)  # every key again
+    assert lean.sample_keys is None
+    assert leaves(lean.sample(8)) == leaves(full.sample(8))
+
+
+def test_restricted_sample_keys_name_a_missing_key() -> None:
+    batches, _ = make_batches(2, 6, 4, seed=1)
+    rb = make_buffer(sample_keys=["observation", ("next", "no_such_key")])
+    fill(rb, batches)
+    with pytest.raises(KeyError, match="no_such_key"):
+        rb.sample(4)
+
+
+def test_relabeller_in_keys_cover_what_relabel_reads() -> None:
+    """relabel on a batch holding exactly in_keys works (a key it reads but does not list
+    would raise here)."""
+    batches, _ = make_batches(3, 6, 12, seed=2, gsm=True)
+    for gsm, subgoal in ((False, "catch"), (True, "catch"), (True, "reach")):
+        rb = make_buffer(goal_switching=gsm, gsm_subgoal=subgoal)
+        fill(rb, batches)
+        rl = rb.relabeller
+        sample = rb.storage[torch.arange(16)]
+        lean = sample.select(*rl.in_keys, strict=False)
+        mask = torch.ones(16, dtype=torch.bool)
+        rl.relabel(lean, sample["next", "achieved_goal"], mask)

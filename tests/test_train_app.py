@@ -511,3 +511,39 @@ def test_evaluation_average_leaves_training_untouched(tmp_path: Path) -> None:
         cwd=tmp_path, module="hermpdqn.evaluate",
     )  # fmt: skip
     assert proc.returncode == 1 and "not 'average'" in proc.stderr
+
+
+@pytest.mark.parametrize("env", ["direct", "relay"])
+def test_lean_samples_train_exactly_as_full_samples(tmp_path: Path, env: str) -> None:
+    """By default the trainer restricts samples to the loss's in_keys (plus the relabeller's);
+    nothing is read from the left-out leaves, so training is bit for bit the same as with
+    every key (replay.sample_loss_keys_only=false)."""
+    lean = _run(tmp_path / "lean", f"env={env}", "episodes=6")
+    _run(tmp_path / "full", f"env={env}", "episodes=6", "replay.sample_loss_keys_only=false")
+    a = load_checkpoint(tmp_path / "lean" / "checkpoints" / "last.pt")
+    b = load_checkpoint(tmp_path / "full" / "checkpoints" / "last.pt")
+    assert a["counters"] == b["counters"] and a["counters"]["updates"] > 0
+    for key, value in a["agent"]["loss"].items():
+        assert torch.equal(value, b["agent"]["loss"][key]), key
+    assert lean.run_dir.is_dir()
+
+
+def test_trainer_restricts_samples_to_the_loss_keys(tmp_path: Path) -> None:
+    from hermpdqn.app.config import register_configs, validate
+    from hermpdqn.app.trainer import Trainer
+
+    register_configs()
+    for flag, restricted in (("true", True), ("false", False)):
+        with initialize_config_dir(config_dir=CONF, version_base="1.3"):
+            cfg = compose(
+                "config", overrides=[*TINY, "env=relay", f"replay.sample_loss_keys_only={flag}"]
+            )
+        (tmp_path / flag).mkdir()
+        trainer = Trainer(validate(cfg), str(tmp_path / flag), {})
+        keys_ = trainer.replay.sample_keys
+        if not restricted:
+            assert keys_ is None
+            continue
+        loss_keys = {(k,) if isinstance(k, str) else tuple(k) for k in trainer.agent.loss.in_keys}
+        assert loss_keys <= set(keys_)
+        assert ("state", "position") not in keys_ and ("state", "carrying") in keys_

@@ -210,6 +210,11 @@ class ReplayConfig:
     gsm_subgoal: str = "catch"
     """Goal switching only: a hindsight stage-1 goal is reached by a CATCH within the catch radius
     of it (catch, default) or by any step ending within the goal radius (reach, original code)."""
+    sample_loss_keys_only: bool = True
+    """Samples carry only the keys the loss reads (its ``in_keys``) and the relabeller needs,
+    not the raw physics under ``state`` (faster sampling; see
+    ``HindsightReplayBuffer.restrict_sample_keys``). false: every stored key, e.g. for a custom
+    loss without ``in_keys``."""
 
     def __post_init__(self) -> None:
         _check(self.capacity > 0, "replay.capacity", self.capacity, "must be a positive integer")

@@ -161,6 +161,10 @@ class Trainer:
         self.env.set_seed(cfg.seed)
         self.agent = factory.make_agent(cfg, self.env)
         self.replay = factory.make_replay(cfg, self.env)
+        restrict = getattr(self.replay, "restrict_sample_keys", None)
+        loss_keys = getattr(self.agent.loss, "in_keys", None)
+        if cfg.replay.sample_loss_keys_only and restrict is not None and loss_keys is not None:
+            restrict(loss_keys)
         self.collector = factory.make_collector(cfg, self.env, self.agent.exploration_policy)
         self.counters = _Counters(
             next_eval=cfg.eval.interval_episodes,

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import logging
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -248,6 +249,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         storage: ``"tensor"`` (RAM) or ``"memmap"`` (``LazyMemmapStorage`` in ``scratch_dir``).
         scratch_dir: directory of the memory-mapped storage.
         exclude_keys: root keys of collector output not stored (collector metadata).
+        sample_keys: the keys a sample carries (``None``, default: every stored key); the keys
+            the relabeller reads are always added. See :meth:`restrict_sample_keys`.
     """
 
     def __init__(
@@ -267,6 +270,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         storage: Literal["tensor", "memmap"] = "tensor",
         scratch_dir: str | Path | None = None,
         exclude_keys: tuple[NestedKey, ...] = ("collector",),
+        sample_keys: Sequence[NestedKey] | None = None,
     ) -> None:
         if isinstance(capacity, bool) or not isinstance(capacity, int) or capacity < 1:
             raise ValueError(f"capacity={capacity!r} must be a positive int")
@@ -315,6 +319,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self._gather_keys: list[tuple[str, ...]] = []
         self._gather_leaves: list[torch.Tensor] = []
         self._store_index: torch.Tensor | None = None
+        self._sample_keys: set[tuple[str, ...]] | None = None
+        if sample_keys is not None:
+            self.restrict_sample_keys(sample_keys)
 
     # ----------------------------------------------------------------------------- write path
     @property
@@ -536,6 +543,29 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             and not self._writer.tracks_generations
         )
 
+    def restrict_sample_keys(self, sample_keys: Sequence[NestedKey] | None) -> None:
+        """Gather only ``sample_keys`` (plus what the relabeller reads) into samples.
+
+        Everything is still stored; a sample just leaves out the leaves nobody reads, e.g. the
+        raw physics under ``"state"`` (``PDQNLoss.in_keys`` lists what the loss reads; the
+        trainer passes it). Sampling gathers random rows from a storage larger than the CPU
+        caches, one leaf at a time, so its cost grows with the number of leaves: the direct
+        task's samples drop from 25 leaves to 14 (relay: from 29 to 18). ``None`` gathers every
+        key again. Applies to the in-RAM storage's gather path (:meth:`_gather_rows`); a
+        memory-mapped storage returns every key.
+        """
+        if sample_keys is None:
+            self._sample_keys = None
+        else:
+            wanted = {flat_key(k) for k in sample_keys}
+            self._sample_keys = wanted | set(self.relabeller.in_keys)
+        self._gather_root = None  # rebuild the leaf list at the next sample
+
+    @property
+    def sample_keys(self) -> list[tuple[str, ...]] | None:
+        """The keys samples are restricted to (``None``: all stored keys)."""
+        return None if self._sample_keys is None else sorted(self._sample_keys)
+
     def _gather_rows(self, index: torch.Tensor) -> TensorDictBase:
         """``storage[index]`` as one ``index_select`` per leaf (see :meth:`_can_gather_rows`).
 
@@ -547,6 +577,17 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         root = self._storage._storage
         if self._gather_root is not root:
             self._gather_keys = _leaf_keys(root)
+            if self._sample_keys is not None:
+                stored = set(self._gather_keys)
+                missing = sorted(
+                    k for k in self._sample_keys - stored if k != (keys.REWARD,)
+                )  # a root reward is optional (relabel rewrites it where there is one)
+                if missing:
+                    raise KeyError(
+                        f"sample_keys {missing} are not stored in the replay buffer; stored "
+                        f"keys: {sorted(stored)}"
+                    )
+                self._gather_keys = [k for k in self._gather_keys if k in self._sample_keys]
             self._gather_leaves = [root.get(k) for k in self._gather_keys]
             self._gather_root = root
         rows = [leaf.index_select(0, index) for leaf in self._gather_leaves]

@@ -230,6 +230,31 @@ class HindsightRelabeller:
         """Whether sampling rewrites anything (``strategy != "none"``)."""
         return self.strategy != "none"
 
+    @property
+    def in_keys(self) -> list[tuple[str, ...]]:
+        """The keys of a sampled batch that :meth:`relabel` reads (none if not :attr:`active`).
+
+        The root reward is rewritten where a batch has one, so it is listed too (optional).
+        """
+        if not self.active:
+            return []
+        nxt = "next"
+        out = [
+            (keys.DESIRED_GOAL,),
+            (keys.REWARD,),
+            (nxt, keys.DESIRED_GOAL),
+            (nxt, keys.ACHIEVED_GOAL),
+            (nxt, keys.TERMINATED),
+            (nxt, keys.TRUNCATED),
+        ]
+        if self.terminal_on_relabelled_success:
+            out.append((nxt, keys.SUCCESS))
+        if self.goal_switching:
+            out += [tuple(keys.STATE_CARRYING), (nxt, *keys.STATE_CARRYING)]
+            if self.gsm_subgoal == "catch":
+                out += [(keys.ACHIEVED_GOAL,), tuple(keys.ACTION_TYPE)]
+        return out
+
     def goal_offsets(
         self, lo: torch.Tensor, hi: torch.Tensor, generator: torch.Generator
     ) -> tuple[torch.Tensor, torch.Tensor]:

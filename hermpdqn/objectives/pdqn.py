@@ -173,6 +173,28 @@ class PDQNLoss(LossModule):
         q = self._qvalues(params, features, action_params)
         return q.gather(-1, action_type.unsqueeze(-1)).squeeze(-1)
 
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The keys of a sampled batch that the loss (and :class:`PDQNUpdater`) reads.
+
+        The goal-feature inputs at the root and under ``"next"``, the stored action, and the
+        next step's reward and terminal flag: what a replay buffer must keep in a sample
+        (:meth:`HindsightReplayBuffer.restrict_sample_keys`).
+        """
+        k = self.tensor_keys
+        gf = self.goal_features
+        if gf is None:
+            feats: list[NestedKey] = [k.goal_features]
+        elif isinstance(gf, GoalFeatures):
+            feats = [k.observation, k.achieved_goal, k.desired_goal]
+        else:
+            feats = list(gf.in_keys)
+        nxt = [("next", *((f,) if isinstance(f, str) else tuple(f))) for f in feats]
+        rt = [
+            ("next", *((x,) if isinstance(x, str) else tuple(x))) for x in (k.reward, k.terminated)
+        ]
+        return [*feats, *nxt, k.action_type, k.action_params, *rt]
+
     def _features(self, td: TensorDictBase) -> Tensor:
         k = self.tensor_keys
         if self.goal_features is None:
