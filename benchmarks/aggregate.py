@@ -78,6 +78,7 @@ DISPLAY = {
     "mpdqn-lrq1e-3": "MP-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "pdqn-lrq1e-3": "P-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "hermpdqn-lrq3e-4": "HER-MPDQN, Q-network learning rate 3e-4 (paper: 1e-3)",
+    "hermpdqn-compiled": "HER-MPDQN, compiled update (`optim.compile_update=true`)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -821,6 +822,10 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "whatever load it shared the 2 cores with (see 'Wall-clock of every run' and the "
         "run_speed sections for timings of idle pairs).",
         _num_envs_comparison(runs),
+        "Every group of the direct task's HER-MPDQN at either width, with the compiled update "
+        "(`hermpdqn-compiled`, the fast configuration of 'run_speed_direct_ne32'; compiled and "
+        "eager runs of a seed round differently, so they train differently):",
+        _table(runs, "direct", ("hermpdqn", "hermpdqn-compiled"), paper=False),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -92,9 +92,14 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # swing between evaluations; most failures leave the arena before the catch, the supply near
     # the edge. Probe of the same lever that lifted the direct task.
     "hermpdqn-lrq3e-4": ("hermpdqn", ("optim.lr_qvalue=3e-4",)),
+    # The direct task with the compiled update (the relay budget compiles by default): the
+    # fast configuration's own learning results (with --num-envs 32), since compiled and eager
+    # runs of a seed round differently and so train differently.
+    "hermpdqn-compiled": ("hermpdqn", ("optim.compile_update=true",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
-ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows and relay lrq3e-4."""
+ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4 and
+the direct task's compiled update."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
@@ -117,6 +122,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-avg", e) for e in ("direct", "relay")]
     grid += [(f"{a}-lrq1e-3", "direct") for a in PAPER_ALGOS]
     grid += [("hermpdqn-lrq3e-4", "relay")]
+    grid += [("hermpdqn-compiled", "direct")]
     return grid
 
 

@@ -29,8 +29,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1) * 7 == 161
-    assert len({s.name for s in plan}) == 161
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1) * 7 == 168
+    assert len({s.name for s in plan}) == 168
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -46,6 +46,7 @@ def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     assert ("hermpdqn-lrq3e-4", "relay") in pairs and ("hermpdqn-lrq3e-4", "direct") not in pairs
     lrq_relay = next(s for s in plan if s.label == "hermpdqn-lrq3e-4")
     assert "optim.lr_qvalue=3e-4" in lrq_relay.overrides(Path("r"))
+    assert ("hermpdqn-compiled", "direct") in pairs and ("hermpdqn-compiled", "relay") not in pairs
     assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
     assert all(s.paper_budget for s in plan)
 
