@@ -341,6 +341,8 @@ def test_compiled_fused_step_equals_autograd_step():
             torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
     # One graph for the whole run: a recompile would cost another full compilation.
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+    assert fast.compile_seconds is not None and fast.compile_seconds > 0
+    assert ref.compile_seconds is None
     for key, value in ref.loss.state_dict().items():
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
 

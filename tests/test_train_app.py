@@ -526,6 +526,8 @@ def test_lean_samples_train_exactly_as_full_samples(tmp_path: Path, env: str) ->
     for key, value in a["agent"]["loss"].items():
         assert torch.equal(value, b["agent"]["loss"][key]), key
     assert lean.run_dir.is_dir()
+    info = json.loads((tmp_path / "lean" / "run.json").read_text())
+    assert info["wall_compile_s"] is None  # this budget runs the eager update
 
 
 def test_trainer_restricts_samples_to_the_loss_keys(tmp_path: Path) -> None:

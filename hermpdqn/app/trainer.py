@@ -517,6 +517,9 @@ def run_training(
                 "updates": trainer.counters.updates,
                 "num_envs": schema.num_envs,
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
+                # The one-off compile of the update in this process (inside wall_update_s):
+                # ~5 s with a warm inductor cache, tens of seconds cold.
+                "wall_compile_s": _rounded(getattr(trainer.agent.updater, "compile_seconds", None)),
                 "versions": factory.package_versions(),
             },
         )
@@ -549,6 +552,10 @@ def _draw_run_plots(run_dir: Path, episodes: list[Any], cfg: TrainConfig) -> lis
         plot_episode_grid(run_dir / "trajectories.png", episodes, title=title + ": greedy flights"),
         plot_training_curve(run_dir / "training_curve.png", records, title=title),
     ]
+
+
+def _rounded(x: float | None) -> float | None:
+    return None if x is None else round(x, 3)
 
 
 def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:

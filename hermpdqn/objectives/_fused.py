@@ -24,6 +24,7 @@ the autograd path, which is also the reference the tests compare this one agains
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Callable, Sequence
 
 import torch
@@ -117,6 +118,8 @@ class FusedPDQNStep:
         self._compute_fn = self._compute
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
         self._compiled_once = False  # whether _apply_fn has run (compiled) once
+        self.compile_seconds: float | None = None
+        """Wall-clock of the first compiled call (compilation + one step); None until then."""
         self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
         self._lrs_written: tuple[float, float] | None = None
 
@@ -450,7 +453,9 @@ class FusedPDQNStep:
             try:
                 # fullgraph=True: compilation finishes (or fails) before anything is executed,
                 # so a failure leaves every buffer untouched and the eager step can take over.
+                t0 = time.perf_counter()
                 metrics = self._apply_fn(*args)
+                self.compile_seconds = time.perf_counter() - t0
             except Exception as err:  # no C++ compiler, unsupported platform, ...
                 logger.warning("torch.compile of the update failed (%s); running it eagerly", err)
                 self._apply_fn = None

@@ -378,6 +378,12 @@ class PDQNUpdater:
         """Whether :meth:`step` runs the fused, hand-differentiated update."""
         return self._fused is not None
 
+    @property
+    def compile_seconds(self) -> float | None:
+        """Wall-clock of the compiled update's first call (its compilation), None if it was
+        not compiled (or has not run yet) in this process."""
+        return None if self._fused is None else self._fused.compile_seconds
+
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics.
 
