@@ -71,6 +71,7 @@ def run_batch(
                 "process_s": record["last_process_wall_s"],
                 "train_s": info["wall_train_s"],
                 "update_s": info["wall_update_s"],
+                "compile_s": info.get("wall_compile_s"),
                 "updates": info["updates"],
                 "env_steps": info["env_steps"],
                 "success_rate": result["success_rate"],
@@ -98,7 +99,9 @@ def main() -> None:
         for variant in args.variants:
             for r in run_batch(args.env, args.algo, args.seeds, variant, args, Path(tmp)):
                 rows.append((variant, r))
-                print(variant, {k: round(v, 3) for k, v in r.items()}, flush=True)
+                print(
+                    variant, {k: v if v is None else round(v, 3) for k, v in r.items()}, flush=True
+                )
 
     lines = [
         f"`{args.algo}` on `{args.env}`, {args.episodes or 'the paper budget of'} episodes, "
@@ -108,14 +111,17 @@ def main() -> None:
         "steps; gradient steps = replay sampling + relabelling + update (+ the one-off compile "
         "in `compiled`).",
         "",
-        "| variant | seed | process (s) | training loop (s) | gradient steps (s) | ms / gradient step "
-        "| rest of the loop (s) | updates | env steps | final success rate |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| variant | seed | process (s) | training loop (s) | gradient steps (s) | of which "
+        "compile (s) | ms / gradient step | rest of the loop (s) | updates | env steps | final "
+        "success rate |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for variant, r in rows:
         lines.append(
             f"| {variant} | {r['seed']} | {r['process_s']:.0f} | {r['train_s']:.0f} | "
-            f"{r['update_s']:.0f} | {r['update_s'] / max(r['updates'], 1) * 1e3:.2f} | "
+            f"{r['update_s']:.0f} | "
+            + ("—" if r["compile_s"] is None else f"{r['compile_s']:.1f}")
+            + f" | {r['update_s'] / max(r['updates'], 1) * 1e3:.2f} | "
             f"{r['train_s'] - r['update_s']:.0f} | {r['updates']:.0f} | {r['env_steps']:.0f} | "
             f"{r['success_rate']:.3f} |"
         )
