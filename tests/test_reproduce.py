@@ -678,8 +678,12 @@ def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch)
         cells = [c.strip() for c in row.split("|")[1:-1]]
         process_s, loop_s, grad_s = (float(c) for c in cells[2:5])
         assert process_s >= loop_s >= grad_s >= 0
+        assert cells[5] == "—"  # eager: nothing compiled
         # U = 40 gradient steps per direct episode once learning starts, never past the budget
-        assert 0 < int(cells[7]) <= 12 * 40 and int(cells[7]) % 40 == 0
+        assert 0 < int(cells[8]) <= 12 * 40 and int(cells[8]) % 40 == 0
+    # Another setting gets its own section and leaves the reference one alone.
+    assert run_speed.section_name("direct", 8)[0] == "run_speed"
+    assert run_speed.section_name("relay", 32)[0] == "run_speed_relay_ne32"
 
 
 def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
