@@ -624,6 +624,17 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     ev = json.loads((run / "eval.json").read_text())
     assert ev["episodes"] == 20 and 0.0 <= ev["success_rate"] <= 1.0
     assert (out / "checkpoints" / "hermpdqn-relay-seed0-ep3-ne2.pt").is_file()
+    # benchmarks/relay_failures.py replays that final evaluation exactly (it raises otherwise)
+    # and classifies each of its episodes once.
+    from benchmarks import relay_failures
+
+    res = relay_failures.classify_run(run)
+    assert res["success"] == ev["by_networks"][ev["networks"]]["success_rate"]
+    assert res["outcome"].shape == res["carrying"].shape == res["supply_edge"].shape == (20,)
+    assert set(res["outcome"].tolist()) <= {0, 1, 2}
+    assert bool((res["supply_edge"] <= 0.9 + 1e-6).all())
+    rows = relay_failures.table({run.name: res})
+    assert rows[-1].startswith(f"| {run.name} | {res['success']:.3f} |")
     fig7 = out / "figures" / "fig7_relay_trajectories.png"
     assert fig7.read_bytes()[:8] == PNG_MAGIC
     md = (out / "RESULTS.md").read_text()
