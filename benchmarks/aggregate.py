@@ -306,13 +306,17 @@ def paired_difference_ci(
 def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "target") -> str:
     """Per group (paper budget): final success of the ``base`` and the ``other`` networks
     (online / target / average), on the same runs."""
-    groups: dict[tuple[str, str], list[Run]] = {}
+    # One row per group of the tables (collection width included), so a row's means are the
+    # same runs as a table row's.
+    groups: dict[tuple[str, str, int], list[Run]] = {}
     for r in runs:
         scored = r.score(base) is not None and r.score(other) is not None
         if r.status == "done" and r.paper_budget and scored:
-            groups.setdefault((r.env, r.label), []).append(r)
+            groups.setdefault((r.env, r.label, r.num_envs or 0), []).append(r)
     lines = []
-    for (env, label), members in sorted(groups.items()):
+    for (env, label, num_envs), members in sorted(groups.items()):
+        several_widths = any(k[:2] == (env, label) and k[2] != num_envs for k in groups)
+        where = f"{env}, {num_envs} envs" if num_envs and several_widths else env
         x = [r.score(base) for r in members]
         y = [r.score(other) for r in members]
         diff = float(np.mean(y) - np.mean(x))
@@ -320,7 +324,7 @@ def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "tar
         wins = sum(b > a for b, a in zip(y, x, strict=True))
         ties = sum(b == a for b, a in zip(y, x, strict=True))
         lines.append(
-            f"| {DISPLAY.get(label, label)} | {env} | {len(members)} | {np.mean(x):.3f} | "
+            f"| {DISPLAY.get(label, label)} | {where} | {len(members)} | {np.mean(x):.3f} | "
             f"{np.mean(y):.3f} | {diff:+.3f} | "
             + (f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)")
             + f" | {wins} / {ties} / {len(members) - wins - ties} |"

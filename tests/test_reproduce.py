@@ -436,6 +436,14 @@ def test_num_envs_comparison_pairs_seeds_and_orderings_prefer_the_reference_widt
     # Groups of equal size: the orderings use the 8-env runs, not the 32-env ones.
     assert agg._paper_budget_scores(runs, "direct", "hermpdqn") == [0.8, 0.7, 0.6]
     assert "no hermpdqn runs with 32 environments" in agg._num_envs_comparison(runs[-1:])
+    # The online-vs-target table keeps the widths apart, as the tables do.
+    both = tmp_path / "both"
+    for seed in (0, 1):
+        _fake_run(both, "hermpdqn", "direct", seed, success=0.8, online=0.7, num_envs=8)
+        _fake_run(both, "hermpdqn", "direct", seed, success=0.9, online=0.6, num_envs=32)
+    text = agg._networks_table(agg.load_runs(both))
+    assert "| HER-MPDQN | direct, 8 envs | 2 | 0.700 | 0.800 | +0.100 |" in text
+    assert "| HER-MPDQN | direct, 32 envs | 2 | 0.600 | 0.900 | +0.300 |" in text
 
 
 def test_read_curve_dedupes_resumed_episodes_and_skips_cut_lines(tmp_path: Path) -> None:
