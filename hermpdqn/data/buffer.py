@@ -549,8 +549,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         Everything is still stored; a sample just leaves out the leaves nobody reads, e.g. the
         raw physics under ``"state"`` (``PDQNLoss.in_keys`` lists what the loss reads; the
         trainer passes it). Sampling gathers random rows from a storage larger than the CPU
-        caches, one leaf at a time, so its cost grows with the number of leaves: the direct
-        task's samples drop from 25 leaves to 14 (relay: from 29 to 18). ``None`` gathers every
+        caches, one leaf at a time, so its cost grows with the number of leaves: with the
+        trainer's keys the direct task gathers 12 of its 26 stored leaves (relay: 14 of 30).
+        ``None`` gathers every
         key again. Applies to the in-RAM storage's gather path (:meth:`_gather_rows`); a
         memory-mapped storage returns every key.
         """
