@@ -820,8 +820,9 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "### Collection width: 32 environments side by side instead of 8",
         "HER-MPDQN with `num_envs=32`: the same episodes, the same U gradient steps after each "
         "finished episode, the same replay and schedules; only more UAVs are stepped (and their "
-        "actions inferred) in one batch, so a collector iteration costs about the same while "
-        "bringing 4x the transitions, and a finished episode's updates land while 31 other "
+        "actions inferred) in one batch, so a collector iteration costs a little more (2.7 "
+        "against 2.4 ms on relay, measured under load) while bringing 4x the transitions, and "
+        "a finished episode's updates land while 31 other "
         "episodes are in flight instead of 7. Wall-clock here is each run's training loop under "
         "whatever load it shared the 2 cores with (see 'Wall-clock of every run' and the "
         "run_speed sections for timings of idle pairs).",

@@ -88,9 +88,10 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
         for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
     },
     # Beyond the paper: the relay task's Q-network learning rate at 3e-4 (paper: 1e-3). The
-    # relay agent's periodic evaluations plateau at 0.75-0.92 from about episode 10 000 on and
-    # swing between evaluations; most failures leave the arena before the catch, the supply near
-    # the edge. Probe of the same lever that lifted the direct task.
+    # relay agent's periodic evaluations (seeds 0, 1, 20, 100) stay between 0.69 and 0.92 from
+    # episode 13 000 on and swing between evaluations; most failures leave the arena before the
+    # catch, the supply near the edge (relay_failures.py). The same lever that lifted the direct
+    # task; on four seeds it did not lift this one (README).
     "hermpdqn-lrq3e-4": ("hermpdqn", ("optim.lr_qvalue=3e-4",)),
     # The direct task with the compiled update (the relay budget compiles by default): the
     # fast configuration's own learning results (with --num-envs 32), since compiled and eager
