@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -30,7 +29,6 @@ sys.path.insert(0, str(ROOT))
 
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
-from torchrl.envs.utils import ExplorationType, set_exploration_type  # noqa: E402
 
 from benchmarks._results import update_section  # noqa: E402
 from hermpdqn import keys  # noqa: E402
@@ -38,6 +36,7 @@ from hermpdqn.app import factory  # noqa: E402
 from hermpdqn.app.agent import Agent  # noqa: E402
 from hermpdqn.app.checkpoint import load_checkpoint  # noqa: E402
 from hermpdqn.app.config import TrainConfig, register_configs, validate  # noqa: E402
+from hermpdqn.app.evaluation import evaluation_rollouts, first_episode_steps  # noqa: E402
 
 PAPER_SEEDS = (0, 1, 20, 40, 60, 80, 100)
 OUTCOMES = ("success", "left the arena", "time-out")
@@ -53,29 +52,23 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     networks = cfg.eval.networks
     policy = agent.greedy_policy(networks)
     episodes = cfg.eval_episodes
-    num_envs = min(cfg.eval.num_envs, episodes)
-    env = factory.make_env(cfg, num_envs=num_envs, training=False)
-    env.set_seed(cfg.eval.seed)
     outcome, carrying, supply_edge = [], [], []
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(math.ceil(episodes / num_envs)):
-            r = env.rollout(
-                max_steps=env.max_steps,
-                policy=policy,
-                break_when_any_done=False,
-                break_when_all_done=True,
-                auto_reset=True,
-            )
-            done = r["next", keys.DONE].squeeze(-1)
-            before = done.long().cumsum(-1) - done.long() == 0  # steps of the first episode
-            last = (done & before).float().argmax(-1)  # its last step
-            rows = torch.arange(done.shape[0])
-            won = (r["next", keys.SUCCESS].squeeze(-1) & before).any(-1)
-            term = r["next", keys.TERMINATED].squeeze(-1)[rows, last] & done[rows, last]
-            kind = torch.where(won, 0, torch.where(term, 1, 2))
-            outcome.append(kind)
-            carrying.append(r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last])
-            supply_edge.append(r[keys.STATE_SUPPLY][:, 0].abs().amax(-1))
+    for r in evaluation_rollouts(  # the final evaluation's own rounds, replayed
+        policy,
+        lambda n: factory.make_env(cfg, num_envs=n, training=False),
+        episodes=episodes,
+        seed=cfg.eval.seed,
+        num_envs=cfg.eval.num_envs,
+    ):
+        done = r["next", keys.DONE].squeeze(-1)
+        before = first_episode_steps(done)
+        last = (done & before).float().argmax(-1)  # the first episode's last step
+        rows = torch.arange(done.shape[0])
+        won = (r["next", keys.SUCCESS].squeeze(-1) & before).any(-1)
+        term = r["next", keys.TERMINATED].squeeze(-1)[rows, last] & done[rows, last]
+        outcome.append(torch.where(won, 0, torch.where(term, 1, 2)))
+        carrying.append(r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last])
+        supply_edge.append(r[keys.STATE_SUPPLY][:, 0].abs().amax(-1))
     outcome_t = torch.cat(outcome)[:episodes]
     carrying_t = torch.cat(carrying)[:episodes]
     edge_t = torch.cat(supply_edge)[:episodes]

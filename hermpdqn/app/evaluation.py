@@ -9,7 +9,7 @@ round stops once every environment has finished its episode.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
@@ -31,6 +31,40 @@ EVAL_KEYS = (
 
 
 @torch.no_grad()
+def evaluation_rollouts(
+    policy: Callable[[TensorDictBase], TensorDictBase],
+    make_env: Callable[[int], EnvBase],
+    *,
+    episodes: int,
+    seed: int,
+    num_envs: int = 100,
+) -> Iterator[TensorDictBase]:
+    """The rounds of the evaluation protocol: greedy rollouts [N, T] of one batched environment
+    seeded with ``seed``, until every environment has finished one episode, as many rounds as
+    ``episodes`` needs (each environment's first episode of a round counts; see
+    :func:`first_episode_steps`). :func:`evaluate_policy` scores them; analyses that need more
+    than its summary (``benchmarks/relay_failures.py``) replay exactly the same episodes."""
+    if episodes <= 0:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    num_envs = min(num_envs, episodes)
+    env = make_env(num_envs)
+    env.set_seed(seed)
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        for _ in range(math.ceil(episodes / num_envs)):
+            yield env.rollout(
+                max_steps=env.max_steps,
+                policy=policy,
+                break_when_any_done=False,
+                break_when_all_done=True,
+                auto_reset=True,
+            )
+
+
+def first_episode_steps(done: torch.Tensor) -> torch.Tensor:
+    """[N, T] mask of the steps at or before each environment's first done (its first episode)."""
+    return done.long().cumsum(-1) - done.long() == 0
+
+
 def evaluate_policy(
     policy: Callable[[TensorDictBase], TensorDictBase],
     make_env: Callable[[int], EnvBase],
@@ -57,44 +91,31 @@ def evaluate_policy(
         "episodes"}`` and, if asked,
         ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
-    if episodes <= 0:
-        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
-    num_envs = min(num_envs, episodes)
-    env = make_env(num_envs)
-    env.set_seed(seed)
     successes: list[torch.Tensor] = []
     returns: list[torch.Tensor] = []
     lengths: list[torch.Tensor] = []
     failures: list[torch.Tensor] = []
     timeouts: list[torch.Tensor] = []
     trajectories: list[Episode] = []
-    rounds = math.ceil(episodes / num_envs)
-    with set_exploration_type(ExplorationType.DETERMINISTIC):
-        for _ in range(rounds):
-            rollout = env.rollout(
-                max_steps=env.max_steps,
-                policy=policy,
-                break_when_any_done=False,
-                break_when_all_done=True,
-                auto_reset=True,
-            )
-            done = rollout["next", keys.DONE].squeeze(-1)  # [N, T]
-            # Steps at or before each env's first done belong to its first episode.
-            before = done.long().cumsum(-1) - done.long() == 0
-            reward = rollout["next", keys.REWARD].squeeze(-1)
-            success = rollout["next", keys.SUCCESS].squeeze(-1)
-            won = (success & before).any(-1)
-            successes.append(won)
-            # How the other episodes ended, at their first done step: a terminal state that is
-            # not the goal (leaving the arena) or the horizon.
-            first_done = done & before
-            terminated = rollout["next", keys.TERMINATED].squeeze(-1)
-            failures.append((first_done & terminated).any(-1) & ~won)
-            timeouts.append((first_done & ~terminated).any(-1) & ~won)
-            returns.append((reward * before).sum(-1))
-            lengths.append(before.sum(-1))
-            if len(trajectories) < return_trajectories:
-                trajectories.extend(_trajectories(rollout, return_trajectories - len(trajectories)))
+    for rollout in evaluation_rollouts(
+        policy, make_env, episodes=episodes, seed=seed, num_envs=num_envs
+    ):
+        done = rollout["next", keys.DONE].squeeze(-1)  # [N, T]
+        before = first_episode_steps(done)
+        reward = rollout["next", keys.REWARD].squeeze(-1)
+        success = rollout["next", keys.SUCCESS].squeeze(-1)
+        won = (success & before).any(-1)
+        successes.append(won)
+        # How the other episodes ended, at their first done step: a terminal state that is
+        # not the goal (leaving the arena) or the horizon.
+        first_done = done & before
+        terminated = rollout["next", keys.TERMINATED].squeeze(-1)
+        failures.append((first_done & terminated).any(-1) & ~won)
+        timeouts.append((first_done & ~terminated).any(-1) & ~won)
+        returns.append((reward * before).sum(-1))
+        lengths.append(before.sum(-1))
+        if len(trajectories) < return_trajectories:
+            trajectories.extend(_trajectories(rollout, return_trajectories - len(trajectories)))
     # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
     result: dict[str, Any] = {
         "success_rate": float(torch.cat(successes)[:episodes].double().mean()),
