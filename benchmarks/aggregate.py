@@ -79,6 +79,7 @@ DISPLAY = {
     "pdqn-lrq1e-3": "P-DQN, Q-network learning rate 1e-3 (paper: 1e-2)",
     "hermpdqn-lrq3e-4": "HER-MPDQN, Q-network learning rate 3e-4 (paper: 1e-3)",
     "hermpdqn-compiled": "HER-MPDQN, compiled update (`optim.compile_update=true`)",
+    "hermpdqn-bf16": "HER-MPDQN, bfloat16 products (`optim.matmul_precision=bfloat16`)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is

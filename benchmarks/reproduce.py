@@ -97,10 +97,14 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # fast configuration's own learning results (with --num-envs 32), since compiled and eager
     # runs of a seed round differently and so train differently.
     "hermpdqn-compiled": ("hermpdqn", ("optim.compile_update=true",)),
+    # The relay task with the update's large matrix products in bfloat16 (AMX; the relay update
+    # step 12-15 % faster on this machine): its own learning results (with --num-envs 32, paired
+    # by seed with the float32 32-env runs), since it changes the numerics.
+    "hermpdqn-bf16": ("hermpdqn", ("optim.matmul_precision=bfloat16",)),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
-ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4 and
-the direct task's compiled update."""
+ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
+direct task's compiled update and the relay task's bfloat16 products."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
@@ -124,6 +128,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [(f"{a}-lrq1e-3", "direct") for a in PAPER_ALGOS]
     grid += [("hermpdqn-lrq3e-4", "relay")]
     grid += [("hermpdqn-compiled", "direct")]
+    grid += [("hermpdqn-bf16", "relay")]
     return grid
 
 

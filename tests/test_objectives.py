@@ -429,3 +429,122 @@ def test_compiled_fused_step_is_deterministic():
     assert states[0].keys() == states[1].keys()
     for key, value in states[0].items():
         assert torch.equal(value, states[1][key]), key
+
+
+# ------------------------------------------------------------------ bfloat16 products
+
+
+def _bf16_pair(kind: str, slots, monkeypatch) -> tuple[PDQNUpdater, PDQNUpdater]:
+    """A fused bfloat16 updater (every product in bfloat16: threshold 0) and the float32
+    autograd reference, on identical networks."""
+    from hermpdqn.objectives import _fused
+
+    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 0)
+    fast, ref = _updater_pair(kind, slots)
+    low = PDQNUpdater(
+        fast.loss,
+        actor_lr=1e-2,
+        qvalue_lr=1e-2,
+        tau=0.1,
+        actor_max_grad_norm=1.0,
+        qvalue_max_grad_norm=1.0,
+        matmul_precision="bfloat16",
+    )
+    return low, ref
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+@pytest.mark.parametrize("slots", [DIRECT, RELAY], ids=["direct", "relay"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_bfloat16_step_follows_the_float32_step_to_bfloat16_rounding(
+    kind, slots, seed, monkeypatch
+):
+    """With every product in bfloat16, one update's losses, diagnostics and (clipped) gradients
+    are the float32 ones to bfloat16 rounding, and they are not the float32 ones (the products
+    really are lowered). Measured over 24 cases: metrics within 0.01-6 % (the actor loss, a mean of
+    values that nearly cancel, within 2e-3 absolute); the Q gradient within
+    0.2-2.9 % (norm of the error over the norm); the actor's, a sum over the batch that mostly
+    cancels, within 0.3-13 %. A wrong gradient is off by O(1). Several steps are not compared:
+    Adam turns the rounding of near-zero gradient entries into full-size steps, so trajectories
+    part, as they do between compiled and eager float32 runs."""
+    low, ref = _bf16_pair(kind, slots, monkeypatch)
+    assert low.is_fast and low._fused.matmul_precision == "bfloat16"
+    b = _batch(32, 5, len(slots), seed=seed)
+    ml, mr = low.step(b), ref.step(b)
+    for key in sorted(mr.keys()):
+        torch.testing.assert_close(ml[key], mr[key], rtol=0.1, atol=5e-3)
+    fused = low._fused
+    for wkeys, grads, params, tol in (
+        (low.loss._actor_wkeys, fused.ga, ref.loss.actor_network_params, 0.25),
+        (low.loss._q_wkeys, fused.gq, ref.loss.qvalue_network_params, 0.05),
+    ):
+        g_low = torch.cat([g.reshape(-1) for g in grads])
+        g_ref = torch.cat([params.get(k).grad.reshape(-1) for k in wkeys])
+        assert not torch.equal(g_low, g_ref)
+        assert (g_low - g_ref).norm() <= tol * g_ref.norm()
+
+
+class _ProductDtypes(torch.utils._python_dispatch.TorchDispatchMode):
+    """Records (multiply-adds, input dtype) of every matrix product dispatched."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.products: list[tuple[int, torch.dtype]] = []
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        aten = torch.ops.aten
+        if func in (aten.mm.default, aten.mm.out):
+            a, b = args[0], args[1]
+            self.products.append((a.shape[0] * a.shape[1] * b.shape[1], a.dtype))
+        elif func is aten.addmm.default:
+            a, b = args[1], args[2]
+            self.products.append((a.shape[0] * a.shape[1] * b.shape[1], a.dtype))
+        return func(*args, **(kwargs or {}))
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_bfloat16_lowers_exactly_the_large_products(precision):
+    """On the relay network at batch 128, ``bfloat16`` runs every product of at least
+    BF16_MIN_MACS multiply-adds (both networks, online and target, forward and backward) in
+    bfloat16 and every smaller one in float32; ``float32`` lowers none."""
+    from hermpdqn.objectives._fused import BF16_MIN_MACS
+
+    torch.manual_seed(0)
+    agent = make_agent(
+        obs_dim=10, num_actions=3, action_param_slots=RELAY, hidden_sizes=(256, 128, 64)
+    )
+    up = PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), matmul_precision=precision)
+    batch = _batch(128, 10, 3)
+    with _ProductDtypes() as rec:
+        up.step(batch)
+    large = [dt for macs, dt in rec.products if macs >= BF16_MIN_MACS]
+    small = [dt for macs, dt in rec.products if macs < BF16_MIN_MACS]
+    assert len(large) >= 10 and len(small) >= 5  # target + online passes, both networks
+    assert all(dt == torch.float32 for dt in small)
+    expected = torch.bfloat16 if precision == "bfloat16" else torch.float32
+    assert all(dt == expected for dt in large)
+    # Weights, gradients and optimiser state stay float32.
+    assert up._fused.flat.dtype == up._fused.grad_flat.dtype == torch.float32
+
+
+def test_matmul_precision_is_checked():
+    loss = _loss()
+    with pytest.raises(ValueError, match=r"matmul_precision must be one of .*'float16'"):
+        PDQNUpdater(loss, matmul_precision="float16")
+    with pytest.raises(ValueError, match="needs the fused update"):
+        PDQNUpdater(_loss(), fast=False, matmul_precision="bfloat16")
+
+
+@pytest.mark.slow
+def test_compiled_bfloat16_step_equals_the_eager_one(monkeypatch):
+    """The compiled bfloat16 step is the eager bfloat16 step (to float rounding), in one graph."""
+    low, _ = _bf16_pair("multipass", RELAY, monkeypatch)
+    low2, _ = _bf16_pair("multipass", RELAY, monkeypatch)
+    low2._fused.compile()
+    torch._dynamo.utils.counters.clear()
+    for i in range(10):
+        b = _batch(32, 5, 3, seed=i % 4)
+        m1, m2 = low.step(b), low2.step(b)
+        for key in sorted(m1.keys()):
+            torch.testing.assert_close(m2[key], m1[key], rtol=2e-2, atol=2e-3)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1

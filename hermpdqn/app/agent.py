@@ -126,6 +126,7 @@ class Agent:
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
+            matmul_precision=cfg.optim.matmul_precision,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,
         )
         schedule = None

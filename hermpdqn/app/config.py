@@ -21,6 +21,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
+from hermpdqn.objectives import MATMUL_PRECISIONS
 from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
 
 ENV_NAMES = ("direct", "relay")
@@ -158,6 +159,14 @@ class OptimConfig:
     direct budget, short runs and tests do not). Falls back to the eager step if compilation
     fails. Same maths, different float rounding: a compiled run does not reproduce an eager
     run's numbers."""
+    matmul_precision: str = "float32"
+    """Precision of the fused update's large matrix products: float32 (default, the paper's
+    numbers), or bfloat16: products of at least 3·2^20 multiply-adds (the relay network's
+    hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
+    accumulated in float32; weights, gradients, losses and Adam stay float32. On CPUs with
+    bfloat16 matrix units (AMX) a relay update step is 12-15 % faster (benchmarks/RESULTS.md);
+    it changes the numerics (about 3 significant digits per product), so its runs have their
+    own learning results (benchmarks variant hermpdqn-bf16). The built-in networks only."""
 
     def updates_for_episode(self, length: int) -> int:
         """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for T steps (relay)."""
@@ -176,6 +185,7 @@ class OptimConfig:
             )
         _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
         _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
+        _check_choice("optim.matmul_precision", self.matmul_precision, MATMUL_PRECISIONS)
         _check(
             0.0 <= self.lr_final_fraction <= 1.0,
             "optim.lr_final_fraction",

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from hermpdqn.objectives._fused import MATMUL_PRECISIONS
 from hermpdqn.objectives.pdqn import PDQNLoss, PDQNUpdater
 
-__all__ = ["PDQNLoss", "PDQNUpdater"]
+__all__ = ["MATMUL_PRECISIONS", "PDQNLoss", "PDQNUpdater"]

@@ -39,6 +39,15 @@ from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
 logger = logging.getLogger(__name__)
 
+MATMUL_PRECISIONS = ("float32", "bfloat16")
+BF16_MIN_MACS = 3 * 2**20
+"""With ``matmul_precision="bfloat16"``, a product ``[m, k] @ [k, n]`` runs in bfloat16 when it
+has at least this many multiply-adds (m·k·n); smaller ones stay float32. On this project's
+2-core CPU (AMX, oneDNN, one thread, idle) bfloat16 was 2.5-4x faster for the relay network's
+large products (512x256 @ 256x128: 301 -> 79 us; 384x128 @ 128x256: 190 -> 57 us), 1.4-1.8x for
+products of 3-4 M multiply-adds (384x64 @ 64x128: 45 -> 33 us), and slower below about 2 M
+(oneDNN's per-call cost: 128x14 @ 14x256: 12 -> 24 us)."""
+
 
 def fused_supported(actor: nn.Module, qnet: nn.Module) -> bool:
     """Whether :class:`FusedPDQNStep` can run these networks (exact built-in classes only)."""
@@ -81,6 +90,13 @@ class FusedPDQNStep:
             ``load_state_dict()``.
         actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds (``None``: no clipping).
         tau: soft-update rate.
+        matmul_precision: ``"float32"`` (default: every product in float32), or ``"bfloat16"``:
+            the large matrix products (at least :data:`BF16_MIN_MACS` multiply-adds) of both
+            networks' forward and backward passes, online and target, take bfloat16 inputs and
+            give bfloat16-rounded results (accumulated in float32), about 3 significant digits
+            instead of 7. Weights, gradients, the losses, Adam and the soft updates stay float32.
+            Faster on CPUs with bfloat16 matrix units (AMX); it changes the numerics, so runs
+            are not comparable bit for bit with float32 ones.
     """
 
     def __init__(
@@ -91,7 +107,14 @@ class FusedPDQNStep:
         actor_max_grad_norm: float | None,
         qvalue_max_grad_norm: float | None,
         tau: float,
+        matmul_precision: str = "float32",
     ) -> None:
+        if matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(
+                f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}"
+            )
+        self.matmul_precision = matmul_precision
+        self._bf16 = matmul_precision == "bfloat16"
         self.loss = loss
         self.actor_net: ActorParamNet = loss.actor_network.module
         self.qnet: MultiPassQNet | SinglePassQNet = loss.qvalue_network.module
@@ -214,15 +237,36 @@ class FusedPDQNStep:
             self._dout_cache[key] = (-d / b).reshape(-1, k).contiguous()
         return self._dout_cache[key]
 
-    def _actor_forward(self, features: Tensor) -> tuple[Tensor, list[Tensor], Tensor]:
-        """Actor MLP on the online weights: (pre-bound output z, activations, bounded x)."""
-        net, w = self.actor_net, self.wa
+    def _low_precision(self, a: Tensor, b: Tensor) -> bool:
+        """Whether ``a @ b`` runs in bfloat16 (shapes are static: decided once per trace)."""
+        return self._bf16 and a.shape[0] * a.shape[1] * b.shape[1] >= BF16_MIN_MACS
+
+    def _mm(self, a: Tensor, b: Tensor, out: Tensor | None = None) -> Tensor:
+        """``a @ b`` (into ``out`` if given), in bfloat16 where :meth:`_low_precision`."""
+        if self._low_precision(a, b):
+            r = torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16))
+            return r.float() if out is None else out.copy_(r)
+        return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
+
+    def _addmm(self, bias: Tensor, a: Tensor, b: Tensor) -> Tensor:
+        """``bias + a @ b``, the product in bfloat16 where :meth:`_low_precision`."""
+        if self._low_precision(a, b):
+            return torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16)).float().add_(bias)
+        return torch.addmm(bias, a, b)
+
+    def _actor_forward(
+        self, features: Tensor, weights: Sequence[Tensor] | None = None
+    ) -> tuple[Tensor, list[Tensor], Tensor]:
+        """Actor MLP (online weights unless ``weights``): (pre-bound output z, activations,
+        bounded x)."""
+        net = self.actor_net
+        w = self.wa if weights is None else weights
         acts = [features]
         x = features
         for i in range(len(net.hidden)):
-            x = F.leaky_relu(torch.addmm(w[2 * i + 1], x, w[2 * i].t()), net.negative_slope)
+            x = F.leaky_relu(self._addmm(w[2 * i + 1], x, w[2 * i].t()), net.negative_slope)
             acts.append(x)
-        z = torch.addmm(w[-1], x, w[-2].t())
+        z = self._addmm(w[-1], x, w[-2].t())
         if net.bound == "tanh":
             t = torch.tanh(z)
             return t, acts, net.low + (net.high - net.low) * (t + 1.0) * 0.5
@@ -237,15 +281,38 @@ class FusedPDQNStep:
             # InvertGradients (Hausknecht & Stone 2016), same rule as the autograd Function.
             width = net.high - net.low
             dz = dx * torch.where(dx < 0, (net.high - x) / width, (x - net.low) / width)
-        torch.mm(dz.t(), acts[-1], out=g[-2])
+        self._mm(dz.t(), acts[-1], out=g[-2])
         torch.sum(dz, 0, out=g[-1])
-        da = dz.mm(w[-2])
+        da = self._mm(dz, w[-2])
         for i in range(len(net.hidden) - 1, -1, -1):
             dz = _leaky_relu_backward(da, acts[i + 1], net.negative_slope, True)
-            torch.mm(dz.t(), acts[i], out=g[2 * i])
+            self._mm(dz.t(), acts[i], out=g[2 * i])
             torch.sum(dz, 0, out=g[2 * i + 1])
             if i > 0:
-                da = dz.mm(w[2 * i])
+                da = self._mm(dz, w[2 * i])
+
+    def _target_q_values(self, feats: Tensor, x: Tensor) -> Tensor:
+        """All K action values [B, K] of the target Q-network, as its ``forward_with`` computes
+        them, with the products through :meth:`_mm` (used for bfloat16 products only: the
+        float32 step calls ``forward_with`` itself, so its numbers stay those of the module)."""
+        qnet, w = self.qnet, self.tq
+        f_dim, slope = qnet.in_features, qnet.negative_slope
+        if self.multipass:
+            k, b = qnet.num_actions, feats.shape[0]
+            w0 = w[0]
+            shared = self._addmm(w[1], feats, w0[:, :f_dim].t())
+            p_rows = (x.unsqueeze(0) * qnet.param_mask.unsqueeze(1)).reshape(k * b, -1)
+            z1 = self._mm(p_rows, w0[:, f_dim:].t()).view(k, b, -1).add_(shared)
+            h = F.leaky_relu(z1.view(k * b, -1), slope)
+            for i in range(1, len(qnet.hidden)):
+                h = F.leaky_relu(self._addmm(w[2 * i + 1], h, w[2 * i].t()), slope)
+            # Q[k, b] = <h[k, b], W_out[k]> + b_out[k] (a batched dot product, kept float32)
+            q = torch.baddbmm(w[-1][:, None, None], h.view(k, b, -1), w[-2].unsqueeze(-1))
+            return q.squeeze(-1).t()
+        h = torch.cat([feats, x], -1)
+        for i in range(len(qnet.hidden)):
+            h = F.leaky_relu(self._addmm(w[2 * i + 1], h, w[2 * i].t()), slope)
+        return self._addmm(w[-1], h, w[-2].t())
 
     def _compute(
         self,
@@ -260,8 +327,12 @@ class FusedPDQNStep:
         loss, qnet = self.loss, self.qnet
         b = feats.shape[0]
         # eq. 14 with the target networks (their forward_with, on the target views)
-        next_x = self.actor_net.forward_with(self.ta, next_feats)
-        next_q = qnet.forward_with(self.tq, next_feats, next_x)
+        if self._bf16:
+            next_x = self._actor_forward(next_feats, self.ta)[2]
+            next_q = self._target_q_values(next_feats, next_x)
+        else:
+            next_x = self.actor_net.forward_with(self.ta, next_feats)
+            next_q = qnet.forward_with(self.tq, next_feats, next_x)
         target = loss.bootstrap(reward, terminated, next_q.amax(-1))
         if loss.target_bounds is not None:
             target = target.clamp_(*loss.target_bounds)
@@ -283,15 +354,15 @@ class FusedPDQNStep:
             n_back = 2
         p_rows = torch.cat([taken, copies], 0)
         n_copies = p_rows.shape[0] // b
-        shared = torch.addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
-        z1 = torch.mm(p_rows, w0p.t()).view(n_copies, b, -1).add_(shared).view(n_copies * b, -1)
+        shared = self._addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
+        z1 = self._mm(p_rows, w0p.t()).view(n_copies, b, -1).add_(shared).view(n_copies * b, -1)
         h = F.leaky_relu(z1, slope)
         acts = [h]
         n_hidden = len(qnet.hidden)
         for i in range(1, n_hidden):
-            h = F.leaky_relu(torch.addmm(wq[2 * i + 1], h, wq[2 * i].t()), slope)
+            h = F.leaky_relu(self._addmm(wq[2 * i + 1], h, wq[2 * i].t()), slope)
             acts.append(h)
-        out = torch.addmm(wq[-1], h, wq[-2].t())  # [(C+1)B, K]
+        out = self._addmm(wq[-1], h, wq[-2].t())  # [(C+1)B, K]
         pred = out[:b].gather(1, action_type.unsqueeze(1)).squeeze(1)
         dout_actor = self._dout_rows(b, out.device)
         loss_actor = torch.dot(out[b:].reshape(-1), dout_actor.reshape(-1))
@@ -313,18 +384,18 @@ class FusedPDQNStep:
                 dout_actor[: rows - b],
             ]
         )
-        torch.mm(dout[:b].t(), acts[-1][:b], out=gq[-2])
+        self._mm(dout[:b].t(), acts[-1][:b], out=gq[-2])
         torch.sum(dout[:b], 0, out=gq[-1])
-        da = dout.mm(wq[-2])
+        da = self._mm(dout, wq[-2])
         for i in range(n_hidden - 1, 0, -1):
             dz = _leaky_relu_backward(da, acts[i][:rows], slope, True)
-            torch.mm(dz[:b].t(), acts[i - 1][:b], out=gq[2 * i])
+            self._mm(dz[:b].t(), acts[i - 1][:b], out=gq[2 * i])
             torch.sum(dz[:b], 0, out=gq[2 * i + 1])
-            da = dz.mm(wq[2 * i])
+            da = self._mm(dz, wq[2 * i])
         dz1 = _leaky_relu_backward(da, acts[0][:rows], slope, True)
-        torch.mm(dz1[:b].t(), torch.cat([feats, taken], 1), out=gq[0])
+        self._mm(dz1[:b].t(), torch.cat([feats, taken], 1), out=gq[0])
         torch.sum(dz1[:b], 0, out=gq[1])
-        dx = torch.mm(dz1[b:], w0p).view(n_back - 1, b, -1)
+        dx = self._mm(dz1[b:], w0p).view(n_back - 1, b, -1)
         dx = (dx * copy_mask[: n_back - 1].unsqueeze(1)).sum(0) if self.multipass else dx[0]
         self._actor_backward(dx, z_a, x, acts_a)
 

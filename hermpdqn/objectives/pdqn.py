@@ -35,7 +35,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from hermpdqn import keys
 from hermpdqn.modules.goal_features import GoalFeatures
-from hermpdqn.objectives._fused import FusedPDQNStep, fused_supported
+from hermpdqn.objectives._fused import MATMUL_PRECISIONS, FusedPDQNStep, fused_supported
 from hermpdqn.objectives.averaging import PolyakAverage
 
 
@@ -301,6 +301,9 @@ class PDQNUpdater:
             training app for long runs (``optim.compile_update``; see benchmarks/RESULTS.md).
         average_tau: also keep a :class:`~hermpdqn.objectives.averaging.PolyakAverage` of the
             online weights at this rate (:attr:`average`; read by evaluation only).
+        matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
+            matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
+            fast path only, a ValueError otherwise).
     """
 
     def __init__(
@@ -316,9 +319,14 @@ class PDQNUpdater:
         fast: bool = True,
         compile_step: bool = False,
         average_tau: float | None = None,
+        matmul_precision: str = "float32",
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
+        if matmul_precision not in MATMUL_PRECISIONS:
+            raise ValueError(
+                f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}"
+            )
         self.loss = loss
         self.soft_update = SoftUpdate(loss, tau=tau)
         self.actor_params = [
@@ -363,9 +371,17 @@ class PDQNUpdater:
                 actor_max_grad_norm,
                 qvalue_max_grad_norm,
                 tau,
+                matmul_precision=matmul_precision,
             )
             if compile_step:
                 self._fused.compile()
+        elif matmul_precision != "float32":
+            # The autograd path would need autocast, which lowers every product (the small ones
+            # are slower in bfloat16 on CPU) and more than the products: not offered.
+            raise ValueError(
+                f"matmul_precision={matmul_precision!r} needs the fused update (fast=True, the "
+                "built-in networks, PDQNLoss's own forward); this updater runs the autograd path"
+            )
         #: Polyak average of the online weights for evaluation only (None: not kept).
         self.average: PolyakAverage | None = None
         if average_tau is not None:
