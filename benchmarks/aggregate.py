@@ -80,6 +80,8 @@ DISPLAY = {
     "hermpdqn-lrq3e-4": "HER-MPDQN, Q-network learning rate 3e-4 (paper: 1e-3)",
     "hermpdqn-compiled": "HER-MPDQN, compiled update (`optim.compile_update=true`)",
     "hermpdqn-bf16": "HER-MPDQN, bfloat16 products (`optim.matmul_precision=bfloat16`)",
+    "hermpdqn-spc4": "HER-MPDQN, compiled update, 4 steps per call (`optim.steps_per_call=4`)",
+    "hermpdqn-bf16-spc4": "HER-MPDQN, bfloat16 products, compiled, 4 steps per call",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -518,6 +520,48 @@ def _paper_budget_scores(
     return max(groups.items(), key=lambda kv: (len(kv[1]), -(kv[0] or 0)))[1]
 
 
+def _done_by_seed(runs: Sequence[Run], label: str, env: str, num_envs: int) -> dict[int, Run]:
+    """Finished paper-budget runs of (label, env, num_envs), by seed."""
+    return {
+        r.seed: r
+        for r in runs
+        if r.label == label
+        and r.env == env
+        and r.num_envs == num_envs
+        and r.status == "done"
+        and r.paper_budget
+    }
+
+
+def _paired_cells(base: dict[int, Run], other: dict[int, Run]) -> list[str]:
+    """Cells comparing two groups of runs by seed: each group's success (mean ± std) and its
+    training loop's median wall-clock, then other - base over the seeds both have (mean, 95 %
+    paired-bootstrap CI, seeds better / not)."""
+    cells = []
+    for group in (base, other):
+        sr = [float(r.eval["success_rate"]) for r in group.values()]  # type: ignore[index]
+        m, sd = _mean_std(sr)
+        walls = [r.run.get("wall_train_s") for r in group.values() if r.run]
+        walls = [w for w in walls if w is not None]
+        wall = f"{statistics.median(walls):.0f}" if walls else "—"
+        cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
+    seeds = sorted(set(base) & set(other))
+    if seeds:
+        xa = [float(other[s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
+        xb = [float(base[s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
+        diff = float(np.mean(np.subtract(xa, xb)))
+        ci = paired_difference_ci(xa, xb) if len(seeds) > 1 else None
+        wins = sum(x > y for x, y in zip(xa, xb, strict=True))
+        diff_cells = [
+            f"{diff:+.3f}",
+            f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)",
+            f"{wins} / {len(seeds) - wins}",
+        ]
+    else:
+        diff_cells = ["—", "—", "—"]
+    return [cells[0][0], cells[1][0], *diff_cells, cells[0][1], cells[1][1]]
+
+
 def _num_envs_comparison(
     runs: Sequence[Run], label: str = "hermpdqn", base: int = 8, wide: int = 32
 ) -> str:
@@ -526,46 +570,10 @@ def _num_envs_comparison(
     training loop's wall-clock (median over runs; whatever load the runs shared the cores with)."""
     lines = []
     for env in ("direct", "relay"):
-        by = {
-            n: {
-                r.seed: r
-                for r in runs
-                if r.label == label
-                and r.env == env
-                and r.num_envs == n
-                and r.status == "done"
-                and r.paper_budget
-            }
-            for n in (base, wide)
-        }
-        if not by[wide]:
-            continue
-        seeds = sorted(set(by[base]) & set(by[wide]))
-        cells = []
-        for n in (base, wide):
-            sr = [float(r.eval["success_rate"]) for r in by[n].values()]  # type: ignore[index]
-            m, sd = _mean_std(sr)
-            walls = [r.run.get("wall_train_s") for r in by[n].values() if r.run]
-            walls = [w for w in walls if w is not None]
-            wall = f"{statistics.median(walls):.0f}" if walls else "—"
-            cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
-        if seeds:
-            xa = [float(by[wide][s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
-            xb = [float(by[base][s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
-            diff = float(np.mean(np.subtract(xa, xb)))
-            ci = paired_difference_ci(xa, xb) if len(seeds) > 1 else None
-            wins = sum(x > y for x, y in zip(xa, xb, strict=True))
-            diff_cells = (
-                f"{diff:+.3f}",
-                f"[{ci[0]:+.3f}, {ci[1]:+.3f}]" if ci else "(1 seed)",
-                f"{wins} / {len(seeds) - wins}",
-            )
-        else:
-            diff_cells = ("—", "—", "—")
-        lines.append(
-            f"| {env} | {cells[0][0]} | {cells[1][0]} | {' | '.join(diff_cells)} | "
-            f"{cells[0][1]} | {cells[1][1]} |"
-        )
+        wide_runs = _done_by_seed(runs, label, env, wide)
+        if wide_runs:
+            cells = _paired_cells(_done_by_seed(runs, label, env, base), wide_runs)
+            lines.append(f"| {env} | {' | '.join(cells)} |")
     if not lines:
         return f"(no {label} runs with {wide} environments yet)"
     return (
@@ -573,6 +581,23 @@ def _num_envs_comparison(
         f"same seeds) | 95 % CI (paired bootstrap) | seeds better / not | {base} envs: training "
         f"loop (s, median) | {wide} envs: training loop (s, median) |\n"
         "|---|---|---|---|---|---|---|---|\n" + "\n".join(lines)
+    )
+
+
+def _variant_comparison(
+    runs: Sequence[Run], env: str, base: str, label: str, num_envs: int = 32
+) -> str:
+    """``label`` against ``base`` on ``env``, both at ``num_envs``, paired by seed (as
+    :func:`_num_envs_comparison`)."""
+    other = _done_by_seed(runs, label, env, num_envs)
+    if not other:
+        return f"(no {label} {env} runs with {num_envs} environments yet)"
+    cells = _paired_cells(_done_by_seed(runs, base, env, num_envs), other)
+    return (
+        f"| env | `{base}`: success | `{label}`: success | difference (paired, same seeds) | "
+        f"95 % CI (paired bootstrap) | seeds better / not | `{base}`: training loop (s, "
+        f"median) | `{label}`: training loop (s, median) |\n"
+        f"|---|---|---|---|---|---|---|---|\n| {env}, {num_envs} envs | {' | '.join(cells)} |"
     )
 
 
@@ -832,6 +857,14 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "(`hermpdqn-compiled`, the fast configuration of 'run_speed_direct_ne32'; compiled and "
         "eager runs of a seed round differently, so they train differently):",
         _table(runs, "direct", ("hermpdqn", "hermpdqn-compiled"), paper=False),
+        "### bfloat16 products (relay, 32 environments)",
+        "`hermpdqn-bf16`: the relay task with the fused update's large matrix products (at least "
+        "3·2^20 multiply-adds: the hidden layers of both networks, online and target, forward "
+        "and backward) in bfloat16 (`optim.matmul_precision=bfloat16`; weights, gradients, "
+        "losses and Adam stay float32), against the float32 runs of the same seeds, both with "
+        "32 environments and the compiled update. Wall-clock as above: whatever load the runs "
+        "shared the cores with (the run_speed sections time idle pairs).",
+        _variant_comparison(runs, "relay", "hermpdqn", "hermpdqn-bf16"),
     ]
     agg = _aggregate_iqm(runs)
     if agg:

@@ -10,7 +10,8 @@ wrapped around the parts of Algorithm 1's loop:
   exploration);
 - ``replay write``: ``extend_trajectories`` (per-env episode assembly, bookkeeping, storage);
 - ``replay sampling + relabelling``: ``sample_minibatches`` (one call per episode);
-- ``update``: ``Agent.update`` (losses, gradients, Adam, soft updates), once per gradient step;
+- ``update``: ``Agent.update_many`` (losses, gradients, Adam, soft updates), once per episode,
+  its calls counted per gradient step;
 - ``periodic evaluation`` and ``checkpoints``;
 - ``collector and loop overhead``: the rest of the training loop (TorchRL's collector
   bookkeeping, TensorDict plumbing, the trainer's counters and logging).
@@ -55,7 +56,13 @@ class Timers:
         self.seconds: dict[str, float] = {}
         self.calls: dict[str, int] = {}
 
-    def wrap(self, name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def wrap(
+        self,
+        name: str,
+        fn: Callable[..., Any],
+        count: Callable[..., int] | None = None,
+    ) -> Callable[..., Any]:
+        """``fn`` timed under ``name``; a call counts ``count(*args)`` calls (default 1)."""
         self.seconds.setdefault(name, 0.0)
         self.calls.setdefault(name, 0)
 
@@ -66,7 +73,7 @@ class Timers:
                 return fn(*args, **kwargs)
             finally:
                 self.seconds[name] += time.perf_counter() - t0
-                self.calls[name] += 1
+                self.calls[name] += 1 if count is None else count(*args)
 
         return timed
 
@@ -83,7 +90,10 @@ def instrument(trainer: Trainer, timers: Timers) -> None:
         replay.sample_minibatches = timers.wrap(
             "replay sampling + relabelling", replay.sample_minibatches
         )
-    agent.update = timers.wrap("update", agent.update)  # type: ignore[method-assign]
+    # The trainer runs an episode's U steps through update_many: timed per call, counted per step.
+    agent.update_many = timers.wrap(  # type: ignore[method-assign]
+        "update", agent.update_many, count=lambda batches: len(batches)
+    )
     trainer.evaluate = timers.wrap("periodic evaluation", trainer.evaluate)  # type: ignore[method-assign]
     trainer.save = timers.wrap("checkpoints", trainer.save)  # type: ignore[method-assign]
 

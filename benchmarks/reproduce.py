@@ -101,10 +101,24 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # step 12-15 % faster on this machine): its own learning results (with --num-envs 32, paired
     # by seed with the float32 32-env runs), since it changes the numerics.
     "hermpdqn-bf16": ("hermpdqn", ("optim.matmul_precision=bfloat16",)),
+    # The fast configurations of issue 6's speed goals (with --num-envs 32 direct, 64 relay):
+    # four gradient steps per call of the compiled graph (the same updates; float rounding
+    # differs from one step per call, so they have their own learning results), and on the relay
+    # task the bfloat16 products.
+    "hermpdqn-spc4": ("hermpdqn", ("optim.compile_update=true", "optim.steps_per_call=4")),
+    "hermpdqn-bf16-spc4": (
+        "hermpdqn",
+        (
+            "optim.compile_update=true",
+            "optim.matmul_precision=bfloat16",
+            "optim.steps_per_call=4",
+        ),
+    ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
 ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
-direct task's compiled update and the relay task's bfloat16 products."""
+direct task's compiled update, the relay task's bfloat16 products and the fast configurations
+(spc4: four steps per compiled call)."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
@@ -129,6 +143,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-lrq3e-4", "relay")]
     grid += [("hermpdqn-compiled", "direct")]
     grid += [("hermpdqn-bf16", "relay")]
+    grid += [("hermpdqn-spc4", "direct"), ("hermpdqn-bf16-spc4", "relay")]
     return grid
 
 

@@ -21,6 +21,7 @@ import json
 import statistics
 import sys
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -33,9 +34,19 @@ VARIANTS = {
     "compiled": ("optim.compile_update=true",),
     "eager": ("optim.compile_update=false",),
     "auto": ("optim.compile_update=null",),
+    "compiled-bf16": ("optim.compile_update=true", "optim.matmul_precision=bfloat16"),
+    "compiled-spc4": ("optim.compile_update=true", "optim.steps_per_call=4"),
+    "compiled-bf16-spc4": (
+        "optim.compile_update=true",
+        "optim.matmul_precision=bfloat16",
+        "optim.steps_per_call=4",
+    ),
 }
 """Variant name -> extra overrides. ``auto`` is the app's default (compiled for >= 100 000
-planned gradient steps: the relay budget, not the direct one)."""
+planned gradient steps: the relay budget, not the direct one); ``-bf16``: the update's large
+products in bfloat16; ``-spc4``: four gradient steps per call of the compiled graph."""
+STANDARD_VARIANTS = {("compiled", "eager"), ("compiled",), ("eager",), ("auto",)}
+"""Variant sets whose measurements share the setting's section (the earlier ones)."""
 
 
 def run_batch(
@@ -141,19 +152,24 @@ def main() -> None:
         "takes about 376 s per 2000-episode direct run and 31-33 min per 30 000-episode relay "
         "run; the goals are < 95 s and < 10 min."
     )
-    name, title = section_name(args.env, args.num_envs)
+    name, title = section_name(args.env, args.num_envs, args.variants)
     update_section(name, title, "\n".join(lines))
 
 
-def section_name(env: str, num_envs: int) -> tuple[str, str]:
+def section_name(
+    env: str, num_envs: int, variants: Sequence[str] = ("compiled", "eager")
+) -> tuple[str, str]:
     """RESULTS.md section (name, title) of a run_speed measurement: ``run_speed`` for the
     reference setting (direct, 8 envs), else one per env and collection width, so that a
-    measurement of another setting does not overwrite it."""
-    if (env, num_envs) == ("direct", 8):
+    measurement of another setting does not overwrite it; variant sets beyond the standard ones
+    (:data:`STANDARD_VARIANTS`) get their own section too."""
+    suffix = "" if tuple(variants) in STANDARD_VARIANTS else "_" + "_".join(variants)
+    if (env, num_envs) == ("direct", 8) and not suffix:
         return "run_speed", "Whole training runs: wall-clock"
+    extra = f", {' / '.join(variants)}" if suffix else ""
     return (
-        f"run_speed_{env}_ne{num_envs}",
-        f"Whole training runs: wall-clock ({env}, {num_envs} envs)",
+        f"run_speed_{env}_ne{num_envs}{suffix}",
+        f"Whole training runs: wall-clock ({env}, {num_envs} envs{extra})",
     )
 
 

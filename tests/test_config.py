@@ -78,6 +78,7 @@ def test_original_presets_flip_the_disagreements() -> None:
             "optim.lr_schedule='step': allowed values are constant, linear, cosine",
         ),
         ("optim.lr_final_fraction=1.5", "optim.lr_final_fraction=1.5: must be in [0, 1]"),
+        ("optim.steps_per_call=0", "optim.steps_per_call=0: must be a positive integer"),
         (
             "optim.matmul_precision=float16",
             "optim.matmul_precision='float16': allowed values are float32, bfloat16",

@@ -548,3 +548,90 @@ def test_compiled_bfloat16_step_equals_the_eager_one(monkeypatch):
         for key in sorted(m1.keys()):
             torch.testing.assert_close(m2[key], m1[key], rtol=2e-2, atol=2e-3)
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
+
+
+# ------------------------------------------------------------------ several steps per call
+
+
+def test_step_many_chunks_steps_and_equals_the_step_loop():
+    """step_many with steps_per_call = 3 on 7 batches: two calls of the 3-step graph, then one
+    one-step call, and the same updates (to float rounding) as the autograd loop. The graphs are
+    stood in for by the eager functions torch.compile would trace (same Python code), so that
+    the chunking is tested without a compile; the compiled graphs are tested below (slow)."""
+    fast, ref = _updater_pair("multipass", RELAY)
+    fused = fast._fused
+    calls = {"many": [], "one": 0}
+
+    def many(steps, lrs):
+        calls["many"].append(len(steps))
+        return fused._compute_and_apply_many(steps, lrs)
+
+    def one(*args):
+        calls["one"] += 1
+        return fused._compute_and_apply(*args)
+
+    fused._lrs = torch.zeros(2)
+    fused._apply_fn, fused._apply_many_fn, fused.steps_per_call = one, many, 3
+    batches = [_batch(32, 5, 3, seed=i) for i in range(7)]
+    mf = fast.step_many(batches)
+    assert calls == {"many": [3, 3], "one": 1}
+    mr = None
+    for b in batches:
+        mr = ref.step(b)
+    for key in sorted(mr.keys()):
+        torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    for key, value in ref.loss.state_dict().items():
+        torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    assert fast.step_many([]) is None
+
+
+def test_step_many_without_a_multi_step_graph_is_the_step_loop():
+    """Eager (no compiled graph) or with the evaluation average kept, step_many is exactly the
+    loop of step: bit for bit."""
+    for kw in ({}, {"average_tau": 0.01}):
+        ups = []
+        for _ in range(2):
+            torch.manual_seed(3)
+            agent = make_agent(
+                obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8)
+            )
+            ups.append(PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), **kw))
+        batches = [_batch(32, 5, 3, seed=i) for i in range(5)]
+        m_many = ups[0].step_many(batches)
+        for b in batches:
+            m_loop = ups[1].step(b)
+        for key in sorted(m_loop.keys()):
+            assert torch.equal(m_many[key], m_loop[key]), key
+        for key, value in ups[1].loss.state_dict().items():
+            assert torch.equal(ups[0].loss.state_dict()[key], value), key
+        if ups[0].average is not None:
+            for a, b in zip(ups[0].average._averages, ups[1].average._averages, strict=True):
+                assert torch.equal(a, b)
+
+
+def test_steps_per_call_is_checked():
+    fast, _ = _updater_pair("multipass", RELAY)
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="steps_per_call must be a positive int"):
+            fast._fused.compile(steps_per_call=bad)
+
+
+@pytest.mark.slow
+def test_compiled_multi_step_graph_equals_one_step_graphs():
+    """Compiled with steps_per_call = 2: 5 batches run as two 2-step calls and one 1-step call
+    (two graphs in all), with the updates of the compiled one-step loop to float rounding."""
+    a, _ = _updater_pair("multipass", RELAY)
+    b, _ = _updater_pair("multipass", RELAY)
+    a._fused.compile(steps_per_call=2)
+    b._fused.compile()
+    torch._dynamo.utils.counters.clear()
+    for rnd in range(3):
+        batches = [_batch(32, 5, 3, seed=10 * rnd + i) for i in range(5)]
+        ma = a.step_many(batches)
+        for batch in batches:
+            mb = b.step(batch)
+        for key in sorted(mb.keys()):
+            torch.testing.assert_close(ma[key], mb[key], rtol=1e-4, atol=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 3  # a: 2 graphs, b: 1
+    for key, value in b.loss.state_dict().items():
+        torch.testing.assert_close(a.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)

@@ -29,8 +29,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1 + 1) * 7 == 175
-    assert len({s.name for s in plan}) == 175
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1 + 1 + 2) * 7 == 189
+    assert len({s.name for s in plan}) == 189
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -703,6 +703,11 @@ def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch)
     # Another setting gets its own section and leaves the reference one alone.
     assert run_speed.section_name("direct", 8)[0] == "run_speed"
     assert run_speed.section_name("relay", 32)[0] == "run_speed_relay_ne32"
+    assert run_speed.section_name("direct", 32, ["compiled"])[0] == "run_speed_direct_ne32"
+    assert (
+        run_speed.section_name("relay", 32, ["compiled-bf16", "compiled-bf16-spc4"])[0]
+        == "run_speed_relay_ne32_compiled-bf16_compiled-bf16-spc4"
+    )
 
 
 def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
@@ -727,3 +732,24 @@ def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
     ]
     assert abs(sum(shares) - 100.0) < 0.5
     assert "6 episodes" in out and "gradient steps." in out
+
+
+def test_variant_comparison_pairs_a_variant_with_the_default_at_one_width(tmp_path: Path) -> None:
+    runs_dir = tmp_path / "runs"
+    for seed, (a, b) in zip((0, 1, 20), ((0.9, 0.95), (0.92, 0.9), (0.88, 0.93)), strict=True):
+        _fake_run(runs_dir, "hermpdqn", "relay", seed, success=a, num_envs=32, wall_train_s=800)
+        _fake_run(
+            runs_dir, "hermpdqn-bf16", "relay", seed, success=b, num_envs=32, wall_train_s=700
+        )
+    _fake_run(runs_dir, "hermpdqn", "relay", 40, success=0.1, num_envs=32)  # unpaired
+    _fake_run(runs_dir, "hermpdqn-bf16", "relay", 40, success=0.5, num_envs=8)  # other width
+    runs = agg.load_runs(runs_dir)
+    text = agg._variant_comparison(runs, "relay", "hermpdqn", "hermpdqn-bf16")
+    row = next(line for line in text.splitlines() if line.startswith("| relay, 32 envs"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "0.700 ± 0.400 (4 seeds)" and cells[2] == "0.927 ± 0.025 (3 seeds)"
+    assert cells[3] == "+0.027"  # mean of (+0.05, -0.02, +0.05) over the three paired seeds
+    assert cells[5] == "2 / 1" and cells[6:] == ["800", "700"]
+    assert "no hermpdqn-bf16 direct runs" in agg._variant_comparison(
+        runs, "direct", "hermpdqn", "hermpdqn-bf16"
+    )

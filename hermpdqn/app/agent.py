@@ -17,6 +17,7 @@ user's own Q-network, actor or loss plugs in from their own module. What each re
 from __future__ import annotations
 
 import copy
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -127,6 +128,7 @@ class Agent:
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
             matmul_precision=cfg.optim.matmul_precision,
+            steps_per_call=cfg.optim.steps_per_call,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,
         )
         schedule = None
@@ -152,6 +154,11 @@ class Agent:
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient step (Q loss, actor loss, both optimisers, soft target updates)."""
         return self.updater.step(batch)
+
+    def update_many(self, batches: Sequence[TensorDictBase]) -> TensorDictBase | None:
+        """One gradient step per batch, in order (:meth:`PDQNUpdater.step_many`); the last
+        step's metrics, None for no batches."""
+        return self.updater.step_many(batches)
 
     def set_episode(self, episode: int) -> None:
         """Move the per-episode ε (and learning-rate) schedules to ``episode`` finished episodes."""

@@ -167,6 +167,11 @@ class OptimConfig:
     bfloat16 matrix units (AMX) a relay update step is 12-15 % faster (benchmarks/RESULTS.md);
     it changes the numerics (about 3 significant digits per product), so its runs have their
     own learning results (benchmarks variant hermpdqn-bf16). The built-in networks only."""
+    steps_per_call: int = 1
+    """With the compiled update: an episode's U gradient steps run this many at a time through
+    one compiled graph (the same updates in the same order; the graph's per-call cost, dynamo's
+    guards and the runtime wrappers, is paid once per call). 1 (default): one step per call.
+    The multi-step graph compiles in about steps_per_call times the one-step graph's time."""
 
     def updates_for_episode(self, length: int) -> int:
         """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for T steps (relay)."""
@@ -186,6 +191,12 @@ class OptimConfig:
         _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
         _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("optim.matmul_precision", self.matmul_precision, MATMUL_PRECISIONS)
+        _check(
+            self.steps_per_call >= 1,
+            "optim.steps_per_call",
+            self.steps_per_call,
+            "must be a positive integer",
+        )
         _check(
             0.0 <= self.lr_final_fraction <= 1.0,
             "optim.lr_final_fraction",

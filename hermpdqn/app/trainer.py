@@ -309,10 +309,11 @@ class Trainer:
                     c.recent_length.append(int(length))
                     if len(self.replay) >= max(cfg.optim.learning_starts, cfg.optim.batch_size):
                         t0 = time.perf_counter()
-                        metrics = None
-                        for minibatch in self._minibatches(updates_for_episode(cfg, int(length))):
-                            metrics = self.agent.update(minibatch)
-                            c.updates += 1
+                        minibatches = tuple(
+                            self._minibatches(updates_for_episode(cfg, int(length)))
+                        )
+                        metrics = self.agent.update_many(minibatches)
+                        c.updates += len(minibatches)
                         t_update += time.perf_counter() - t0
                         # The last update's losses stand for the episode's (no host sync per step).
                         for k, v in ({} if metrics is None else metrics).items():

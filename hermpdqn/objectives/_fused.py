@@ -141,6 +141,10 @@ class FusedPDQNStep:
         self._compute_fn = self._compute
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
         self._compiled_once = False  # whether _apply_fn has run (compiled) once
+        self._apply_many_fn: Callable[..., dict[str, Tensor]] | None = None  # steps_per_call > 1
+        self._many_compiled_once = False
+        self.steps_per_call = 1
+        """Gradient steps per call of the compiled graph in :meth:`step_many` (see compile)."""
         self.compile_seconds: float | None = None
         """Wall-clock of the first compiled call (compilation + one step); None until then."""
         self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
@@ -463,12 +467,19 @@ class FusedPDQNStep:
         self.target_flat.lerp_(self.flat, self.tau)
         return metrics
 
-    def compile(self, **kwargs: object) -> None:
+    def compile(self, steps_per_call: int = 1, **kwargs: object) -> None:
         """Run the update through ``torch.compile`` (``kwargs`` go to it).
 
         The whole step (:meth:`_compute_and_apply`) is one compiled graph; with AMSGrad, which
         it does not implement, only the losses and gradients (:meth:`_compute`) are compiled.
+        ``steps_per_call`` > 1 also compiles a graph of that many consecutive steps, which
+        :meth:`step_many` uses (its first call compiles it: about ``steps_per_call`` times the
+        one-step graph's compile time).
         """
+        if isinstance(steps_per_call, bool) or not isinstance(steps_per_call, int):
+            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
+        if steps_per_call < 1:
+            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
         kwargs.setdefault("dynamic", False)
         kwargs.setdefault("fullgraph", True)
         if self.flat.device.type == "cpu" and "mode" not in kwargs:
@@ -485,6 +496,108 @@ class FusedPDQNStep:
         self._lrs = torch.zeros(2, device=self.flat.device)
         self._lrs_written = None
         self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
+        self.steps_per_call = steps_per_call
+        self._many_compiled_once = False
+        self._apply_many_fn = None
+        if steps_per_call > 1:
+            self._apply_many_fn = torch.compile(  # type: ignore[call-overload]
+                self._compute_and_apply_many, **kwargs
+            )
+
+    def _inputs(self, batch: TensorDictBase) -> tuple[Tensor, ...]:
+        """The tensors the step reads from ``batch``: (reward, terminated, action type, stored
+        parameters), each [B] or [B, P]."""
+        k = self.loss.tensor_keys
+        nxt = batch.get("next")
+        reward = nxt.get(k.reward, None)
+        if reward is None:
+            reward = batch.get(k.reward)
+        b = batch.batch_size[0]
+        return (
+            reward.reshape(b),
+            nxt.get(k.terminated).reshape(b),
+            batch.get(k.action_type).reshape(b),
+            batch.get(k.action_params).reshape(b, -1),
+        )
+
+    def _graph_args(self, batch: TensorDictBase) -> tuple[object, ...]:
+        """The compiled graph's per-step arguments (learning rates excluded)."""
+        loss = self.loss
+        nxt = batch.get("next")
+        if isinstance(loss.goal_features, GoalFeatures):
+            # Raw goal tensors: the features are computed inside the compiled graph.
+            feats, next_feats = loss._goal_inputs(batch), loss._goal_inputs(nxt)
+        else:
+            feats, next_feats = loss._features(batch), loss._features(nxt)
+        reward, terminated, action_type, stored_params = self._inputs(batch)
+        # Fill the constant cache outside the graph: filling it while tracing would make the
+        # second call fail a guard on the cache and compile the whole step a second time.
+        self._dout_rows(batch.batch_size[0], reward.device)
+        return (feats, next_feats, reward, terminated, action_type, stored_params)
+
+    def _write_lrs(self) -> None:
+        lrs = (
+            float(self.actor_optim.param_groups[0]["lr"]),
+            float(self.qvalue_optim.param_groups[0]["lr"]),
+        )
+        if lrs != self._lrs_written:  # two tensor writes only when a scheduler moved them
+            self._lrs.copy_(torch.tensor(lrs))
+            self._lrs_written = lrs
+
+    def _compute_and_apply_many(
+        self, steps: tuple[tuple[object, ...], ...], lrs: Tensor
+    ) -> dict[str, Tensor]:
+        """:meth:`_compute_and_apply` on each step's arguments in turn (unrolled when traced:
+        one compiled graph for ``len(steps)`` gradient steps); the last step's metrics."""
+        metrics: dict[str, Tensor] = {}
+        for args in steps:
+            metrics = self._compute_and_apply(*args, lrs)  # type: ignore[arg-type]
+        return metrics
+
+    @torch.no_grad()
+    def step_many(self, batches: Sequence[TensorDictBase]) -> TensorDict | None:
+        """Gradient steps on ``batches`` in order; the last one's metrics (None if empty).
+
+        The same updates as calling :meth:`step` on each batch. Compiled with
+        ``steps_per_call = n > 1`` (see :meth:`compile`), each run of n consecutive steps is one
+        call of one graph (the remainder goes through the one-step graph): the per-call cost of a
+        compiled graph (dynamo's guards, the runtime wrappers, copying the mutated weights back)
+        is paid once per n steps instead of every step.
+        """
+        n = self.steps_per_call
+        metrics: TensorDict | None = None
+        start = 0
+        if self._apply_many_fn is not None and n > 1 and len(batches) >= n:
+            if not self._layout_intact():
+                self.relayout()
+            self._write_lrs()
+            full = len(batches) // n * n
+            for start in range(0, full, n):
+                steps = tuple(self._graph_args(b) for b in batches[start : start + n])
+                if self._many_compiled_once:
+                    metrics = TensorDict(self._apply_many_fn(steps, self._lrs), batch_size=[])
+                    continue
+                try:  # fullgraph=True: a failure happens before anything is executed
+                    t0 = time.perf_counter()
+                    out = self._apply_many_fn(steps, self._lrs)
+                    self.compile_seconds = (self.compile_seconds or 0.0) + (
+                        time.perf_counter() - t0
+                    )
+                except Exception as err:
+                    logger.warning(
+                        "torch.compile of %d update steps per call failed (%s); one per call",
+                        n,
+                        err,
+                    )
+                    self._apply_many_fn = None
+                    break
+                self._many_compiled_once = True
+                metrics = TensorDict(out, batch_size=[])
+            else:
+                start = full
+        for batch in batches[start:]:
+            metrics = self.step(batch)
+        return metrics
 
     @torch.no_grad()
     def step(self, batch: TensorDictBase) -> TensorDict:
@@ -492,33 +605,9 @@ class FusedPDQNStep:
         if not self._layout_intact():
             self.relayout()
         loss = self.loss
-        k = loss.tensor_keys
-        nxt = batch.get("next")
-        reward = nxt.get(k.reward, None)
-        if reward is None:
-            reward = batch.get(k.reward)
-        b = batch.batch_size[0]
-        reward = reward.reshape(b)
-        terminated = nxt.get(k.terminated).reshape(b)
-        action_type = batch.get(k.action_type).reshape(b)
-        stored_params = batch.get(k.action_params).reshape(b, -1)
         if self._apply_fn is not None:
-            lrs = (
-                float(self.actor_optim.param_groups[0]["lr"]),
-                float(self.qvalue_optim.param_groups[0]["lr"]),
-            )
-            if lrs != self._lrs_written:  # two tensor writes only when a scheduler moved them
-                self._lrs.copy_(torch.tensor(lrs))
-                self._lrs_written = lrs
-            if isinstance(loss.goal_features, GoalFeatures):
-                # Raw goal tensors: the features are computed inside the compiled graph.
-                feats, next_feats = loss._goal_inputs(batch), loss._goal_inputs(nxt)
-            else:
-                feats, next_feats = loss._features(batch), loss._features(nxt)
-            # Fill the constant cache outside the graph: filling it while tracing would make the
-            # second call fail a guard on the cache and compile the whole step a second time.
-            self._dout_rows(b, reward.device)
-            args = (feats, next_feats, reward, terminated, action_type, stored_params, self._lrs)
+            self._write_lrs()
+            args = (*self._graph_args(batch), self._lrs)
             if self._compiled_once:
                 return TensorDict(self._apply_fn(*args), batch_size=[])
             try:
@@ -530,10 +619,13 @@ class FusedPDQNStep:
             except Exception as err:  # no C++ compiler, unsupported platform, ...
                 logger.warning("torch.compile of the update failed (%s); running it eagerly", err)
                 self._apply_fn = None
+                self._apply_many_fn = None
                 return self.step(batch)
             self._compiled_once = True
             return TensorDict(metrics, batch_size=[])
 
+        nxt = batch.get("next")
+        reward, terminated, action_type, stored_params = self._inputs(batch)
         feats = loss._features(batch)
         next_feats = loss._features(nxt)
 

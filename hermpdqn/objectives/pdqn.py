@@ -304,6 +304,8 @@ class PDQNUpdater:
         matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
             matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
             fast path only, a ValueError otherwise).
+        steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
+            gradient steps per call of one compiled graph (default 1: one step per call).
     """
 
     def __init__(
@@ -320,6 +322,7 @@ class PDQNUpdater:
         compile_step: bool = False,
         average_tau: float | None = None,
         matmul_precision: str = "float32",
+        steps_per_call: int = 1,
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
@@ -374,7 +377,7 @@ class PDQNUpdater:
                 matmul_precision=matmul_precision,
             )
             if compile_step:
-                self._fused.compile()
+                self._fused.compile(steps_per_call=steps_per_call)
         elif matmul_precision != "float32":
             # The autograd path would need autocast, which lowers every product (the small ones
             # are slower in bfloat16 on CPU) and more than the products: not offered.
@@ -410,6 +413,21 @@ class PDQNUpdater:
         metrics = self._step(batch)
         if self.average is not None:
             self.average.update()
+        return metrics
+
+    def step_many(self, batches: Sequence[TensorDictBase]) -> TensorDict | None:
+        """:meth:`step` on each of ``batches`` in order; the last step's metrics (None if none).
+
+        The same updates as the loop. With a compiled fused step and ``steps_per_call`` n > 1,
+        runs of n steps go through one compiled graph each (less per-call overhead); with the
+        evaluation average kept (``average_tau``), which is updated after every step, or any
+        other path, it is the loop.
+        """
+        if self._fused is not None and self.average is None:
+            return self._fused.step_many(batches)
+        metrics = None
+        for batch in batches:
+            metrics = self.step(batch)
         return metrics
 
     def _step(self, batch: TensorDictBase) -> TensorDict:
