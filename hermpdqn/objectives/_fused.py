@@ -146,7 +146,8 @@ class FusedPDQNStep:
         self.steps_per_call = 1
         """Gradient steps per call of the compiled graph in :meth:`step_many` (see compile)."""
         self.compile_seconds: float | None = None
-        """Wall-clock of the first compiled call (compilation + one step); None until then."""
+        """Wall-clock of the first call of each compiled graph (its compilation + its steps),
+        summed; None until one has run."""
         self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
         self._lrs_written: tuple[float, float] | None = None
 
@@ -615,7 +616,7 @@ class FusedPDQNStep:
                 # so a failure leaves every buffer untouched and the eager step can take over.
                 t0 = time.perf_counter()
                 metrics = self._apply_fn(*args)
-                self.compile_seconds = time.perf_counter() - t0
+                self.compile_seconds = (self.compile_seconds or 0.0) + (time.perf_counter() - t0)
             except Exception as err:  # no C++ compiler, unsupported platform, ...
                 logger.warning("torch.compile of the update failed (%s); running it eagerly", err)
                 self._apply_fn = None
