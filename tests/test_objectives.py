@@ -619,7 +619,9 @@ def test_steps_per_call_is_checked():
 @pytest.mark.slow
 def test_compiled_multi_step_graph_equals_one_step_graphs():
     """Compiled with steps_per_call = 2: 5 batches run as two 2-step calls and one 1-step call
-    (two graphs in all), with the updates of the compiled one-step loop to float rounding."""
+    (two graphs in all), with the updates of the compiled one-step loop bit for bit (inductor
+    emits the same kernels for each unrolled step; full direct runs with steps_per_call=4 also
+    reproduce the one-step compiled runs exactly, benchmarks/RESULTS.md)."""
     a, _ = _updater_pair("multipass", RELAY)
     b, _ = _updater_pair("multipass", RELAY)
     a._fused.compile(steps_per_call=2)
@@ -631,7 +633,7 @@ def test_compiled_multi_step_graph_equals_one_step_graphs():
         for batch in batches:
             mb = b.step(batch)
         for key in sorted(mb.keys()):
-            torch.testing.assert_close(ma[key], mb[key], rtol=1e-4, atol=1e-5)
+            assert torch.equal(ma[key], mb[key]), key
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 3  # a: 2 graphs, b: 1
     for key, value in b.loss.state_dict().items():
-        torch.testing.assert_close(a.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+        assert torch.equal(a.loss.state_dict()[key], value), key
