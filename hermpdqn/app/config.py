@@ -164,7 +164,8 @@ class OptimConfig:
     numbers), or bfloat16: products of at least 3·2^20 multiply-adds (the relay network's
     hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
     accumulated in float32; weights, gradients, losses and Adam stay float32. On CPUs with
-    bfloat16 matrix units (AMX) a relay update step is 12-15 % faster (benchmarks/RESULTS.md);
+    bfloat16 matrix units (AMX) a relay update step takes 0.86x the time (benchmarks/RESULTS.md,
+    update_variants; a full relay pair's gradient steps 469/479 s against 607/609 s);
     it changes the numerics (about 3 significant digits per product), so its runs have their
     own learning results (benchmarks variant hermpdqn-bf16). The built-in networks only."""
     steps_per_call: int = 1

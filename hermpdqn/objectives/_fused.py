@@ -43,10 +43,10 @@ MATMUL_PRECISIONS = ("float32", "bfloat16")
 BF16_MIN_MACS = 3 * 2**20
 """With ``matmul_precision="bfloat16"``, a product ``[m, k] @ [k, n]`` runs in bfloat16 when it
 has at least this many multiply-adds (m·k·n); smaller ones stay float32. On this project's
-2-core CPU (AMX, oneDNN, one thread, idle) bfloat16 was 2.5-4x faster for the relay network's
-large products (512x256 @ 256x128: 301 -> 79 us; 384x128 @ 128x256: 190 -> 57 us), 1.4-1.8x for
-products of 3-4 M multiply-adds (384x64 @ 64x128: 45 -> 33 us), and slower below about 2 M
-(oneDNN's per-call cost: 128x14 @ 14x256: 12 -> 24 us)."""
+2-core CPU (AMX, oneDNN, one thread; benchmarks/RESULTS.md, ``update_variants``, under load)
+bfloat16 took 0.27-0.31x the float32 time for the relay network's large products (512x256 @
+(128x256)^T: 354 -> 97 us), 0.53-0.74x for products of 3-4 M multiply-adds, and 1.6-3x for
+those of 1 M and below (oneDNN's per-call cost: 128x14 @ (256x14)^T: 16 -> 49 us)."""
 
 
 def fused_supported(actor: nn.Module, qnet: nn.Module) -> bool:
