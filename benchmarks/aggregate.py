@@ -865,6 +865,17 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "32 environments and the compiled update. Wall-clock as above: whatever load the runs "
         "shared the cores with (the run_speed sections time idle pairs).",
         _variant_comparison(runs, "relay", "hermpdqn", "hermpdqn-bf16"),
+        "### Several gradient steps per compiled call (the fast configurations)",
+        "`hermpdqn-spc4` (direct) and `hermpdqn-bf16-spc4` (relay): the compiled update with "
+        "`optim.steps_per_call=4`, an episode's gradient steps four at a time through one graph. "
+        "It is meant to train bit for bit as one step per call; checked against the runs of the "
+        "same seed and width with one step per call (`hermpdqn-compiled`, `hermpdqn-bf16`): "
+        f"{_same_training_text(runs, 'hermpdqn-spc4', 'hermpdqn-compiled')}; "
+        f"{_same_training_text(runs, 'hermpdqn-bf16-spc4', 'hermpdqn-bf16')}. The relay "
+        "configuration's runs here use 64 environments (the issue-6 relay timing pair used 32: "
+        "`run_speed_relay_ne32_compiled-bf16-spc4`), so they are their own learning results:",
+        _table(runs, "direct", ("hermpdqn-compiled", "hermpdqn-spc4"), paper=False),
+        _table(runs, "relay", ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4"), paper=False),
     ]
     agg = _aggregate_iqm(runs)
     if agg:
