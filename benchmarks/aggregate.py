@@ -341,9 +341,12 @@ def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "tar
     )
 
 
-def _same_training_text(runs: Sequence[Run], label: str, base: str) -> str:
+def _same_training_text(
+    runs: Sequence[Run], label: str, base: str, what: str = "the default runs"
+) -> str:
     """Per env: how many of ``label``'s finished runs score exactly as ``base``'s run of the same
-    seed with the online and the target networks (i.e. trained identically), and which do not."""
+    seed with the online and the target networks (i.e. trained identically), and which do not;
+    ``what`` names ``base``'s runs in the text."""
     by_key = {(r.label, r.env, r.seed, r.num_envs): r for r in runs if r.status == "done"}
     parts = []
     for env in sorted({r.env for r in runs if r.label == label and r.status == "done"}):
@@ -361,7 +364,7 @@ def _same_training_text(runs: Sequence[Run], label: str, base: str) -> str:
                 commits = "/".join(",".join(x.commits) or "unrecorded" for x in (r, b))
                 differ.append(f"seed {r.seed} (code {commits})")
         if same or differ:
-            text = f"{env}: {same} of {same + len(differ)} seeds score exactly as the default runs"
+            text = f"{env}: {same} of {same + len(differ)} seeds score exactly as {what}"
             parts.append(text + (f"; not {', '.join(differ)}" if differ else ""))
     return "; ".join(parts) or "no pairs of runs to compare yet"
 
@@ -868,12 +871,14 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "### Several gradient steps per compiled call (the fast configurations)",
         "`hermpdqn-spc4` (direct) and `hermpdqn-bf16-spc4` (relay): the compiled update with "
         "`optim.steps_per_call=4`, an episode's gradient steps four at a time through one graph. "
-        "It is meant to train bit for bit as one step per call; checked against the runs of the "
-        "same seed and width with one step per call (`hermpdqn-compiled`, `hermpdqn-bf16`): "
-        f"{_same_training_text(runs, 'hermpdqn-spc4', 'hermpdqn-compiled')}; "
-        f"{_same_training_text(runs, 'hermpdqn-bf16-spc4', 'hermpdqn-bf16')}. The relay "
-        "configuration's runs here use 64 environments (the issue-6 relay timing pair used 32: "
-        "`run_speed_relay_ne32_compiled-bf16-spc4`), so they are their own learning results:",
+        "It is meant to train bit for bit as one step per call; checked against the direct runs "
+        "of the same seed and width with one step per call (`hermpdqn-compiled`): "
+        + _same_training_text(
+            runs, "hermpdqn-spc4", "hermpdqn-compiled", "the one-step compiled runs"
+        )
+        + ". The relay configuration's runs here use 64 environments, so they have no one-step "
+        "twin here and are their own learning results (the issue-6 relay timing pair ran 32: "
+        "section `run_speed_relay_ne32_compiled-bf16-spc4`, with its runs' success rates):",
         _table(runs, "direct", ("hermpdqn-compiled", "hermpdqn-spc4"), paper=False),
         _table(runs, "relay", ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4"), paper=False),
     ]
