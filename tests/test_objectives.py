@@ -637,3 +637,25 @@ def test_compiled_multi_step_graph_equals_one_step_graphs():
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 3  # a: 2 graphs, b: 1
     for key, value in b.loss.state_dict().items():
         assert torch.equal(a.loss.state_dict()[key], value), key
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+def test_bfloat16_target_pass_is_the_modules_forward_with(kind, monkeypatch):
+    """The bfloat16 step computes the target networks' values itself (to route the products);
+    with no product lowered, that is the modules' own forward_with, to float32 rounding."""
+    from hermpdqn.objectives import _fused
+
+    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 2**62)  # nothing lowered
+    low, _ = _bf16_pair(kind, RELAY, monkeypatch)
+    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 2**62)
+    fused = low._fused
+    # Targets apart from the online weights (they start equal), so that a pass reading the
+    # online weights would fail.
+    fused.target_flat.add_(0.1 * torch.randn_like(fused.target_flat))
+    feats = low.loss._features(_batch(32, 5, 3))
+    x_own = fused._actor_forward(feats, fused.ta)[2]
+    x_ref = fused.actor_net.forward_with(fused.ta, feats)
+    torch.testing.assert_close(x_own, x_ref)
+    torch.testing.assert_close(
+        fused._target_q_values(feats, x_own), fused.qnet.forward_with(fused.tq, feats, x_ref)
+    )
