@@ -549,3 +549,24 @@ def test_trainer_restricts_samples_to_the_loss_keys(tmp_path: Path) -> None:
         loss_keys = {(k,) if isinstance(k, str) else tuple(k) for k in trainer.agent.loss.in_keys}
         assert loss_keys <= set(keys_)
         assert ("state", "position") not in keys_ and ("state", "carrying") in keys_
+
+
+def test_update_many_keeps_a_subclass_own_update() -> None:
+    """The trainer calls Agent.update_many once per episode: the built-in agent hands the batches
+    to the updater's step_many; a subclass that overrides update gets it called per batch."""
+    from types import SimpleNamespace
+
+    from hermpdqn.app.agent import Agent
+
+    class CountingAgent(Agent):
+        def update(self, batch):
+            self.seen.append(batch)
+            return {"steps": len(self.seen)}
+
+    custom = object.__new__(CountingAgent)
+    custom.seen = []
+    assert custom.update_many(["a", "b", "c"]) == {"steps": 3} and custom.seen == ["a", "b", "c"]
+    assert custom.update_many([]) is None
+    builtin = object.__new__(Agent)
+    builtin.updater = SimpleNamespace(step_many=lambda batches: ("step_many", tuple(batches)))
+    assert builtin.update_many(["a", "b"]) == ("step_many", ("a", "b"))

@@ -157,7 +157,14 @@ class Agent:
 
     def update_many(self, batches: Sequence[TensorDictBase]) -> TensorDictBase | None:
         """One gradient step per batch, in order (:meth:`PDQNUpdater.step_many`); the last
-        step's metrics, None for no batches."""
+        step's metrics, None for no batches. The trainer calls this once per episode. A subclass
+        that overrides :meth:`update` keeps its own step: its :meth:`update` is called per batch.
+        """
+        if type(self).update is not Agent.update:
+            metrics = None
+            for batch in batches:
+                metrics = self.update(batch)
+            return metrics
         return self.updater.step_many(batches)
 
     def set_episode(self, episode: int) -> None:
