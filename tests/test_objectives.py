@@ -659,3 +659,19 @@ def test_bfloat16_target_pass_is_the_modules_forward_with(kind, monkeypatch):
     torch.testing.assert_close(
         fused._target_q_values(feats, x_own), fused.qnet.forward_with(fused.tq, feats, x_ref)
     )
+
+
+def test_step_many_keeps_a_subclass_own_step_and_checks_steps_per_call():
+    class Counting(PDQNUpdater):
+        calls = 0
+
+        def step(self, batch):
+            Counting.calls += 1
+            return super().step(batch)
+
+    up = Counting(_loss())
+    up.step_many([_batch(16, 5, 3, seed=i) for i in range(3)])
+    assert Counting.calls == 3
+    for bad in (0, 2.0, False):
+        with pytest.raises(ValueError, match="steps_per_call must be a positive int"):
+            PDQNUpdater(_loss(), steps_per_call=bad)

@@ -330,6 +330,10 @@ class PDQNUpdater:
             raise ValueError(
                 f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}"
             )
+        if isinstance(steps_per_call, bool) or not isinstance(steps_per_call, int):
+            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
+        if steps_per_call < 1:
+            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
         self.loss = loss
         self.soft_update = SoftUpdate(loss, tau=tau)
         self.actor_params = [
@@ -420,10 +424,13 @@ class PDQNUpdater:
 
         The same updates as the loop. With a compiled fused step and ``steps_per_call`` n > 1,
         runs of n steps go through one compiled graph each (less per-call overhead); with the
-        evaluation average kept (``average_tau``), which is updated after every step, or any
-        other path, it is the loop.
+        evaluation average kept (``average_tau``), which is updated after every step, in a
+        subclass that overrides ``step`` or ``_step``, or on any other path, it is the loop.
         """
-        if self._fused is not None and self.average is None:
+        customised = type(self).step is not PDQNUpdater.step or (
+            type(self)._step is not PDQNUpdater._step
+        )
+        if self._fused is not None and self.average is None and not customised:
             return self._fused.step_many(batches)
         metrics = None
         for batch in batches:
