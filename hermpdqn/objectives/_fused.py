@@ -49,6 +49,18 @@ bfloat16 took 0.27-0.31x the float32 time for the relay network's large products
 those of 1 M and below (oneDNN's per-call cost: 128x14 @ (256x14)^T: 16 -> 49 us)."""
 
 
+def check_matmul_precision(value: object) -> None:
+    """ValueError unless ``value`` is one of :data:`MATMUL_PRECISIONS`."""
+    if value not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {value!r}")
+
+
+def check_steps_per_call(value: object) -> None:
+    """ValueError unless ``value`` is a positive int (a bool is not)."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"steps_per_call must be a positive int, got {value!r}")
+
+
 def fused_supported(actor: nn.Module, qnet: nn.Module) -> bool:
     """Whether :class:`FusedPDQNStep` can run these networks (exact built-in classes only)."""
     return type(actor) is ActorParamNet and type(qnet) in (MultiPassQNet, SinglePassQNet)
@@ -109,10 +121,7 @@ class FusedPDQNStep:
         tau: float,
         matmul_precision: str = "float32",
     ) -> None:
-        if matmul_precision not in MATMUL_PRECISIONS:
-            raise ValueError(
-                f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}"
-            )
+        check_matmul_precision(matmul_precision)
         self.matmul_precision = matmul_precision
         self._bf16 = matmul_precision == "bfloat16"
         self.loss = loss
@@ -140,9 +149,8 @@ class FusedPDQNStep:
         self._dout_cache: dict[tuple[int, torch.device], Tensor] = {}
         self._compute_fn = self._compute
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
-        self._compiled_once = False  # whether _apply_fn has run (compiled) once
         self._apply_many_fn: Callable[..., dict[str, Tensor]] | None = None  # steps_per_call > 1
-        self._many_compiled_once = False
+        self._graphs_run: set[str] = set()  # the compiled graphs ("one", "many") that have run
         self.steps_per_call = 1
         """Gradient steps per call of the compiled graph in :meth:`step_many` (see compile)."""
         self.compile_seconds: float | None = None
@@ -477,10 +485,7 @@ class FusedPDQNStep:
         :meth:`step_many` uses (its first call compiles it: about ``steps_per_call`` times the
         one-step graph's compile time).
         """
-        if isinstance(steps_per_call, bool) or not isinstance(steps_per_call, int):
-            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
-        if steps_per_call < 1:
-            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
+        check_steps_per_call(steps_per_call)
         kwargs.setdefault("dynamic", False)
         kwargs.setdefault("fullgraph", True)
         if self.flat.device.type == "cpu" and "mode" not in kwargs:
@@ -489,7 +494,7 @@ class FusedPDQNStep:
             # vs 1.41 ms, 2-core CPU under load), and a cached graph loads in ~1 s instead of
             # ~6 s. Its first, uncached compile is slower (35-55 s vs 13-50 s).
             kwargs.setdefault("options", {"cpp_wrapper": True})
-        self._compiled_once = False
+        self._graphs_run = set()
         groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
         if any(g["amsgrad"] for g in groups):
             self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
@@ -498,7 +503,6 @@ class FusedPDQNStep:
         self._lrs_written = None
         self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
         self.steps_per_call = steps_per_call
-        self._many_compiled_once = False
         self._apply_many_fn = None
         if steps_per_call > 1:
             self._apply_many_fn = torch.compile(  # type: ignore[call-overload]
@@ -567,24 +571,18 @@ class FusedPDQNStep:
         """
         n = self.steps_per_call
         metrics: TensorDict | None = None
-        start = 0
+        done = 0
         if self._apply_many_fn is not None and n > 1 and len(batches) >= n:
             if not self._layout_intact():
                 self.relayout()
             self._write_lrs()
-            full = len(batches) // n * n
-            for start in range(0, full, n):
-                steps = tuple(self._graph_args(b) for b in batches[start : start + n])
-                if self._many_compiled_once:
-                    metrics = TensorDict(self._apply_many_fn(steps, self._lrs), batch_size=[])
-                    continue
+            while done + n <= len(batches):
+                steps = tuple(self._graph_args(b) for b in batches[done : done + n])
                 try:  # fullgraph=True: a failure happens before anything is executed
-                    t0 = time.perf_counter()
-                    out = self._apply_many_fn(steps, self._lrs)
-                    self.compile_seconds = (self.compile_seconds or 0.0) + (
-                        time.perf_counter() - t0
-                    )
+                    out = self._call_graph("many", self._apply_many_fn, steps, self._lrs)
                 except Exception as err:
+                    if "many" in self._graphs_run:
+                        raise  # not a compilation failure: the graph has run before
                     logger.warning(
                         "torch.compile of %d update steps per call failed (%s); one per call",
                         n,
@@ -592,13 +590,22 @@ class FusedPDQNStep:
                     )
                     self._apply_many_fn = None
                     break
-                self._many_compiled_once = True
                 metrics = TensorDict(out, batch_size=[])
-            else:
-                start = full
-        for batch in batches[start:]:
+                done += n
+        for batch in batches[done:]:
             metrics = self.step(batch)
         return metrics
+
+    def _call_graph(self, name: str, fn: Callable[..., dict[str, Tensor]], *args: object):
+        """``fn(*args)``; its first call (compilation + its steps) is added to
+        :attr:`compile_seconds`, and remembered under ``name``."""
+        if name in self._graphs_run:
+            return fn(*args)
+        t0 = time.perf_counter()
+        out = fn(*args)
+        self.compile_seconds = (self.compile_seconds or 0.0) + (time.perf_counter() - t0)
+        self._graphs_run.add(name)
+        return out
 
     @torch.no_grad()
     def step(self, batch: TensorDictBase) -> TensorDict:
@@ -609,20 +616,17 @@ class FusedPDQNStep:
         if self._apply_fn is not None:
             self._write_lrs()
             args = (*self._graph_args(batch), self._lrs)
-            if self._compiled_once:
-                return TensorDict(self._apply_fn(*args), batch_size=[])
             try:
                 # fullgraph=True: compilation finishes (or fails) before anything is executed,
                 # so a failure leaves every buffer untouched and the eager step can take over.
-                t0 = time.perf_counter()
-                metrics = self._apply_fn(*args)
-                self.compile_seconds = (self.compile_seconds or 0.0) + (time.perf_counter() - t0)
+                metrics = self._call_graph("one", self._apply_fn, *args)
             except Exception as err:  # no C++ compiler, unsupported platform, ...
+                if "one" in self._graphs_run:
+                    raise  # not a compilation failure: the graph has run before
                 logger.warning("torch.compile of the update failed (%s); running it eagerly", err)
                 self._apply_fn = None
                 self._apply_many_fn = None
                 return self.step(batch)
-            self._compiled_once = True
             return TensorDict(metrics, batch_size=[])
 
         nxt = batch.get("next")

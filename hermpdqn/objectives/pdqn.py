@@ -35,7 +35,12 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from hermpdqn import keys
 from hermpdqn.modules.goal_features import GoalFeatures
-from hermpdqn.objectives._fused import MATMUL_PRECISIONS, FusedPDQNStep, fused_supported
+from hermpdqn.objectives._fused import (
+    FusedPDQNStep,
+    check_matmul_precision,
+    check_steps_per_call,
+    fused_supported,
+)
 from hermpdqn.objectives.averaging import PolyakAverage
 
 
@@ -326,14 +331,8 @@ class PDQNUpdater:
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
-        if matmul_precision not in MATMUL_PRECISIONS:
-            raise ValueError(
-                f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {matmul_precision!r}"
-            )
-        if isinstance(steps_per_call, bool) or not isinstance(steps_per_call, int):
-            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
-        if steps_per_call < 1:
-            raise ValueError(f"steps_per_call must be a positive int, got {steps_per_call!r}")
+        check_matmul_precision(matmul_precision)
+        check_steps_per_call(steps_per_call)
         self.loss = loss
         self.soft_update = SoftUpdate(loss, tau=tau)
         self.actor_params = [
