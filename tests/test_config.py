@@ -46,6 +46,16 @@ def test_task_hyperparameters_follow_the_paper() -> None:
     assert not _compose("env=relay", "algo=herpdqn").env.goal_switching
 
 
+def test_updates_multiplier_scales_both_update_rules() -> None:
+    """U of Algorithm 1 times optim.updates_multiplier: the constant U and the relay rule alike."""
+    direct = _compose("env=direct", "optim.updates_multiplier=2").optim
+    relay = _compose("env=relay").optim
+    relay2 = _compose("env=relay", "optim.updates_multiplier=2").optim
+    assert direct.updates_for_episode(100) == 80
+    assert [relay.updates_for_episode(t) for t in (1, 11, 12, 100)] == [1, 2, 2, 10]
+    assert [relay2.updates_for_episode(t) for t in (1, 11, 12, 100)] == [2, 4, 4, 20]
+
+
 def test_original_presets_flip_the_disagreements() -> None:
     d, r = _compose("env=direct_original"), _compose("env=relay_original")
     assert not d.env.negative_acceleration and d.env.eval_max_steps == 200
@@ -79,6 +89,7 @@ def test_original_presets_flip_the_disagreements() -> None:
         ),
         ("optim.lr_final_fraction=1.5", "optim.lr_final_fraction=1.5: must be in [0, 1]"),
         ("optim.steps_per_call=0", "optim.steps_per_call=0: must be a positive integer"),
+        ("optim.updates_multiplier=0", "optim.updates_multiplier=0: must be a positive integer"),
         (
             "optim.matmul_precision=float16",
             "optim.matmul_precision='float16': allowed values are float32, bfloat16",

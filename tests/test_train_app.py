@@ -140,6 +140,16 @@ def test_many_envs_finishing_together_never_overrun_the_budget(tmp_path: Path) -
     assert info["updates"] == last["counters/updates"] == 5 * 3
 
 
+def test_updates_multiplier_multiplies_each_episodes_updates(tmp_path: Path) -> None:
+    """optim.updates_multiplier=3: three times the gradient steps after every episode, as the
+    trainer counts them (run.json), from the first episode that trains."""
+    _run(tmp_path / "m1", "optim.learning_starts=1")
+    _run(tmp_path / "m3", "optim.learning_starts=1", "optim.updates_multiplier=3")
+    n1 = json.loads((tmp_path / "m1" / "run.json").read_text())["updates"]
+    n3 = json.loads((tmp_path / "m3" / "run.json").read_text())["updates"]
+    assert n1 == 4 * 3 and n3 == 3 * n1
+
+
 COUNTING_BUFFERS = """
 from hermpdqn.data import HindsightReplayBuffer
 

@@ -144,6 +144,10 @@ class OptimConfig:
     """U: gradient steps after each completed episode (used when updates_from_length is false)."""
     updates_from_length: bool = False
     """Relay rule: U = floor(0.1·(T - 1)) + 1 for an episode of T steps."""
+    updates_multiplier: int = 1
+    """Beyond the paper: m·U gradient steps after each episode instead of U (1: the paper's U).
+    A higher update-to-data ratio for a task whose budget of episodes is fixed; an integer, so
+    that m = 1 is exactly the paper's schedule and each episode's steps stay a whole number."""
     learning_starts: int = 128
     """Stored transitions before the first update."""
     lr_schedule: str = "constant"
@@ -175,10 +179,10 @@ class OptimConfig:
     The multi-step graph compiles in about steps_per_call times the one-step graph's time."""
 
     def updates_for_episode(self, length: int) -> int:
-        """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for T steps (relay)."""
-        if self.updates_from_length:
-            return int(0.1 * (length - 1)) + 1
-        return self.updates_per_episode
+        """U of Algorithm 1: constant (direct: 40), or ⌊0.1·(T − 1)⌋ + 1 for T steps (relay);
+        times ``updates_multiplier``."""
+        base = int(0.1 * (length - 1)) + 1 if self.updates_from_length else self.updates_per_episode
+        return self.updates_multiplier * base
 
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
@@ -212,6 +216,12 @@ class OptimConfig:
             "optim.updates_per_episode",
             self.updates_per_episode,
             "must be >= 0",
+        )
+        _check(
+            self.updates_multiplier >= 1,
+            "optim.updates_multiplier",
+            self.updates_multiplier,
+            "must be a positive integer (1: the paper's U)",
         )
         _check(
             self.learning_starts >= 0, "optim.learning_starts", self.learning_starts, "must be >= 0"
