@@ -114,6 +114,30 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
             "optim.steps_per_call=4",
         ),
     ),
+    # Beyond the paper, on the relay task's fast configuration (with --num-envs 32, paired by
+    # seed with hermpdqn-bf16, which trains bit for bit as bf16-spc4): the relay agent's
+    # periodic evaluations plateau near 0.9 from episode ~19 000 on and swing by ±0.05 between
+    # evaluations, so the budget of episodes is not what limits it. Two levers against that:
+    # both learning rates annealed linearly to 10 % (lrdecay), and twice the paper's gradient
+    # steps after each episode (u2: optim.updates_multiplier=2, about 1.7x the run's time).
+    "hermpdqn-bf16-spc4-lrdecay": (
+        "hermpdqn",
+        (
+            "optim.compile_update=true",
+            "optim.matmul_precision=bfloat16",
+            "optim.steps_per_call=4",
+            "optim.lr_schedule=linear",
+        ),
+    ),
+    "hermpdqn-bf16-spc4-u2": (
+        "hermpdqn",
+        (
+            "optim.compile_update=true",
+            "optim.matmul_precision=bfloat16",
+            "optim.steps_per_call=4",
+            "optim.updates_multiplier=2",
+        ),
+    ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
 ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
@@ -144,6 +168,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-compiled", "direct")]
     grid += [("hermpdqn-bf16", "relay")]
     grid += [("hermpdqn-spc4", "direct"), ("hermpdqn-bf16-spc4", "relay")]
+    grid += [("hermpdqn-bf16-spc4-lrdecay", "relay"), ("hermpdqn-bf16-spc4-u2", "relay")]
     return grid
 
 

@@ -609,6 +609,34 @@ def test_step_many_without_a_multi_step_graph_is_the_step_loop():
                 assert torch.equal(a, b)
 
 
+@pytest.mark.parametrize("steps_per_call", [1, 2])
+def test_compiled_step_follows_a_learning_rate_schedule_without_recompiling(steps_per_call):
+    """The learning rates change between episodes (optim.lr_schedule): the compiled graphs read
+    them from a tensor, so each graph is traced once, and the updates follow the new rates as
+    the autograd step does. Traced by dynamo with the eager backend (no inductor: seconds);
+    reading the rate inside the graph made every change a recompile, and the recompile limit
+    then failed the run (found on the relay task with optim.lr_schedule=linear)."""
+    from torch._dynamo.testing import CompileCounter
+
+    fast, ref = _updater_pair("multipass", RELAY)
+    counter = CompileCounter()
+    torch._dynamo.reset()
+    fast._fused.compile(backend=counter, steps_per_call=steps_per_call)
+    for episode in range(4):
+        for up in (fast, ref):
+            for optim, base in ((up.actor_optim, 1e-2), (up.qvalue_optim, 1e-2)):
+                optim.param_groups[0]["lr"] = base * (1.0 - 0.2 * episode)
+        batches = [_batch(32, 5, 3, seed=10 * episode + i) for i in range(2)]
+        mf = fast.step_many(batches)
+        for b in batches:
+            mr = ref.step(b)
+        for key in sorted(mr.keys()):
+            torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    assert counter.frame_count == 1  # one graph traced (the 2-step one, or the one-step one)
+    for key, value in ref.loss.state_dict().items():
+        torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+
+
 def test_steps_per_call_is_checked():
     fast, _ = _updater_pair("multipass", RELAY)
     for bad in (0, -1, 1.5, True):

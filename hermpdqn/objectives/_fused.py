@@ -158,6 +158,7 @@ class FusedPDQNStep:
         summed; None until one has run."""
         self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
         self._lrs_written: tuple[float, float] | None = None
+        self._adam_constants = self._read_adam_constants()
 
     # ------------------------------------------------------------------ buffers
     def _layout(self) -> None:
@@ -453,25 +454,23 @@ class FusedPDQNStep:
                 norm = torch.linalg.vector_norm(grad)
                 metrics[name] = norm
                 grad.mul_((max_norm / (norm + 1e-6)).clamp(max=1.0))
-        for i, (optim, p, g, m, v) in enumerate(
+        for i, ((beta1, beta2, eps, weight_decay, maximize), p, g, m, v) in enumerate(
             (
-                (self.actor_optim, self.p_actor, self.g_actor, self.m_actor, self.v_actor),
-                (self.qvalue_optim, self.p_q, self.g_q, self.m_q, self.v_q),
+                (self._adam_constants[0], self.p_actor, self.g_actor, self.m_actor, self.v_actor),
+                (self._adam_constants[1], self.p_q, self.g_q, self.m_q, self.v_q),
             )
         ):
-            group = optim.param_groups[0]
-            beta1, beta2 = group["betas"]
             step = self.steps[i]
             step.add_(1)
-            if group["maximize"]:
+            if maximize:
                 g = -g
-            if group["weight_decay"]:
-                g = g + group["weight_decay"] * p
+            if weight_decay:
+                g = g + weight_decay * p
             m.lerp_(g, 1.0 - beta1)
             v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
             bias_correction1 = 1.0 - beta1**step
             bias_correction2_sqrt = (1.0 - beta2**step).sqrt()
-            denom = (v.sqrt() / bias_correction2_sqrt).add_(group["eps"])
+            denom = (v.sqrt() / bias_correction2_sqrt).add_(eps)
             p.sub_(lrs[i] / bias_correction1 * m / denom)
         self.target_flat.lerp_(self.flat, self.tau)
         return metrics
@@ -488,7 +487,7 @@ class FusedPDQNStep:
         check_steps_per_call(steps_per_call)
         kwargs.setdefault("dynamic", False)
         kwargs.setdefault("fullgraph", True)
-        if self.flat.device.type == "cpu" and "mode" not in kwargs:
+        if self.flat.device.type == "cpu" and "mode" not in kwargs and "backend" not in kwargs:
             # Inductor's C++ wrapper calls the graph's ~100 small kernels from C++ instead of
             # Python: 6-11 % faster per step here (relay 3.47-3.57 vs 3.80-3.91 ms, direct 1.32
             # vs 1.41 ms, 2-core CPU under load), and a cached graph loads in ~1 s instead of
@@ -540,7 +539,20 @@ class FusedPDQNStep:
         self._dout_rows(batch.batch_size[0], reward.device)
         return (feats, next_feats, reward, terminated, action_type, stored_params)
 
+    def _read_adam_constants(self) -> tuple[tuple[float, float, float, float, bool], ...]:
+        """(beta1, beta2, eps, weight_decay, maximize) of the actor's and the Q-network's Adam."""
+        groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
+        return tuple((*g["betas"], g["eps"], g["weight_decay"], g["maximize"]) for g in groups)
+
     def _write_lrs(self) -> None:
+        """Hand the optimisers' current settings to the compiled graph, outside it.
+
+        Reading a param_group inside the graph makes dynamo guard on the whole group, its "lr"
+        included, so a learning-rate schedule (optim.lr_schedule) recompiled the graph at every
+        change of the rate until the recompile limit failed the run. The rates reach the graph
+        as the tensor ``_lrs``; Adam's other settings as the plain tuple ``_adam_constants``
+        (guarded as constants: changing one of them does recompile, correctly)."""
+        self._adam_constants = self._read_adam_constants()
         lrs = (
             float(self.actor_optim.param_groups[0]["lr"]),
             float(self.qvalue_optim.param_groups[0]["lr"]),
