@@ -82,6 +82,8 @@ DISPLAY = {
     "hermpdqn-bf16": "HER-MPDQN, bfloat16 products (`optim.matmul_precision=bfloat16`)",
     "hermpdqn-spc4": "HER-MPDQN, compiled update, 4 steps per call (`optim.steps_per_call=4`)",
     "hermpdqn-bf16-spc4": "HER-MPDQN, bfloat16 products, compiled, 4 steps per call",
+    "hermpdqn-bf16-spc4-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, rates annealed to 10 %",
+    "hermpdqn-bf16-spc4-u2": "HER-MPDQN, bfloat16, 4 steps per call, twice the gradient steps",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -881,6 +883,24 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "section `run_speed_relay_ne32_compiled-bf16-spc4`, with its runs' success rates):",
         _table(runs, "direct", ("hermpdqn-compiled", "hermpdqn-spc4"), paper=False),
         _table(runs, "relay", ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4"), paper=False),
+        "### Against the relay plateau: annealed learning rates, twice the gradient steps",
+        "The relay agent's periodic evaluations level off near 0.9 from episode ~19 000 on and "
+        "swing by about ±0.05 between evaluations, so the paper's 30 000 episodes are not what "
+        "holds it below the 0.95 aim. On the fast relay configuration at 32 environments "
+        "(bfloat16 products, compiled, 4 steps per call; paired by seed with `hermpdqn-bf16`, "
+        "which trains bit for bit as it): both learning rates annealed linearly to 10 % over the "
+        "budget (`optim.lr_schedule=linear`, variant `hermpdqn-bf16-spc4-lrdecay`), and twice "
+        "the paper's gradient steps after each episode (`optim.updates_multiplier=2`, variant "
+        "`hermpdqn-bf16-spc4-u2`). Target networks; wall-clock under whatever load the runs "
+        "shared the cores with.",
+        _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay"),
+        _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-u2"),
+        _table(
+            runs,
+            "relay",
+            ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-u2"),
+            paper=False,
+        ),
     ]
     agg = _aggregate_iqm(runs)
     if agg:
