@@ -82,6 +82,7 @@ DISPLAY = {
     "hermpdqn-bf16": "HER-MPDQN, bfloat16 products (`optim.matmul_precision=bfloat16`)",
     "hermpdqn-spc4": "HER-MPDQN, compiled update, 4 steps per call (`optim.steps_per_call=4`)",
     "hermpdqn-bf16-spc4": "HER-MPDQN, bfloat16 products, compiled, 4 steps per call",
+    "hermpdqn-spc4-lrq1e-3": "HER-MPDQN, compiled, 4 steps per call, Q learning rate 1e-3",
     "hermpdqn-bf16-spc4-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, rates annealed to 10 %",
     "hermpdqn-bf16-spc4-u2": "HER-MPDQN, bfloat16, 4 steps per call, twice the gradient steps",
 }

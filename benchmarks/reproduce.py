@@ -120,6 +120,13 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # evaluations, so the budget of episodes is not what limits it. Two levers against that:
     # both learning rates annealed linearly to 10 % (lrdecay), and twice the paper's gradient
     # steps after each episode (u2: optim.updates_multiplier=2, about 1.7x the run's time).
+    # The direct task's fast configuration (with --num-envs 32) at the lower Q learning rate
+    # that lifted it to 0.954 with 8 environments, eager (hermpdqn-lrq1e-3): whether one
+    # configuration meets both the speed goal and the 0.95 aim.
+    "hermpdqn-spc4-lrq1e-3": (
+        "hermpdqn",
+        ("optim.compile_update=true", "optim.steps_per_call=4", "optim.lr_qvalue=1e-3"),
+    ),
     "hermpdqn-bf16-spc4-lrdecay": (
         "hermpdqn",
         (
@@ -168,6 +175,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-compiled", "direct")]
     grid += [("hermpdqn-bf16", "relay")]
     grid += [("hermpdqn-spc4", "direct"), ("hermpdqn-bf16-spc4", "relay")]
+    grid += [("hermpdqn-spc4-lrq1e-3", "direct")]
     grid += [("hermpdqn-bf16-spc4-lrdecay", "relay"), ("hermpdqn-bf16-spc4-u2", "relay")]
     return grid
 
