@@ -607,6 +607,44 @@ def _variant_comparison(
     )
 
 
+def _late_evaluations(runs: Sequence[Run], env: str, labels: Sequence[str]) -> str:
+    """Per (label, num_envs) group of finished paper-budget runs: their periodic evaluations
+    of the target networks (``eval/success_rate_target``, 100 greedy episodes each; runs from
+    before it was logged are left out) over the last third of the training
+    budget: the mean over seeds of each run's mean, of each run's standard deviation across
+    those evaluations (how far the greedy policy swings late in training), and of its lowest
+    one; beside the same runs' final 1000-episode score."""
+    rows = []
+    for label in labels:
+        groups: dict[int | None, list[Run]] = {}
+        for r in runs:
+            if r.label == label and r.env == env and r.status == "done" and r.paper_budget:
+                groups.setdefault(r.num_envs, []).append(r)
+        for num_envs, group in sorted(groups.items(), key=lambda kv: kv[0] or 0):
+            means, stds, lows, final = [], [], [], []
+            for r in group:
+                eps, vals = read_curve(r.run_dir, "eval/success_rate_target")
+                late = vals[eps > r.budget * 2 / 3]
+                if late.size >= 2:
+                    means.append(float(late.mean()))
+                    stds.append(float(late.std(ddof=1)))
+                    lows.append(float(late.min()))
+                    final.append(float(r.eval["success_rate"]))  # type: ignore[index]
+            if not means:
+                continue
+            rows.append(
+                f"| `{label}` | {num_envs or 1} | {len(means)} | {np.mean(means):.3f} | "
+                f"{np.mean(stds):.3f} | {np.mean(lows):.3f} | {np.mean(final):.3f} |"
+            )
+    if not rows:
+        return "(no finished runs with periodic evaluations yet)"
+    return (
+        "| variant | envs | seeds | late periodic evaluations: mean | their std within a run "
+        "(mean over seeds) | their lowest (mean over seeds) | final score (mean) |\n"
+        "|---|---|---|---|---|---|---|\n" + "\n".join(rows)
+    )
+
+
 POWER_Z = NormalDist().inv_cdf(0.975) + NormalDist().inv_cdf(0.8)
 """z of a two-sided 5 % test plus z of 80 % power (normal approximation)."""
 POWER_MAX_SEEDS = 1000
@@ -901,6 +939,19 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
             "relay",
             ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-u2"),
             paper=False,
+        ),
+        "The periodic evaluations of the last third of training (episodes 20 001-30 000, one "
+        "every 1000 episodes, 100 greedy episodes each, target networks), per variant and width:",
+        _late_evaluations(
+            runs,
+            "relay",
+            (
+                "hermpdqn",
+                "hermpdqn-bf16",
+                "hermpdqn-bf16-spc4",
+                "hermpdqn-bf16-spc4-lrdecay",
+                "hermpdqn-bf16-spc4-u2",
+            ),
         ),
     ]
     agg = _aggregate_iqm(runs)

@@ -753,3 +753,29 @@ def test_variant_comparison_pairs_a_variant_with_the_default_at_one_width(tmp_pa
     assert "no hermpdqn-bf16 direct runs" in agg._variant_comparison(
         runs, "direct", "hermpdqn", "hermpdqn-bf16"
     )
+
+
+def test_late_evaluations_summarise_the_last_third_of_the_periodic_evaluations(
+    tmp_path: Path,
+) -> None:
+    """Mean, within-run std and lowest of the target networks' periodic evaluations after two
+    thirds of the budget, averaged over seeds; earlier evaluations, the online networks' and
+    runs without target evaluations do not count."""
+    runs_dir = tmp_path / "runs"
+    late = {0: [0.9, 0.8, 1.0], 1: [0.5, 0.5, 0.5]}
+    for seed, values in late.items():
+        d = _fake_run(runs_dir, "hermpdqn", "relay", seed, success=0.9, num_envs=32)
+        evals = [(5000, 0.0), (20000, 0.0)] + list(zip((21000, 25000, 30000), values))
+        with (d / "metrics.jsonl").open("a") as f:
+            for ep, v in evals:
+                rec = {"episode": ep, "eval/success_rate_target": v}
+                f.write(json.dumps({**rec, "eval/success_rate_online": 0.0}) + "\n")
+    _fake_run(runs_dir, "hermpdqn", "relay", 20, success=0.1, num_envs=32)  # no target evals
+    runs = agg.load_runs(runs_dir)
+    text = agg._late_evaluations(runs, "relay", ("hermpdqn", "hermpdqn-bf16"))
+    rows = [line for line in text.splitlines() if line.startswith("| `")]
+    assert len(rows) == 1
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    # seed 0: mean 0.9, std 0.1, lowest 0.8; seed 1: 0.5, 0, 0.5; both final scores 0.9
+    assert cells == ["`hermpdqn`", "32", "2", "0.700", "0.050", "0.650", "0.900"]
+    assert "no finished runs" in agg._late_evaluations(runs, "direct", ("hermpdqn",))
