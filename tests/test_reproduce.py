@@ -765,7 +765,7 @@ def test_late_evaluations_summarise_the_last_third_of_the_periodic_evaluations(
     late = {0: [0.9, 0.8, 1.0], 1: [0.5, 0.5, 0.5]}
     for seed, values in late.items():
         d = _fake_run(runs_dir, "hermpdqn", "relay", seed, success=0.9, num_envs=32)
-        evals = [(5000, 0.0), (20000, 0.0)] + list(zip((21000, 25000, 30000), values))
+        evals = [(5000, 0.0), (20000, 0.0), *zip((21000, 25000, 30000), values, strict=True)]
         with (d / "metrics.jsonl").open("a") as f:
             for ep, v in evals:
                 rec = {"episode": ep, "eval/success_rate_target": v}
