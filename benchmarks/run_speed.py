@@ -152,21 +152,27 @@ def main() -> None:
         "takes about 376 s per 2000-episode direct run and 31-33 min per 30 000-episode relay "
         "run; the goals are < 95 s and < 10 min."
     )
-    name, title = section_name(args.env, args.num_envs, args.variants)
+    name, title = section_name(args.env, args.num_envs, args.variants, args.algo)
     update_section(name, title, "\n".join(lines))
 
 
 def section_name(
-    env: str, num_envs: int, variants: Sequence[str] = ("compiled", "eager")
+    env: str,
+    num_envs: int,
+    variants: Sequence[str] = ("compiled", "eager"),
+    algo: str = "hermpdqn",
 ) -> tuple[str, str]:
     """RESULTS.md section (name, title) of a run_speed measurement: ``run_speed`` for the
     reference setting (direct, 8 envs), else one per env and collection width, so that a
     measurement of another setting does not overwrite it; variant sets beyond the standard ones
-    (:data:`STANDARD_VARIANTS`) get their own section too."""
-    suffix = "" if tuple(variants) in STANDARD_VARIANTS else "_" + "_".join(variants)
+    (:data:`STANDARD_VARIANTS`) and plan labels other than ``hermpdqn`` (``--algo``) get their
+    own section too."""
+    own_variants = tuple(variants) not in STANDARD_VARIANTS
+    shown = [*([algo] if algo != "hermpdqn" else []), *(variants if own_variants else [])]
+    suffix = "".join(f"_{part}" for part in shown)
     if (env, num_envs) == ("direct", 8) and not suffix:
         return "run_speed", "Whole training runs: wall-clock"
-    extra = f", {' / '.join(variants)}" if suffix else ""
+    extra = f", {' / '.join(shown)}" if shown else ""
     return (
         f"run_speed_{env}_ne{num_envs}{suffix}",
         f"Whole training runs: wall-clock ({env}, {num_envs} envs{extra})",

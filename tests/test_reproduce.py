@@ -708,6 +708,13 @@ def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch)
         run_speed.section_name("relay", 32, ["compiled-bf16", "compiled-bf16-spc4"])[0]
         == "run_speed_relay_ne32_compiled-bf16_compiled-bf16-spc4"
     )
+    name, title = run_speed.section_name("relay", 64, ["compiled"], "hermpdqn-bf16-spc4-lrdecay")
+    assert name == "run_speed_relay_ne64_hermpdqn-bf16-spc4-lrdecay"
+    assert "hermpdqn-bf16-spc4-lrdecay" in title
+    assert run_speed.section_name("direct", 8, ["compiled"], "herpdqn") == (
+        "run_speed_direct_ne8_herpdqn",
+        "Whole training runs: wall-clock (direct, 8 envs, herpdqn)",
+    )
 
 
 def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
