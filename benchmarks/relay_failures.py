@@ -160,8 +160,19 @@ def main(argv: list[str] | None = None) -> int:
     text = "\n".join(body)
     print(text)
     if not args.no_write:
-        update_section("relay_failures", "How the relay agents fail", text)
+        update_section(*section_name(args.label, args.num_envs), text)
     return 0
+
+
+def section_name(label: str, num_envs: int) -> tuple[str, str]:
+    """RESULTS.md section (name, title): ``relay_failures`` for the reference runs (hermpdqn,
+    8 envs), else one per label and width, so that classifying other runs leaves it alone."""
+    if (label, num_envs) == ("hermpdqn", 8):
+        return "relay_failures", "How the relay agents fail"
+    return (
+        f"relay_failures_{label}_ne{num_envs}",
+        f"How the relay agents fail ({label}, {num_envs} envs)",
+    )
 
 
 if __name__ == "__main__":

@@ -643,6 +643,8 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     assert bool((res["supply_edge"] <= 0.9 + 1e-6).all())
     rows = relay_failures.table({run.name: res})
     assert rows[-1].startswith(f"| {run.name} | {res['success']:.3f} |")
+    assert relay_failures.section_name("hermpdqn", 8)[0] == "relay_failures"
+    assert relay_failures.section_name("hermpdqn-x", 32)[0] == "relay_failures_hermpdqn-x_ne32"
     fig7 = out / "figures" / "fig7_relay_trajectories.png"
     assert fig7.read_bytes()[:8] == PNG_MAGIC
     md = (out / "RESULTS.md").read_text()
