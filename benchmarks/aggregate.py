@@ -922,9 +922,19 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "section `run_speed_relay_ne32_compiled-bf16-spc4`, with its runs' success rates):",
         _table(runs, "direct", ("hermpdqn-compiled", "hermpdqn-spc4"), paper=False),
         _table(runs, "relay", ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4"), paper=False),
+        "The direct fast configuration at the lower Q learning rate (`optim.lr_qvalue=1e-3`, "
+        "variant `hermpdqn-spc4-lrq1e-3`, 32 environments), paired by seed with the same "
+        "configuration at the paper's 1e-2, and beside the eager 8-environment runs at 1e-3:",
+        _variant_comparison(runs, "direct", "hermpdqn-spc4", "hermpdqn-spc4-lrq1e-3"),
+        _table(
+            runs,
+            "direct",
+            ("hermpdqn-lrq1e-3", "hermpdqn-spc4", "hermpdqn-spc4-lrq1e-3"),
+            paper=False,
+        ),
         "### Against the relay plateau: annealed learning rates, twice the gradient steps",
-        "The relay agent's periodic evaluations level off near 0.9 from episode ~19 000 on and "
-        "swing by about ±0.05 between evaluations, so the paper's 30 000 episodes are not what "
+        "The relay agent's periodic evaluations level off near 0.91 from episode ~19 000 on and "
+        "swing between evaluations (table below), so the paper's 30 000 episodes are not what "
         "holds it below the 0.95 aim. On the fast relay configuration at 32 environments "
         "(bfloat16 products, compiled, 4 steps per call; paired by seed with `hermpdqn-bf16`, "
         "which trains bit for bit as it): both learning rates annealed linearly to 10 % over the "
