@@ -85,6 +85,7 @@ DISPLAY = {
     "hermpdqn-spc4-lrq1e-3": "HER-MPDQN, compiled, 4 steps per call, Q learning rate 1e-3",
     "hermpdqn-bf16-spc4-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, rates annealed to 10 %",
     "hermpdqn-bf16-spc4-u2": "HER-MPDQN, bfloat16, 4 steps per call, twice the gradient steps",
+    "hermpdqn-bf16-spc4-u2-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, twice the steps, annealed",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -944,10 +945,17 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "shared the cores with.",
         _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay"),
         _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-u2"),
+        _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-u2-lrdecay"),
         _table(
             runs,
             "relay",
-            ("hermpdqn", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-u2"),
+            (
+                "hermpdqn",
+                "hermpdqn-bf16",
+                "hermpdqn-bf16-spc4-lrdecay",
+                "hermpdqn-bf16-spc4-u2",
+                "hermpdqn-bf16-spc4-u2-lrdecay",
+            ),
             paper=False,
         ),
         "The periodic evaluations of the last third of training (episodes 20 001-30 000, one "
@@ -961,6 +969,7 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
                 "hermpdqn-bf16-spc4",
                 "hermpdqn-bf16-spc4-lrdecay",
                 "hermpdqn-bf16-spc4-u2",
+                "hermpdqn-bf16-spc4-u2-lrdecay",
             ),
         ),
     ]

@@ -145,6 +145,18 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
             "optim.updates_multiplier=2",
         ),
     ),
+    # Both: u2's probe runs learned faster (seed 0 at 0.98 by episode 9000) and then swung as
+    # the default does, which is what the annealing damps.
+    "hermpdqn-bf16-spc4-u2-lrdecay": (
+        "hermpdqn",
+        (
+            "optim.compile_update=true",
+            "optim.matmul_precision=bfloat16",
+            "optim.steps_per_call=4",
+            "optim.updates_multiplier=2",
+            "optim.lr_schedule=linear",
+        ),
+    ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
 ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
@@ -177,6 +189,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-spc4", "direct"), ("hermpdqn-bf16-spc4", "relay")]
     grid += [("hermpdqn-spc4-lrq1e-3", "direct")]
     grid += [("hermpdqn-bf16-spc4-lrdecay", "relay"), ("hermpdqn-bf16-spc4-u2", "relay")]
+    grid += [("hermpdqn-bf16-spc4-u2-lrdecay", "relay")]
     return grid
 
 
