@@ -333,6 +333,7 @@ def test_custom_networks_use_the_autograd_path():
 def test_compiled_fused_step_equals_autograd_step():
     fast, ref = _updater_pair("multipass", RELAY)
     fast._fused.compile()  # what compile_step=True does
+    torch._dynamo.reset()  # no graph of an earlier test to reuse (guards do not pin the instance)
     torch._dynamo.utils.counters.clear()
     for i in range(10):
         b = _batch(32, 5, 3, seed=i % 4)
@@ -541,6 +542,7 @@ def test_compiled_bfloat16_step_equals_the_eager_one(monkeypatch):
     low, _ = _bf16_pair("multipass", RELAY, monkeypatch)
     low2, _ = _bf16_pair("multipass", RELAY, monkeypatch)
     low2._fused.compile()
+    torch._dynamo.reset()  # no graph of an earlier test to reuse (guards do not pin the instance)
     torch._dynamo.utils.counters.clear()
     for i in range(10):
         b = _batch(32, 5, 3, seed=i % 4)
@@ -654,6 +656,7 @@ def test_compiled_multi_step_graph_equals_one_step_graphs():
     b, _ = _updater_pair("multipass", RELAY)
     a._fused.compile(steps_per_call=2)
     b._fused.compile()
+    torch._dynamo.reset()  # no graph of an earlier test to reuse (guards do not pin the instance)
     torch._dynamo.utils.counters.clear()
     for rnd in range(3):
         batches = [_batch(32, 5, 3, seed=10 * rnd + i) for i in range(5)]
@@ -662,7 +665,10 @@ def test_compiled_multi_step_graph_equals_one_step_graphs():
             mb = b.step(batch)
         for key in sorted(mb.keys()):
             assert torch.equal(ma[key], mb[key]), key
-    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 3  # a: 2 graphs, b: 1
+    # The 2-step graph and the one-step graph, which a and b share: the graph reads neither
+    # updater's identity (its weights are inputs; Adam's settings constants), so b's first
+    # call passes the guards of a's one-step graph instead of compiling its own.
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 2
     for key, value in b.loss.state_dict().items():
         assert torch.equal(a.loss.state_dict()[key], value), key
 
