@@ -491,7 +491,8 @@ class FusedPDQNStep:
             # Inductor's C++ wrapper calls the graph's ~100 small kernels from C++ instead of
             # Python: 6-11 % faster per step here (relay 3.47-3.57 vs 3.80-3.91 ms, direct 1.32
             # vs 1.41 ms, 2-core CPU under load), and a cached graph loads in ~1 s instead of
-            # ~6 s. Its first, uncached compile is slower (35-55 s vs 13-50 s).
+            # ~6 s. Its first, uncached compile is slower (35-55 s vs 13-50 s). Inductor's
+            # option only: another backend (e.g. the tests' counting one) gets none.
             kwargs.setdefault("options", {"cpp_wrapper": True})
         self._graphs_run = set()
         groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
