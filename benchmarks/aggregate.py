@@ -941,8 +941,8 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "which trains bit for bit as it): both learning rates annealed linearly to 10 % over the "
         "budget (`optim.lr_schedule=linear`, variant `hermpdqn-bf16-spc4-lrdecay`), and twice "
         "the paper's gradient steps after each episode (`optim.updates_multiplier=2`, variant "
-        "`hermpdqn-bf16-spc4-u2`). Target networks; wall-clock under whatever load the runs "
-        "shared the cores with.",
+        "`hermpdqn-bf16-spc4-u2`), and both (`hermpdqn-bf16-spc4-u2-lrdecay`). Target "
+        "networks; wall-clock under whatever load the runs shared the cores with.",
         _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-lrdecay"),
         _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-u2"),
         _variant_comparison(runs, "relay", "hermpdqn-bf16", "hermpdqn-bf16-spc4-u2-lrdecay"),

@@ -58,6 +58,15 @@ ENV_TASK = {
     "relay_original": "relay",
 }
 """conf/env preset -> task it belongs to."""
+DIRECT_FAST = ("optim.compile_update=true", "optim.steps_per_call=4")
+"""The direct task's fast configuration of issue 6's speed goal (with --num-envs 32)."""
+RELAY_FAST = (
+    "optim.compile_update=true",
+    "optim.matmul_precision=bfloat16",
+    "optim.steps_per_call=4",
+)
+"""The relay task's fast configuration (with --num-envs 64 for the speed goal; 32 for the
+learning variants built on it): the direct one plus the bfloat16 products."""
 ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     "hermpdqn": ("hermpdqn", ()),
     "herpdqn": ("herpdqn", ()),
@@ -105,57 +114,25 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # four gradient steps per call of the compiled graph (the same updates; float rounding
     # differs from one step per call, so they have their own learning results), and on the relay
     # task the bfloat16 products.
-    "hermpdqn-spc4": ("hermpdqn", ("optim.compile_update=true", "optim.steps_per_call=4")),
-    "hermpdqn-bf16-spc4": (
-        "hermpdqn",
-        (
-            "optim.compile_update=true",
-            "optim.matmul_precision=bfloat16",
-            "optim.steps_per_call=4",
-        ),
-    ),
-    # Beyond the paper, on the relay task's fast configuration (with --num-envs 32, paired by
-    # seed with hermpdqn-bf16, which trains bit for bit as bf16-spc4): the relay agent's
-    # periodic evaluations plateau near 0.9 from episode ~19 000 on and swing by ±0.05 between
-    # evaluations, so the budget of episodes is not what limits it. Two levers against that:
-    # both learning rates annealed linearly to 10 % (lrdecay), and twice the paper's gradient
-    # steps after each episode (u2: optim.updates_multiplier=2, about 1.7x the run's time).
+    "hermpdqn-spc4": ("hermpdqn", DIRECT_FAST),
+    "hermpdqn-bf16-spc4": ("hermpdqn", RELAY_FAST),
     # The direct task's fast configuration (with --num-envs 32) at the lower Q learning rate
     # that lifted it to 0.954 with 8 environments, eager (hermpdqn-lrq1e-3): whether one
     # configuration meets both the speed goal and the 0.95 aim.
-    "hermpdqn-spc4-lrq1e-3": (
-        "hermpdqn",
-        ("optim.compile_update=true", "optim.steps_per_call=4", "optim.lr_qvalue=1e-3"),
-    ),
-    "hermpdqn-bf16-spc4-lrdecay": (
-        "hermpdqn",
-        (
-            "optim.compile_update=true",
-            "optim.matmul_precision=bfloat16",
-            "optim.steps_per_call=4",
-            "optim.lr_schedule=linear",
-        ),
-    ),
-    "hermpdqn-bf16-spc4-u2": (
-        "hermpdqn",
-        (
-            "optim.compile_update=true",
-            "optim.matmul_precision=bfloat16",
-            "optim.steps_per_call=4",
-            "optim.updates_multiplier=2",
-        ),
-    ),
-    # Both: u2's probe runs learned faster (seed 0 at 0.98 by episode 9000) and then swung as
-    # the default does, which is what the annealing damps.
+    "hermpdqn-spc4-lrq1e-3": ("hermpdqn", (*DIRECT_FAST, "optim.lr_qvalue=1e-3")),
+    # Beyond the paper, on the relay task's fast configuration (with --num-envs 32, paired by
+    # seed with hermpdqn-bf16, which trains bit for bit as bf16-spc4): the relay agent's
+    # periodic evaluations level off near 0.91 from episode ~19 000 on and keep swinging, so
+    # the budget of episodes is not what limits it. Two levers against that: both learning
+    # rates annealed linearly to 10 % (lrdecay), and twice the paper's gradient steps after
+    # each episode (u2: optim.updates_multiplier=2, about 1.6x the run's time); and both (u2's
+    # probe runs learned faster, seed 0 at 0.98 by episode 9000, then swung as the default does,
+    # which is what the annealing damps).
+    "hermpdqn-bf16-spc4-lrdecay": ("hermpdqn", (*RELAY_FAST, "optim.lr_schedule=linear")),
+    "hermpdqn-bf16-spc4-u2": ("hermpdqn", (*RELAY_FAST, "optim.updates_multiplier=2")),
     "hermpdqn-bf16-spc4-u2-lrdecay": (
         "hermpdqn",
-        (
-            "optim.compile_update=true",
-            "optim.matmul_precision=bfloat16",
-            "optim.steps_per_call=4",
-            "optim.updates_multiplier=2",
-            "optim.lr_schedule=linear",
-        ),
+        (*RELAY_FAST, "optim.updates_multiplier=2", "optim.lr_schedule=linear"),
     ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
