@@ -120,6 +120,17 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
     # that lifted it to 0.954 with 8 environments, eager (hermpdqn-lrq1e-3): whether one
     # configuration meets both the speed goal and the 0.95 aim.
     "hermpdqn-spc4-lrq1e-3": ("hermpdqn", (*DIRECT_FAST, "optim.lr_qvalue=1e-3")),
+    # Against that configuration's low seeds (0.82-0.91 of 7): the same training scored with
+    # the evaluation-only average (training bit for bit spc4-lrq1e-3's, so its target-network
+    # scores must repeat), and both learning rates annealed linearly to 10 %.
+    "hermpdqn-spc4-lrq1e-3-avg": (
+        "hermpdqn",
+        (*DIRECT_FAST, "optim.lr_qvalue=1e-3", "eval.networks=average", "eval.average_tau=3e-4"),
+    ),
+    "hermpdqn-spc4-lrq1e-3-lrdecay": (
+        "hermpdqn",
+        (*DIRECT_FAST, "optim.lr_qvalue=1e-3", "optim.lr_schedule=linear"),
+    ),
     # Beyond the paper, on the relay task's fast configuration (with --num-envs 32, paired by
     # seed with hermpdqn-bf16, which trains bit for bit as bf16-spc4): the relay agent's
     # periodic evaluations level off near 0.91 from episode ~19 000 on and keep swinging, so
@@ -165,6 +176,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-bf16", "relay")]
     grid += [("hermpdqn-spc4", "direct"), ("hermpdqn-bf16-spc4", "relay")]
     grid += [("hermpdqn-spc4-lrq1e-3", "direct")]
+    grid += [(f"hermpdqn-spc4-lrq1e-3-{v}", "direct") for v in ("avg", "lrdecay")]
     grid += [("hermpdqn-bf16-spc4-lrdecay", "relay"), ("hermpdqn-bf16-spc4-u2", "relay")]
     grid += [("hermpdqn-bf16-spc4-u2-lrdecay", "relay")]
     return grid
