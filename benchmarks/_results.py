@@ -50,12 +50,40 @@ def git_commit() -> str:
     return commit
 
 
+MATMUL_FLAGS = ("amx_bf16", "avx512_bf16", "avx512f", "avx2")
+"""CPU features that decide which matrix-product kernels torch runs (and so the rounding of a
+training run, and whether bfloat16 products are fast)."""
+
+
+def cpu_model(cpuinfo: str | None = None) -> str:
+    """The CPU's model name and its MATMUL_FLAGS, e.g. ``AMD EPYC (avx512_bf16, avx512f,
+    avx2)``, from ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); ``platform.processor()``
+    (often empty) where that is unreadable."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return platform.processor() or "unknown CPU"
+    name, flags = "unknown CPU", set()
+    for line in cpuinfo.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name" and name == "unknown CPU":
+            name = value.strip()
+        elif key.strip() == "flags" and not flags:
+            flags = set(value.split())
+    have = [f for f in MATMUL_FLAGS if f in flags]
+    return f"{name} ({', '.join(have)})" if have else name
+
+
 def provenance() -> str:
     """Commit, date, machine and command of the current run, as a Markdown list."""
     commit = git_commit()
     import torch
 
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or platform.system()}, torch {torch.__version__}, {torch.get_num_threads()} thread(s)"
+    machine = (
+        f"{platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, {platform.system()}, "
+        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s)"
+    )
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"

@@ -3,10 +3,14 @@
 Reads every run directory under ``--runs-dir`` (default ``benchmarks/runs``; written by
 reproduce.py): ``eval.json`` (final greedy evaluation, 1000 episodes on fixed seeds),
 ``run.json`` (counters and wall-clock), ``metrics.jsonl`` (training curves) and
-``reproduce.json`` (the plan entry: label, env, seed, budget). Writes, under ``--out-dir``
-(default ``benchmarks/``):
+``reproduce.json`` (the plan entry: label, env, seed, budget). Run directories are git-ignored,
+so a finished run whose directory is not on this machine (a fresh clone, a new sitting) is read
+back from its committed ``results/<run>.json`` instead, which keeps its scores, counters and
+(since they were stored) its training curves: an aggregate never drops a recorded run. Writes,
+under ``--out-dir`` (default ``benchmarks/``):
 
-- ``results/<run>.json``: per-seed raw numbers (eval.json + run.json fields) of finished runs;
+- ``results/<run>.json``: per-seed raw numbers (eval.json + run.json fields, the curves the
+  figures and the late-evaluation table read, thinned to at most 500 points) of finished runs;
 - ``RESULTS.md`` section ``reproduction`` (scores: the top level of eval.json, i.e. the run's
   ``eval.networks``; the online-vs-target table reads ``by_networks``): Tables 1 and 2 in the paper's format (success rate and
   mean reward, mean ± sample std over seeds, seeds done / planned, budget) beside the paper's
@@ -123,6 +127,31 @@ class Run:
     exits: list[int] = field(default_factory=list)
     commits: list[str] = field(default_factory=list)
     """The code commit of each start of the run (reproduce.py records them; empty: unrecorded)."""
+    archived_curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+    """None for a run read from its directory; for a run read back from its committed
+    ``results/<run>.json`` (its directory is not on this machine), the curves stored there
+    (empty where that file predates stored curves)."""
+    archived_policy: Path | None = None
+    """An archived run's committed ``checkpoints/<run>.pt``."""
+
+    @property
+    def archived(self) -> bool:
+        """Read from ``results/<run>.json``, not from a run directory."""
+        return self.archived_curves is not None
+
+    def curve(self, key: str) -> tuple[np.ndarray, np.ndarray]:
+        """(episodes, values) of metric ``key``: from ``metrics.jsonl``, or an archived run's
+        stored curve (empty arrays where it was not stored)."""
+        if self.archived_curves is None:
+            return read_curve(self.run_dir, key)
+        empty = (np.zeros(0), np.zeros(0))
+        return self.archived_curves.get(key, empty)
+
+    @property
+    def policy_path(self) -> Path:
+        """The final policy's checkpoint: ``policy.pt`` of the run directory, or an archived
+        run's committed copy."""
+        return self.archived_policy or self.run_dir / "policy.pt"
 
     @property
     def task(self) -> str:
@@ -210,6 +239,85 @@ def load_runs(runs_dir: Path) -> list[Run]:
         return []
     runs = [load_run(d) for d in sorted(runs_dir.iterdir()) if d.is_dir()]
     return [r for r in runs if r is not None]
+
+
+ARCHIVED_CURVE_KEYS = (*sorted(set(CURVE_KEY.values())), TOTAL_KEY, "eval/success_rate_target")
+"""The metrics a finished run's ``results/<run>.json`` keeps (``curves``): what the figures and
+the late-evaluation table read, so both can be rebuilt from a fresh clone."""
+ARCHIVED_CURVE_POINTS = 500
+"""At most this many points per stored curve (every n-th logged point, the last one kept): a
+relay run logs 3000 of each, and the figures interpolate onto 201."""
+
+
+def _thin(
+    eps: np.ndarray, vals: np.ndarray, points: int = ARCHIVED_CURVE_POINTS
+) -> dict[str, list]:
+    """Every ``ceil(n / points)``-th point of a curve, always including its last one."""
+    stride = max(1, math.ceil(eps.size / points))
+    idx = np.arange(eps.size)[::stride]
+    if eps.size and idx[-1] != eps.size - 1:
+        idx = np.append(idx, eps.size - 1)
+    return {
+        "episodes": [int(e) for e in eps[idx]],
+        "values": [round(float(v), 6) for v in vals[idx]],
+    }
+
+
+def load_archived_run(path: Path, checkpoints_dir: Path, runs_dir: Path) -> Run | None:
+    """A finished run read back from its ``results/<run>.json`` (written by write_run_results);
+    None if the file is unreadable or not such a record."""
+    rec = _read_json(path)
+    if rec is None or not {"name", "label", "env", "seed", "budget_episodes", "eval"} <= set(rec):
+        return None
+    curves = {
+        key: (
+            np.asarray(c["episodes"], dtype=np.float64),
+            np.asarray(c["values"], dtype=np.float64),
+        )
+        for key, c in (rec.get("curves") or {}).items()
+    }
+    policy = checkpoints_dir / f"{rec['name']}.pt"
+    info = rec.get("run") or {}
+    return Run(
+        name=rec["name"],
+        run_dir=runs_dir / rec["name"],
+        label=rec["label"],
+        env=rec["env"],
+        seed=int(rec["seed"]),
+        budget=int(rec["budget_episodes"]),
+        num_envs=rec.get("num_envs", _num_envs_from_name(rec["name"], info)),
+        eval=rec["eval"],
+        run=rec.get("run"),
+        commits=list(rec.get("code_commits", [])),
+        archived_curves=curves,
+        archived_policy=policy if policy.is_file() else None,
+    )
+
+
+def _num_envs_from_name(name: str, info: dict[str, Any]) -> int | None:
+    """The plan's ``num_envs`` of a record from before results/*.json stored it: the run's
+    ``-ne<N>`` name suffix (reproduce.py's RunSpec.name), else None (the config's default)."""
+    tail = name.rsplit("-", 1)[-1]
+    if tail.startswith("ne") and tail[2:].isdigit():
+        return int(tail[2:])
+    return None
+
+
+def load_all_runs(runs_dir: Path, results_dir: Path, checkpoints_dir: Path) -> list[Run]:
+    """The runs of ``runs_dir``, plus every finished run recorded in ``results_dir`` whose
+    directory is not there (a fresh clone keeps the results, not the git-ignored runs), sorted
+    by name. A run directory wins over its record."""
+    runs = {r.name: r for r in load_runs(runs_dir)}
+    if results_dir.is_dir():
+        for path in sorted(results_dir.glob("*.json")):
+            if path.stem in runs:
+                continue
+            r = load_archived_run(path, checkpoints_dir, runs_dir)
+            if r is None:
+                log.warning("skipping %s: not a run record", path)
+                continue
+            runs[r.name] = r
+    return [runs[k] for k in sorted(runs)]
 
 
 def read_curve(run_dir: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
@@ -385,7 +493,7 @@ def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
     results_dir.mkdir(parents=True, exist_ok=True)
     out = []
     for r in runs:
-        if r.status != "done":
+        if r.status != "done" or r.archived:  # an archived run's record is already there
             continue
         payload = {
             "name": r.name,
@@ -399,17 +507,29 @@ def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
             "eval": r.eval,
             "run": r.run,
             "code_commits": r.commits,
+            "num_envs": r.num_envs,
+            "curves": {key: _thin(*r.curve(key)) for key in ARCHIVED_CURVE_KEYS},
         }
         path = results_dir / f"{r.name}.json"
-        path.write_text(json.dumps(payload, indent=2) + "\n")
+        _write_atomically(path, json.dumps(payload, indent=2) + "\n")
         out.append(path)
     return out
 
 
+def _write_atomically(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and a rename: never a half file."""
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
 def copy_checkpoints(runs: Sequence[Run], dest: Path) -> list[Path]:
-    """Copy ``policy.pt`` of every finished HER-MPDQN run (any label of algo hermpdqn)."""
+    """Copy ``policy.pt`` of every finished HER-MPDQN run (any label of algo hermpdqn) that has
+    its run directory (an archived run's copy is already there)."""
     out = []
     for r in runs:
+        if r.archived:
+            continue
         src = r.run_dir / "policy.pt"
         is_hermpdqn = ALGO_VARIANTS.get(r.label, (r.label,))[0] == "hermpdqn"
         if r.status == "done" and is_hermpdqn and src.is_file():
@@ -547,11 +667,14 @@ def _paired_cells(base: dict[int, Run], other: dict[int, Run]) -> list[str]:
     cells = []
     for group in (base, other):
         sr = [float(r.eval["success_rate"]) for r in group.values()]  # type: ignore[index]
-        m, sd = _mean_std(sr)
         walls = [r.run.get("wall_train_s") for r in group.values() if r.run]
         walls = [w for w in walls if w is not None]
         wall = f"{statistics.median(walls):.0f}" if walls else "—"
-        cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
+        if sr:
+            m, sd = _mean_std(sr)
+            cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
+        else:  # the group to compare with has no finished run yet
+            cells.append(("— (0 seeds)", wall))
     seeds = sorted(set(base) & set(other))
     if seeds:
         xa = [float(other[s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
@@ -624,7 +747,7 @@ def _late_evaluations(runs: Sequence[Run], env: str, labels: Sequence[str]) -> s
         for num_envs, group in sorted(groups.items(), key=lambda kv: kv[0] or 0):
             means, stds, lows, final = [], [], [], []
             for r in group:
-                eps, vals = read_curve(r.run_dir, "eval/success_rate_target")
+                eps, vals = r.curve("eval/success_rate_target")
                 late = vals[eps > r.budget * 2 / 3]
                 if late.size >= 2:
                     means.append(float(late.mean()))
@@ -632,6 +755,14 @@ def _late_evaluations(runs: Sequence[Run], env: str, labels: Sequence[str]) -> s
                     lows.append(float(late.min()))
                     final.append(float(r.eval["success_rate"]))  # type: ignore[index]
             if not means:
+                if any(
+                    r.archived and not r.curve("eval/success_rate_target")[0].size for r in group
+                ):
+                    rows.append(
+                        f"| `{label}` | {num_envs or 1} | 0 of {len(group)} | — | — | — | "
+                        "— (curves not stored: runs read back from results/*.json written "
+                        "before they kept curves) |"
+                    )
                 continue
             rows.append(
                 f"| `{label}` | {num_envs or 1} | {len(means)} | {np.mean(means):.3f} | "
@@ -802,8 +933,17 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
     paper_labels = ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
     ablation = ("hermpdqn", "hermpdqn-nogsm", "herpdqn", "herpdqn-gsm")
     n_done = sum(r.status == "done" for r in runs)
+    n_archived = sum(r.archived for r in runs)
+    on_disk = len(runs) - n_archived
+    read_back = (
+        f" and {n_archived} finished runs read back from their `results/*.json` (their run "
+        "directories, git-ignored, are not on the machine that aggregated)"
+        if n_archived
+        else ""
+    )
     parts = [
-        f"{n_done} of {len(runs)} run directories finished. Our rows: mean ± sample std (ddof = 1) "
+        f"{n_done} finished runs: {n_done - n_archived} of {on_disk} run directories finished"
+        f"{read_back}. Our rows: mean ± sample std (ddof = 1) "
         "over seeds of the final greedy evaluation (1000 episodes on fixed evaluation seeds; "
         "target networks, see 'Online networks vs their targets'); "
         f"IQM with a 95 % percentile interval of the bootstrap over seeds ({BOOTSTRAP_RESAMPLES} "
@@ -1032,6 +1172,16 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
         suffix = ("" if budget == PAPER_EPISODES.get(task) else f"-ep{budget}") + (
             f"-ne{num_envs}" if num_envs is not None else ""
         )
+        path = figures_dir / f"fig{number}_{env}{suffix}.png"
+        lost = [
+            r for rs in labels.values() for r in rs if r.archived and not r.curve(TOTAL_KEY)[0].size
+        ]
+        if lost and path.is_file():
+            # Runs archived before results/*.json stored curves: redrawing without them would
+            # silently drop their seeds from a figure made when their directories were here.
+            log.warning("keeping %s: %d of its runs have no stored curves", path, len(lost))
+            out.append(path)
+            continue
         fig = Figure(figsize=(11, 4.2), dpi=100)
         FigureCanvasAgg(fig)
         axes = [fig.add_subplot(1, 2, i + 1) for i in range(2)]
@@ -1041,7 +1191,7 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
         for label in sorted(labels, key=lambda lab: order.index(lab) if lab in order else 99):
             members = sorted(labels[label], key=lambda r: r.seed)
             for ax, key in zip(axes, (CURVE_KEY[task], TOTAL_KEY), strict=True):
-                read = [(r, read_curve(r.run_dir, key)) for r in members]
+                read = [(r, r.curve(key)) for r in members]
                 read = [(r, c) for r, c in read if c[0].size]
                 if not read:
                     continue
@@ -1077,9 +1227,10 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
         )
         rows = (len(legend_labels) + 1) // 2
         fig.tight_layout(rect=(0, 0.05 + 0.05 * rows, 1, 1))
-        path = figures_dir / f"fig{number}_{env}{suffix}.png"
         figures_dir.mkdir(parents=True, exist_ok=True)
-        fig.savefig(path, format="png")
+        tmp = path.with_name(path.stem + ".tmp.png")
+        fig.savefig(tmp, format="png")
+        tmp.replace(path)
         out.append(path)
     return out
 
@@ -1094,7 +1245,7 @@ def plot_relay_trajectories(
         if r.label == "hermpdqn"
         and r.env == "relay"
         and r.status == "done"
-        and (r.run_dir / "policy.pt").is_file()
+        and r.policy_path.is_file()
     ]
     if not done:
         return None
@@ -1106,7 +1257,7 @@ def plot_relay_trajectories(
     figures_dir.mkdir(parents=True, exist_ok=True)
     evaluate_checkpoint(
         EvaluateArgs(
-            checkpoint=str(best.run_dir / "policy.pt"),
+            checkpoint=str(best.policy_path),
             episodes=episodes,
             plot=True,
             plot_file=str(path),
@@ -1129,7 +1280,7 @@ def _results_file(path: Path) -> Iterator[None]:
 
 def aggregate(runs_dir: Path, out_dir: Path, *, trajectories: bool = True) -> dict[str, Any]:
     """Do everything of this module's docstring; return what was written."""
-    runs = load_runs(runs_dir)
+    runs = load_all_runs(runs_dir, out_dir / "results", out_dir / "checkpoints")
     results = write_run_results(runs, out_dir / "results")
     checkpoints = copy_checkpoints(runs, out_dir / "checkpoints")
     figures = plot_curves(runs, out_dir / "figures")
@@ -1165,8 +1316,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     torch.set_num_threads(1)
     out = aggregate(args.runs_dir, args.out_dir, trajectories=not args.no_trajectories)
     runs = out["runs"]
+    archived = sum(r.archived for r in runs)
     print(
-        f"{len(runs)} run(s) read from {args.runs_dir}: "
+        f"{len(runs) - archived} run(s) read from {args.runs_dir}, {archived} finished run(s) "
+        f"read back from {args.out_dir / 'results'}: "
         f"{sum(r.status == 'done' for r in runs)} done, "
         f"{sum(r.status == 'incomplete' for r in runs)} incomplete, "
         f"{sum(r.status == 'failed' for r in runs)} failed"

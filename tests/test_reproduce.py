@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import shutil
 import signal
 import sys
 import textwrap
@@ -603,6 +604,86 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
     assert (out / "RESULTS.md").read_text().count("<!-- BEGIN reproduction -->") == 1
 
 
+def _section(md: str) -> list[str]:
+    """The reproduction section's lines, less its header (commit, date, command, run counts)."""
+    body = md.split("<!-- BEGIN reproduction -->")[1].split("<!-- END reproduction -->")[0]
+    lines = body.splitlines()
+    return [x for x in lines if not x.startswith(("- commit", "- date", "- command", "- machine"))]
+
+
+def test_aggregate_reads_back_runs_whose_directories_are_gone(tmp_path: Path) -> None:
+    """A fresh clone has results/*.json but no (git-ignored) run directories: aggregating there
+    must rebuild the same tables and curves, not drop the runs."""
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    for seed, sr in ((0, 0.8), (1, 0.9), (20, 1.0)):
+        _fake_run(runs, "hermpdqn", "direct", seed, success=sr, online=sr - 0.1, num_envs=32)
+    _fake_run(runs, "pdqn", "direct", 0, success=0.3)
+    agg.aggregate(runs, out, trajectories=False)
+    first = (out / "RESULTS.md").read_text()
+    rec = json.loads((out / "results" / "hermpdqn-direct-seed1-ne32.json").read_text())
+    assert rec["num_envs"] == 32
+    metrics = [
+        json.loads(x) for x in (runs / rec["name"] / "metrics.jsonl").read_text().splitlines()
+    ]
+    stored = rec["curves"]["train/success_rate_total"]
+    assert stored["episodes"] == [m["episode"] for m in metrics]
+    assert stored["values"] == [round(m["train/success_rate_total"], 6) for m in metrics]
+    files = {p.name: p.read_bytes() for p in (out / "results").iterdir()}
+
+    shutil.rmtree(runs)
+    written = agg.aggregate(runs, out, trajectories=False)
+    assert len(written["runs"]) == 4 and all(r.archived for r in written["runs"])
+    assert written["results"] == [] and written["checkpoints"] == []
+    assert {p.name: p.read_bytes() for p in (out / "results").iterdir()} == files
+    second = (out / "RESULTS.md").read_text()
+    # Identical but for the count of run directories in the first line.
+    a, b = _section(first), _section(second)
+    (i,) = [k for k, x in enumerate(a) if x.startswith("4 finished runs: 4 of 4 run directories")]
+    assert a[:i] + a[i + 1 :] == b[:i] + b[i + 1 :]
+    assert b[i].startswith("4 finished runs: 0 of 0 run directories finished and 4 finished runs")
+    assert sorted(p.name for p in written["figures"]) == ["fig5_direct-ne32.png", "fig5_direct.png"]
+    r = next(r for r in written["runs"] if r.name == "hermpdqn-direct-seed1-ne32")
+    eps, vals = r.curve("train/success_rate_10")
+    assert eps.tolist() == [m["episode"] for m in metrics]
+    assert vals.tolist() == [m["train/success_rate_10"] for m in metrics]
+    assert r.policy_path == out / "checkpoints" / "hermpdqn-direct-seed1-ne32.pt"
+    assert r.policy_path.read_bytes() == b"policy of hermpdqn-direct-seed1-ne32"
+
+
+def test_aggregate_keeps_a_figure_whose_runs_have_no_stored_curves(tmp_path: Path) -> None:
+    """Records written before results/*.json kept curves: their figure is kept as drawn, not
+    redrawn without their seeds; the late-evaluation table says their curves are missing."""
+    runs, out = tmp_path / "runs", tmp_path / "out"
+    _fake_run(runs, "hermpdqn-bf16", "relay", 0, success=0.9, num_envs=32)
+    agg.aggregate(runs, out, trajectories=False)
+    path = out / "results" / "hermpdqn-bf16-relay-seed0-ne32.json"
+    rec = json.loads(path.read_text())
+    del rec["curves"], rec["num_envs"]  # the older format
+    path.write_text(json.dumps(rec))
+    fig = out / "figures" / "fig6_relay-ne32.png"
+    fig.write_bytes(PNG_MAGIC + b"drawn when the run directories were here")
+    shutil.rmtree(runs)
+    written = agg.aggregate(runs, out, trajectories=False)
+    (r,) = written["runs"]
+    assert r.num_envs == 32  # from the name's -ne32
+    assert r.curve(agg.TOTAL_KEY)[0].size == 0
+    assert written["figures"] == [fig]
+    assert fig.read_bytes() == PNG_MAGIC + b"drawn when the run directories were here"
+    md = (out / "RESULTS.md").read_text()
+    assert "| `hermpdqn-bf16` | 32 | 0 of 1 | — | — | — | — (curves not stored" in md
+    assert "| HER-MPDQN, bfloat16 products (`optim.matmul_precision=bfloat16`) (ours) | 0.900" in md
+
+
+def test_thin_keeps_every_nth_point_and_the_last() -> None:
+    eps = np.arange(1, 1002, dtype=np.float64)  # 1001 points
+    out = agg._thin(eps, eps / 1001, points=500)
+    assert out["episodes"][:3] == [1, 4, 7] and out["episodes"][-1] == 1001
+    # stride ceil(1001 / 500) = 3: indices 0, 3, ..., 999 (334 points), plus the last one
+    assert len(out["episodes"]) == 335 and out["episodes"][-2:] == [1000, 1001]
+    assert agg._thin(eps[:4], eps[:4], points=500)["episodes"] == [1, 2, 3, 4]
+    assert agg._thin(np.zeros(0), np.zeros(0)) == {"episodes": [], "values": []}
+
+
 def test_aggregate_of_nothing_says_so(tmp_path: Path) -> None:
     written = agg.aggregate(tmp_path / "missing", tmp_path / "out", trajectories=False)
     assert written["runs"] == [] and written["figures"] == []
@@ -788,3 +869,19 @@ def test_late_evaluations_summarise_the_last_third_of_the_periodic_evaluations(
     # seed 0: mean 0.9, std 0.1, lowest 0.8; seed 1: 0.5, 0, 0.5; both final scores 0.9
     assert cells == ["`hermpdqn`", "32", "2", "0.700", "0.050", "0.650", "0.900"]
     assert "no finished runs" in agg._late_evaluations(runs, "direct", ("hermpdqn",))
+
+
+def test_provenance_names_the_cpu_and_its_matrix_features() -> None:
+    """Timings and the rounding of a run depend on the CPU (AMX or not): the machine line says."""
+    from benchmarks._results import cpu_model, provenance
+
+    info = (
+        "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Platinum 8488C\n"
+        "flags\t\t: fpu avx2 avx512f amx_bf16 amx_tile\nprocessor\t: 1\n"
+        "model name\t: other\nflags\t\t: fpu\n"
+    )
+    assert cpu_model(info) == "Intel(R) Xeon(R) Platinum 8488C (amx_bf16, avx512f, avx2)"
+    assert cpu_model("model name : AMD EPYC\nflags : fpu sse2\n") == "AMD EPYC"
+    assert cpu_model("") == "unknown CPU"
+    machine = next(x for x in provenance().splitlines() if x.startswith("- machine: "))
+    assert cpu_model() in machine and "cores" in machine
