@@ -90,6 +90,9 @@ DISPLAY = {
     "hermpdqn-bf16-spc4-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, rates annealed to 10 %",
     "hermpdqn-bf16-spc4-u2": "HER-MPDQN, bfloat16, 4 steps per call, twice the gradient steps",
     "hermpdqn-bf16-spc4-u2-lrdecay": "HER-MPDQN, bfloat16, 4 steps per call, twice the steps, annealed",
+    "hermpdqn-spc4-lrq1e-3-avg": "HER-MPDQN, compiled, 4 steps per call, Q rate 1e-3, average (τ = 3e-4)",
+    "hermpdqn-spc4-lrq1e-3-lrdecay": "HER-MPDQN, compiled, 4 steps per call, Q rate 1e-3, annealed",
+    "hermpdqn-bf16-spc4-lrdecay-avg": "HER-MPDQN, bfloat16, 4 steps per call, annealed, average (τ = 5e-5)",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -127,6 +130,9 @@ class Run:
     exits: list[int] = field(default_factory=list)
     commits: list[str] = field(default_factory=list)
     """The code commit of each start of the run (reproduce.py records them; empty: unrecorded)."""
+    cpus: list[str] = field(default_factory=list)
+    """The CPU of each start, as ``benchmarks._results.cpu_model`` names it (reproduce.py
+    records it; empty: started before it did)."""
     archived_curves: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
     """None for a run read from its directory; for a run read back from its committed
     ``results/<run>.json`` (its directory is not on this machine), the curves stored there
@@ -230,6 +236,7 @@ def load_run(run_dir: Path) -> Run | None:
         run=info,
         exits=list(exits),
         commits=list(spec.get("commits", [])) if spec is not None else [],
+        cpus=list(spec.get("cpus", [])) if spec is not None else [],
     )
 
 
@@ -289,6 +296,7 @@ def load_archived_run(path: Path, checkpoints_dir: Path, runs_dir: Path) -> Run 
         eval=rec["eval"],
         run=rec.get("run"),
         commits=list(rec.get("code_commits", [])),
+        cpus=list(rec.get("cpus", [])),
         archived_curves=curves,
         archived_policy=policy if policy.is_file() else None,
     )
@@ -508,6 +516,7 @@ def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
             "run": r.run,
             "code_commits": r.commits,
             "num_envs": r.num_envs,
+            "cpus": r.cpus,
             "curves": {key: _thin(*r.curve(key)) for key in ARCHIVED_CURVE_KEYS},
         }
         path = results_dir / f"{r.name}.json"
@@ -660,13 +669,27 @@ def _done_by_seed(runs: Sequence[Run], label: str, env: str, num_envs: int) -> d
     }
 
 
-def _paired_cells(base: dict[int, Run], other: dict[int, Run]) -> list[str]:
-    """Cells comparing two groups of runs by seed: each group's success (mean ± std) and its
-    training loop's median wall-clock, then other - base over the seeds both have (mean, 95 %
-    paired-bootstrap CI, seeds better / not)."""
+def _success(r: Run, networks: str | None = None) -> float:
+    """The final success rate of ``networks`` (None: the run's own ``eval.networks``)."""
+    x = r.eval["success_rate"] if networks is None else r.score(networks)  # type: ignore[index]
+    if x is None:
+        raise ValueError(f"{r.name} has no final score of the {networks} networks")
+    return float(x)
+
+
+def _paired_cells(
+    base: dict[int, Run],
+    other: dict[int, Run],
+    base_networks: str | None = None,
+    other_networks: str | None = None,
+) -> list[str]:
+    """Cells comparing two groups of runs by seed: each group's success (mean ± std; of the
+    given networks, None: each run's ``eval.networks``) and its training loop's median
+    wall-clock, then other - base over the seeds both have (mean, 95 % paired-bootstrap CI,
+    seeds better / not)."""
     cells = []
-    for group in (base, other):
-        sr = [float(r.eval["success_rate"]) for r in group.values()]  # type: ignore[index]
+    for group, networks in ((base, base_networks), (other, other_networks)):
+        sr = [_success(r, networks) for r in group.values()]
         walls = [r.run.get("wall_train_s") for r in group.values() if r.run]
         walls = [w for w in walls if w is not None]
         wall = f"{statistics.median(walls):.0f}" if walls else "—"
@@ -677,8 +700,8 @@ def _paired_cells(base: dict[int, Run], other: dict[int, Run]) -> list[str]:
             cells.append(("— (0 seeds)", wall))
     seeds = sorted(set(base) & set(other))
     if seeds:
-        xa = [float(other[s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
-        xb = [float(base[s].eval["success_rate"]) for s in seeds]  # type: ignore[index]
+        xa = [_success(other[s], other_networks) for s in seeds]
+        xb = [_success(base[s], base_networks) for s in seeds]
         diff = float(np.mean(np.subtract(xa, xb)))
         ci = paired_difference_ci(xa, xb) if len(seeds) > 1 else None
         wins = sum(x > y for x, y in zip(xa, xb, strict=True))
@@ -715,18 +738,27 @@ def _num_envs_comparison(
 
 
 def _variant_comparison(
-    runs: Sequence[Run], env: str, base: str, label: str, num_envs: int = 32
+    runs: Sequence[Run],
+    env: str,
+    base: str,
+    label: str,
+    num_envs: int = 32,
+    base_networks: str | None = None,
+    networks: str | None = None,
 ) -> str:
     """``label`` against ``base`` on ``env``, both at ``num_envs``, paired by seed (as
-    :func:`_num_envs_comparison`)."""
+    :func:`_num_envs_comparison`); scored with ``base_networks`` / ``networks`` (None: each
+    run's own ``eval.networks``), named in the header where given."""
     other = _done_by_seed(runs, label, env, num_envs)
     if not other:
         return f"(no {label} {env} runs with {num_envs} environments yet)"
-    cells = _paired_cells(_done_by_seed(runs, base, env, num_envs), other)
+    cells = _paired_cells(_done_by_seed(runs, base, env, num_envs), other, base_networks, networks)
+    base_name = f"{base}` ({base_networks})" if base_networks else f"{base}`"
+    name = f"{label}` ({networks})" if networks else f"{label}`"
     return (
-        f"| env | `{base}`: success | `{label}`: success | difference (paired, same seeds) | "
-        f"95 % CI (paired bootstrap) | seeds better / not | `{base}`: training loop (s, "
-        f"median) | `{label}`: training loop (s, median) |\n"
+        f"| env | `{base_name}: success | `{name}: success | difference (paired, same seeds) | "
+        f"95 % CI (paired bootstrap) | seeds better / not | `{base_name}: training loop (s, "
+        f"median) | `{name}: training loop (s, median) |\n"
         f"|---|---|---|---|---|---|---|---|\n| {env}, {num_envs} envs | {' | '.join(cells)} |"
     )
 
@@ -920,12 +952,75 @@ def _wall_table(runs: Sequence[Run]) -> str:
         sr = r.eval["success_rate"] if r.eval else None
         # Distinct commits in order: a run resumed under newer code lists each one.
         code = ", ".join(f"`{c}`" for c in dict.fromkeys(r.commits)) or "unrecorded"
+        if r.cpus:  # runs from before reproduce.py recorded the CPU leave it out
+            code += " on " + ", ".join(dict.fromkeys(r.cpus))
         lines.append(
             f"| {r.name} | {status} | {info.get('episodes', '—')} | {info.get('env_steps', '—')} | "
             f"{upd if upd is not None else '—'} | {_fmt(info.get('wall_train_s'), 1)} | "
             f"{_fmt(t_upd, 1)} | {_fmt(ms, 2)} | {_fmt(info.get('wall_final_eval_s'), 1)} | {_fmt(sr)} | {code} |"
         )
     return "\n".join(lines)
+
+
+def _averaged_weights_parts(runs: Sequence[Run]) -> list[str]:
+    """Section 'Scoring the fast configurations with an average of the weights': the direct
+    fast configuration at α_Q = 1e-3 and the annealed relay one, each scored with its target
+    networks and with an evaluation-only Polyak average of the online weights (same runs),
+    and the direct one annealed, paired with the target-network scores of those runs."""
+    avg_runs = [r for r in runs if r.label.endswith("-avg") and r.label != "hermpdqn-avg"]
+    return [
+        "### Scoring the fast configurations with an average of the weights",
+        "`hermpdqn-spc4-lrq1e-3-avg` (direct, 32 environments) trains as `hermpdqn-spc4-lrq1e-3` "
+        "and `hermpdqn-bf16-spc4-lrdecay-avg` (relay, 32 environments) as "
+        "`hermpdqn-bf16-spc4-lrdecay`; both also keep an evaluation-only Polyak average of the "
+        "online weights (`eval.networks=average`; τ = 3e-4 per gradient step direct, ~80 "
+        "episodes; τ = 5e-5 relay, ~3000 episodes) and score it beside the target networks, on "
+        "the same runs. Training does not depend on the average, but it does depend on the CPU: "
+        "compiled kernels round differently on another instruction set, so runs of a seed on "
+        "different CPUs train differently (the CPU of each run is in its `code` cell of the "
+        "wall-clock table where reproduce.py recorded it). "
+        + _same_training_text(runs, "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3")
+        + "; "
+        + _same_training_text(runs, "hermpdqn-bf16-spc4-lrdecay-avg", "hermpdqn-bf16-spc4-lrdecay")
+        + ".",
+        "Target networks against the average, the same runs:",
+        _networks_table(avg_runs, "target", "average"),
+        "The direct fast configuration at 1e-3 with both learning rates annealed linearly to 10 % "
+        "(`hermpdqn-spc4-lrq1e-3-lrdecay`), paired by seed with the target-network scores of "
+        "`hermpdqn-spc4-lrq1e-3-avg` (constant rates, run on the same CPU) and with "
+        "`hermpdqn-spc4-lrq1e-3`:",
+        _variant_comparison(
+            runs,
+            "direct",
+            "hermpdqn-spc4-lrq1e-3-avg",
+            "hermpdqn-spc4-lrq1e-3-lrdecay",
+            base_networks="target",
+        ),
+        _variant_comparison(
+            runs, "direct", "hermpdqn-spc4-lrq1e-3", "hermpdqn-spc4-lrq1e-3-lrdecay"
+        ),
+        _table(
+            runs,
+            "direct",
+            ("hermpdqn-spc4-lrq1e-3", "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3-lrdecay"),
+            paper=False,
+        ),
+        "Relay, the annealed runs of either CPU (the average variant's top-level score is its "
+        "average's):",
+        _variant_comparison(
+            runs,
+            "relay",
+            "hermpdqn-bf16-spc4-lrdecay",
+            "hermpdqn-bf16-spc4-lrdecay-avg",
+            networks="target",
+        ),
+        _table(
+            runs,
+            "relay",
+            ("hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-lrdecay-avg"),
+            paper=False,
+        ),
+    ]
 
 
 def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path) -> str:
@@ -1113,6 +1208,7 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
             ),
         ),
     ]
+    parts += _averaged_weights_parts(runs)
     agg = _aggregate_iqm(runs)
     if agg:
         parts.append(agg)

@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # `python benchmarks/reproduce.py` finds the benchmarks package
 DEFAULT_RUNS = ROOT / "benchmarks" / "runs"
 
-from benchmarks._results import git_commit  # noqa: E402 (after the sys.path line above)
+from benchmarks._results import cpu_model, git_commit  # noqa: E402 (after the sys.path line above)
 
 PAPER_SEEDS = (0, 1, 20, 40, 60, 80, 100)
 """The paper's seven seeds (§5)."""
@@ -145,6 +145,15 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
         "hermpdqn",
         (*RELAY_FAST, "optim.updates_multiplier=2", "optim.lr_schedule=linear"),
     ),
+    # The annealed runs scored with a long evaluation-only average of the online weights as
+    # well (training bit for bit lrdecay's on the same CPU): τ = 5e-5 spans ~20 000 of a run's
+    # ~187 000 gradient steps, the last ~3000 episodes, where the annealed rates move the
+    # weights little, so the average is of one policy's neighbourhood (as in SWA), not of
+    # policies from different stages.
+    "hermpdqn-bf16-spc4-lrdecay-avg": (
+        "hermpdqn",
+        (*RELAY_FAST, "optim.lr_schedule=linear", "eval.networks=average", "eval.average_tau=5e-5"),
+    ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
 ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
@@ -178,7 +187,10 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [("hermpdqn-spc4-lrq1e-3", "direct")]
     grid += [(f"hermpdqn-spc4-lrq1e-3-{v}", "direct") for v in ("avg", "lrdecay")]
     grid += [("hermpdqn-bf16-spc4-lrdecay", "relay"), ("hermpdqn-bf16-spc4-u2", "relay")]
-    grid += [("hermpdqn-bf16-spc4-u2-lrdecay", "relay")]
+    grid += [
+        ("hermpdqn-bf16-spc4-u2-lrdecay", "relay"),
+        ("hermpdqn-bf16-spc4-lrdecay-avg", "relay"),
+    ]
     return grid
 
 
@@ -310,6 +322,8 @@ def _record(run_dir: Path, spec: RunSpec, **fields: object) -> None:
         record["exits"].append(fields.pop("exit"))
     if "commit" in fields:  # the code each start of the run ran (a resumed run may mix them)
         record.setdefault("commits", []).append(fields.pop("commit"))
+    if "cpu" in fields:  # and the CPU: its kernels decide the run's rounding, and its speed
+        record.setdefault("cpus", []).append(fields.pop("cpu"))
     record.update(fields)
     tmp = path.with_name(".reproduce.json.tmp")
     tmp.write_text(json.dumps(record, indent=2) + "\n")
@@ -330,7 +344,7 @@ def _start(spec: RunSpec, run_dir: Path) -> _Job:
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M:%S UTC")
     log.write(f"\n=== {stamp} ({run_status(run_dir)}): {shlex.join(cmd)}\n".encode())
     log.flush()
-    _record(run_dir, spec, command=shlex.join(cmd), commit=git_commit())
+    _record(run_dir, spec, command=shlex.join(cmd), commit=git_commit(), cpu=cpu_model())
     # A session of its own: a Ctrl-C in the terminal reaches only this script, which then
     # sends every child exactly one SIGTERM (they checkpoint on it) and waits for them.
     proc = subprocess.Popen(

@@ -30,8 +30,8 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 # ---------------------------------------------------------------------------------- the plan
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
-    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1 + 1 + 2 + 6) * 7 == 231
-    assert len({s.name for s in plan}) == 231
+    assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1 + 1 + 2 + 7) * 7 == 238
+    assert len({s.name for s in plan}) == 238
     pairs = {(s.label, s.env) for s in plan}
     assert {(a, e) for a in rep.PAPER_ALGOS for e in ("direct", "relay")} <= pairs
     assert ("hermpdqn", "direct_original") in pairs and ("hermpdqn", "relay_original") in pairs
@@ -731,9 +731,10 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     md = (out / "RESULTS.md").read_text()
     assert "3 (**reduced budget**, paper 30000), 2 envs; evaluated on 20 episodes, not 1000" in md
     # The run's row names the commit it ran.
-    from benchmarks._results import git_commit
+    from benchmarks._results import cpu_model, git_commit
 
-    assert f"| {ev['success_rate']:.3f} | `{git_commit()}` |" in md
+    assert f"| {ev['success_rate']:.3f} | `{git_commit()}` on {cpu_model()} |" in md
+    assert json.loads((run / "reproduce.json").read_text())["cpus"] == [cpu_model()]
     # The run scored both networks itself; turned into a run of older code (eval.json of the
     # online networks only), reevaluate.py restores exactly today's eval.json from last.pt.
     from benchmarks import reevaluate
@@ -885,3 +886,37 @@ def test_provenance_names_the_cpu_and_its_matrix_features() -> None:
     assert cpu_model("") == "unknown CPU"
     machine = next(x for x in provenance().splitlines() if x.startswith("- machine: "))
     assert cpu_model() in machine and "cores" in machine
+
+
+def test_variant_comparison_scores_the_networks_it_is_told(tmp_path: Path) -> None:
+    """An average variant's top level scores the average; paired with it by its target networks,
+    a comparison must read those, and the networks table sets both side by side."""
+    runs = tmp_path / "runs"
+    for seed, target, average, other in ((0, 0.90, 0.95, 0.93), (1, 0.80, 0.70, 0.84)):
+        d = _fake_run(runs, "hermpdqn-spc4-lrq1e-3-avg", "direct", seed, success=0.0, num_envs=32)
+        ev = {"success_rate": average, "mean_reward": -30.0, "episodes": 1000}
+        by = {"target": {**ev, "success_rate": target}, "average": ev, "online": ev}
+        (d / "eval.json").write_text(json.dumps({**ev, "networks": "average", "by_networks": by}))
+        _fake_run(runs, "hermpdqn-spc4-lrq1e-3-lrdecay", "direct", seed, success=other, num_envs=32)
+    loaded = agg.load_runs(runs)
+    text = agg._variant_comparison(
+        loaded,
+        "direct",
+        "hermpdqn-spc4-lrq1e-3-avg",
+        "hermpdqn-spc4-lrq1e-3-lrdecay",
+        base_networks="target",
+    )
+    # target 0.85 ± 0.0707 vs 0.885 ± 0.0636: +0.035, both seeds better
+    assert "| `hermpdqn-spc4-lrq1e-3-avg` (target): success |" in text
+    assert "| 0.850 ± 0.071 (2 seeds) | 0.885 ± 0.064 (2 seeds) | +0.035 |" in text
+    assert "| 2 / 0 |" in text
+    plain = agg._variant_comparison(
+        loaded, "direct", "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3-lrdecay"
+    )
+    assert "| 0.825 ± 0.177 (2 seeds) | 0.885 ± 0.064 (2 seeds) | +0.060 |" in plain
+    table = agg._networks_table(
+        [r for r in loaded if r.label.endswith("-avg")], "target", "average"
+    )
+    assert "| 2 | 0.850 | 0.825 | -0.025 |" in table and "| 1 / 0 / 1 |" in table
+    md = agg.results_markdown(loaded, [], tmp_path)
+    assert "### Scoring the fast configurations with an average of the weights" in md
