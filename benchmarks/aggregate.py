@@ -979,9 +979,16 @@ def _averaged_weights_parts(runs: Sequence[Run]) -> list[str]:
         "compiled kernels round differently on another instruction set, so runs of a seed on "
         "different CPUs train differently (the CPU of each run is in its `code` cell of the "
         "wall-clock table where reproduce.py recorded it). "
-        + _same_training_text(runs, "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3")
+        + _same_training_text(
+            runs, "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3", "`hermpdqn-spc4-lrq1e-3`"
+        )
         + "; "
-        + _same_training_text(runs, "hermpdqn-bf16-spc4-lrdecay-avg", "hermpdqn-bf16-spc4-lrdecay")
+        + _same_training_text(
+            runs,
+            "hermpdqn-bf16-spc4-lrdecay-avg",
+            "hermpdqn-bf16-spc4-lrdecay",
+            "`hermpdqn-bf16-spc4-lrdecay`",
+        )
         + ".",
         "Target networks against the average, the same runs:",
         _networks_table(avg_runs, "target", "average"),
