@@ -284,7 +284,6 @@ def load_archived_run(path: Path, checkpoints_dir: Path, runs_dir: Path) -> Run 
         for key, c in (rec.get("curves") or {}).items()
     }
     policy = checkpoints_dir / f"{rec['name']}.pt"
-    info = rec.get("run") or {}
     return Run(
         name=rec["name"],
         run_dir=runs_dir / rec["name"],
@@ -292,7 +291,7 @@ def load_archived_run(path: Path, checkpoints_dir: Path, runs_dir: Path) -> Run 
         env=rec["env"],
         seed=int(rec["seed"]),
         budget=int(rec["budget_episodes"]),
-        num_envs=rec.get("num_envs", _num_envs_from_name(rec["name"], info)),
+        num_envs=rec.get("num_envs", _num_envs_from_name(rec["name"])),
         eval=rec["eval"],
         run=rec.get("run"),
         commits=list(rec.get("code_commits", [])),
@@ -302,7 +301,7 @@ def load_archived_run(path: Path, checkpoints_dir: Path, runs_dir: Path) -> Run 
     )
 
 
-def _num_envs_from_name(name: str, info: dict[str, Any]) -> int | None:
+def _num_envs_from_name(name: str) -> int | None:
     """The plan's ``num_envs`` of a record from before results/*.json stored it: the run's
     ``-ne<N>`` name suffix (reproduce.py's RunSpec.name), else None (the config's default)."""
     tail = name.rsplit("-", 1)[-1]
