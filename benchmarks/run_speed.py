@@ -103,6 +103,12 @@ def main() -> None:
     parser.add_argument(
         "--variants", nargs="+", choices=list(VARIANTS), default=["compiled", "eager"]
     )
+    parser.add_argument(
+        "--section-tag",
+        default=None,
+        help="a tag of this measurement's own RESULTS.md section (e.g. the CPU's name, so that "
+        "a timing on another machine does not overwrite the one there)",
+    )
     args = parser.parse_args()
 
     rows = []
@@ -152,7 +158,7 @@ def main() -> None:
         "takes about 376 s per 2000-episode direct run and 31-33 min per 30 000-episode relay "
         "run; the goals are < 95 s and < 10 min."
     )
-    name, title = section_name(args.env, args.num_envs, args.variants, args.algo)
+    name, title = section_name(args.env, args.num_envs, args.variants, args.algo, args.section_tag)
     update_section(name, title, "\n".join(lines))
 
 
@@ -161,14 +167,22 @@ def section_name(
     num_envs: int,
     variants: Sequence[str] = ("compiled", "eager"),
     algo: str = "hermpdqn",
+    tag: str | None = None,
 ) -> tuple[str, str]:
     """RESULTS.md section (name, title) of a run_speed measurement: ``run_speed`` for the
     reference setting (direct, 8 envs), else one per env and collection width, so that a
     measurement of another setting does not overwrite it; variant sets beyond the standard ones
-    (:data:`STANDARD_VARIANTS`) and plan labels other than ``hermpdqn`` (``--algo``) get their
-    own section too."""
+    (:data:`STANDARD_VARIANTS`), plan labels other than ``hermpdqn`` (``--algo``) and a
+    ``tag`` (``--section-tag``, e.g. another machine's) get their own section too.
+
+    Raises:
+        ValueError: on a tag that is not letters, digits, ``-``, ``_`` and ``.``.
+    """
+    if tag is not None and (not tag or not all(c.isalnum() or c in "-_." for c in tag)):
+        raise ValueError(f"--section-tag must be letters, digits, '-', '_' or '.', got {tag!r}")
     own_variants = tuple(variants) not in STANDARD_VARIANTS
     shown = [*([algo] if algo != "hermpdqn" else []), *(variants if own_variants else [])]
+    shown += [tag] if tag else []
     suffix = "".join(f"_{part}" for part in shown)
     if (env, num_envs) == ("direct", 8) and not suffix:
         return "run_speed", "Whole training runs: wall-clock"

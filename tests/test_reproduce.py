@@ -799,6 +799,13 @@ def test_run_speed_times_real_runs_and_writes_its_section(tmp_path, monkeypatch)
         "run_speed_direct_ne8_herpdqn",
         "Whole training runs: wall-clock (direct, 8 envs, herpdqn)",
     )
+    # Another machine's timing of a setting keeps the first one's section.
+    assert run_speed.section_name("direct", 8, tag="amd-epyc") == (
+        "run_speed_direct_ne8_amd-epyc",
+        "Whole training runs: wall-clock (direct, 8 envs, amd-epyc)",
+    )
+    with pytest.raises(ValueError, match="--section-tag"):
+        run_speed.section_name("direct", 8, tag="AMD EPYC")
 
 
 def test_profile_run_splits_a_real_run_by_part(capsys) -> None:
