@@ -1011,8 +1011,10 @@ def _averaged_weights_parts(runs: Sequence[Run]) -> list[str]:
             ("hermpdqn-spc4-lrq1e-3", "hermpdqn-spc4-lrq1e-3-avg", "hermpdqn-spc4-lrq1e-3-lrdecay"),
             paper=False,
         ),
-        "Relay, the annealed runs of either CPU (the average variant's top-level score is its "
-        "average's):",
+        "Relay, 32 environments: the annealed runs of either CPU against each other (the "
+        "average variant's top-level score is its average's), and on the CPU of the average "
+        "variant's runs against the constant-rate fast configuration there "
+        "(`hermpdqn-bf16-spc4` with 32 environments, which trains as `hermpdqn-bf16`):",
         _variant_comparison(
             runs,
             "relay",
@@ -1020,13 +1022,72 @@ def _averaged_weights_parts(runs: Sequence[Run]) -> list[str]:
             "hermpdqn-bf16-spc4-lrdecay-avg",
             networks="target",
         ),
+        _variant_comparison(
+            runs, "relay", "hermpdqn-bf16-spc4", "hermpdqn-bf16-spc4-lrdecay-avg", networks="target"
+        ),
+        _variant_comparison(runs, "relay", "hermpdqn-bf16-spc4", "hermpdqn-bf16-spc4-lrdecay-avg"),
         _table(
             runs,
             "relay",
             ("hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-lrdecay-avg"),
             paper=False,
         ),
+        "One configuration's runs of both CPUs pooled (a seed's two runs differ only by the "
+        "rounding of the CPU's kernels, so they are two draws of the same training; the bootstrap "
+        "resamples runs):",
+        _pooled_table(
+            runs,
+            "relay",
+            (
+                (
+                    "constant rates, target networks",
+                    ("hermpdqn-bf16", "hermpdqn-bf16-spc4"),
+                    "target",
+                ),
+                (
+                    "annealed, target networks",
+                    ("hermpdqn-bf16-spc4-lrdecay", "hermpdqn-bf16-spc4-lrdecay-avg"),
+                    "target",
+                ),
+            ),
+        ),
     ]
+
+
+def _pooled_table(
+    runs: Sequence[Run],
+    env: str,
+    rows: Sequence[tuple[str, Sequence[str], str]],
+    num_envs: int = 32,
+) -> str:
+    """One row per (name, labels, networks): the finished paper-budget runs of any of
+    ``labels`` on ``env`` with ``num_envs`` environments, scored with ``networks``, pooled: how
+    many runs and CPUs, mean ± std, IQM with its bootstrap interval over runs."""
+    lines = []
+    for name, labels, networks in rows:
+        members = [
+            r
+            for label in labels
+            for r in _done_by_seed(runs, label, env, num_envs).values()
+            if r.score(networks) is not None
+        ]
+        if not members:
+            continue
+        x = np.array([r.score(networks) for r in members], dtype=np.float64)
+        m, sd = _mean_std(x)
+        lo, hi = stratified_bootstrap_ci([x]) if x.size > 1 else (math.nan, math.nan)
+        cpus = {", ".join(dict.fromkeys(r.cpus)) or "unrecorded" for r in members}
+        lines.append(
+            f"| {name} | {', '.join(f'`{lab}`' for lab in labels)} | {x.size} "
+            f"({len({r.seed for r in members})} seeds) | {'; '.join(sorted(cpus))} | "
+            f"{m:.3f} ± {sd:.3f} | {iqm(x):.3f} [{lo:.3f}, {hi:.3f}] |"
+        )
+    if not lines:
+        return "(no runs to pool yet)"
+    return (
+        "| configuration | labels | runs | CPUs | success | IQM [95 % CI] |\n"
+        "|---|---|---|---|---|---|\n" + "\n".join(lines)
+    )
 
 
 def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path) -> str:

@@ -927,3 +927,18 @@ def test_variant_comparison_scores_the_networks_it_is_told(tmp_path: Path) -> No
     assert "| 2 | 0.850 | 0.825 | -0.025 |" in table and "| 1 / 0 / 1 |" in table
     md = agg.results_markdown(loaded, [], tmp_path)
     assert "### Scoring the fast configurations with an average of the weights" in md
+
+
+def test_pooled_table_pools_the_runs_of_several_labels(tmp_path: Path) -> None:
+    runs = tmp_path / "runs"
+    for label, seed, target in (("a", 0, 0.9), ("a", 1, 0.8), ("b", 0, 1.0), ("b", 1, 0.7)):
+        rep.ALGO_VARIANTS.setdefault(label, ("hermpdqn", ()))
+        _fake_run(runs, label, "relay", seed, success=target, online=0.5, num_envs=32)
+    _fake_run(runs, "a", "relay", 20, success=0.1, online=0.5, num_envs=8)  # another width
+    try:
+        text = agg._pooled_table(agg.load_runs(runs), "relay", [("both", ("a", "b"), "target")])
+    finally:
+        del rep.ALGO_VARIANTS["a"], rep.ALGO_VARIANTS["b"]
+    # 0.9, 0.8, 1.0, 0.7: mean 0.85, sample std 0.129; IQM of 4 = mean of the middle two = 0.85
+    assert "| both | `a`, `b` | 4 (2 seeds) | unrecorded | 0.850 ± 0.129 | 0.850 [" in text
+    assert agg._pooled_table([], "relay", [("x", ("a",), "target")]) == "(no runs to pool yet)"
