@@ -1272,6 +1272,7 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
                 "hermpdqn-bf16-spc4-lrdecay",
                 "hermpdqn-bf16-spc4-u2",
                 "hermpdqn-bf16-spc4-u2-lrdecay",
+                "hermpdqn-bf16-spc4-lrdecay-avg",
             ),
         ),
     ]
