@@ -89,6 +89,15 @@ def provenance() -> str:
     return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"
 
 
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file beside it and a rename, so that a
+    reader (or a kill) never sees half a file."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
 def update_section(name: str, title: str, body: str) -> None:
     """Replace (or append) section ``name`` of RESULTS.md with ``title`` + provenance + ``body``."""
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
@@ -100,7 +109,4 @@ def update_section(name: str, title: str, body: str) -> None:
         text = head + block + tail
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    fd, tmp = tempfile.mkstemp(dir=RESULTS.parent, prefix=".RESULTS.", suffix=".md")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, RESULTS)
+    write_text_atomic(RESULTS, text)

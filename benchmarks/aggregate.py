@@ -154,6 +154,11 @@ class Run:
         return self.archived_curves.get(key, empty)
 
     @property
+    def curves_missing(self) -> bool:
+        """An archived run whose record predates stored curves (its curves are lost)."""
+        return self.archived_curves is not None and not self.archived_curves
+
+    @property
     def policy_path(self) -> Path:
         """The final policy's checkpoint: ``policy.pt`` of the run directory, or an archived
         run's committed copy."""
@@ -519,16 +524,9 @@ def write_run_results(runs: Sequence[Run], results_dir: Path) -> list[Path]:
             "curves": {key: _thin(*r.curve(key)) for key in ARCHIVED_CURVE_KEYS},
         }
         path = results_dir / f"{r.name}.json"
-        _write_atomically(path, json.dumps(payload, indent=2) + "\n")
+        _results.write_text_atomic(path, json.dumps(payload, indent=2) + "\n")
         out.append(path)
     return out
-
-
-def _write_atomically(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename: never a half file."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
 
 
 def copy_checkpoints(runs: Sequence[Run], dest: Path) -> list[Path]:
@@ -786,9 +784,7 @@ def _late_evaluations(runs: Sequence[Run], env: str, labels: Sequence[str]) -> s
                     lows.append(float(late.min()))
                     final.append(float(r.eval["success_rate"]))  # type: ignore[index]
             if not means:
-                if any(
-                    r.archived and not r.curve("eval/success_rate_target")[0].size for r in group
-                ):
+                if any(r.curves_missing for r in group):
                     rows.append(
                         f"| `{label}` | {num_envs or 1} | 0 of {len(group)} | — | — | — | "
                         "— (curves not stored: runs read back from results/*.json written "
@@ -1337,9 +1333,7 @@ def plot_curves(runs: Sequence[Run], figures_dir: Path) -> list[Path]:
             f"-ne{num_envs}" if num_envs is not None else ""
         )
         path = figures_dir / f"fig{number}_{env}{suffix}.png"
-        lost = [
-            r for rs in labels.values() for r in rs if r.archived and not r.curve(TOTAL_KEY)[0].size
-        ]
+        lost = [r for rs in labels.values() for r in rs if r.curves_missing]
         if lost and path.is_file():
             # Runs archived before results/*.json stored curves: redrawing without them would
             # silently drop their seeds from a figure made when their directories were here.

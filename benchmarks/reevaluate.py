@@ -54,9 +54,7 @@ def needs_reevaluation(run_dir: Path) -> bool:
 
 
 def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    tmp.replace(path)
+    _results.write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 def reevaluate_run(run_dir: Path) -> dict[str, Any]:

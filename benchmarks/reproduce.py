@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # `python benchmarks/reproduce.py` finds the benchmarks package
 DEFAULT_RUNS = ROOT / "benchmarks" / "runs"
 
-from benchmarks._results import cpu_model, git_commit  # noqa: E402 (after the sys.path line above)
+from benchmarks._results import cpu_model, git_commit, write_text_atomic  # noqa: E402 (after the sys.path line above)
 
 PAPER_SEEDS = (0, 1, 20, 40, 60, 80, 100)
 """The paper's seven seeds (§5)."""
@@ -325,9 +325,7 @@ def _record(run_dir: Path, spec: RunSpec, **fields: object) -> None:
     if "cpu" in fields:  # and the CPU: its kernels decide the run's rounding, and its speed
         record.setdefault("cpus", []).append(fields.pop("cpu"))
     record.update(fields)
-    tmp = path.with_name(".reproduce.json.tmp")
-    tmp.write_text(json.dumps(record, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(record, indent=2) + "\n")
 
 
 def _child_env() -> dict[str, str]:
