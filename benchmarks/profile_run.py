@@ -154,6 +154,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--episodes", type=int, help="default: the preset's (paper) budget")
     p.add_argument("--num-envs", type=int, default=8)
     p.add_argument("--compile-update", choices=list(COMPILE), default="auto")
+    p.add_argument(
+        "--override",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="an extra Hydra override (repeatable), e.g. optim.matmul_precision=bfloat16",
+    )
+    p.add_argument("--section-tag", default=None, help="appended to the RESULTS.md section")
     p.add_argument("--no-write", action="store_true", help="print only, no RESULTS.md section")
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -170,12 +178,14 @@ def main(argv: list[str] | None = None) -> int:
     ]
     if args.episodes is not None:
         overrides.append(f"episodes={args.episodes}")
+    overrides += args.override
     counters, timers, loop_s = profile(overrides)
     body = "\n".join(
         [
             f"`{args.algo}` on `{args.env}`, {counters['episodes']} episodes, "
-            f"`num_envs={args.num_envs}`, `optim.compile_update={COMPILE[args.compile_update]}`, "
-            f"seed {args.seed}, one process, one torch thread. Wall-clock of the training loop "
+            f"`num_envs={args.num_envs}`, `optim.compile_update={COMPILE[args.compile_update]}`"
+            + "".join(f", `{o}`" for o in args.override)
+            + f", seed {args.seed}, one process, one torch thread. Wall-clock of the training loop "
             "(final evaluation excluded) split by part.",
             "",
             *table(counters, timers, loop_s),
@@ -186,6 +196,9 @@ def main(argv: list[str] | None = None) -> int:
         suffix = "" if args.compile_update == "auto" else f"_compile_{args.compile_update}"
         title = f"Where a training run's time goes ({args.env}"
         title += ")" if not suffix else f", optim.compile_update={args.compile_update})"
+        if args.section_tag:
+            suffix += f"_{args.section_tag}"
+            title = title[:-1] + f", {args.section_tag})"
         update_section(f"profile_run_{args.env}{suffix}", title, body)
     return 0
 

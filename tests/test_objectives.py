@@ -185,7 +185,7 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
             obs_dim=5,
             num_actions=len(slots),
             action_param_slots=slots,
-            hidden_sizes=(16, 8),
+            hidden_sizes=kw.get("hidden_sizes", (16, 8)),
             qnet_kind=kind,
             bound=kw.get("bound", "invert_gradients"),
         )
@@ -235,6 +235,35 @@ def test_fused_step_equals_autograd_step(kind, slots, kw):
     assert set(sf) == set(sr)
     for key in sr:  # online and target weights of both networks after 15 steps
         torch.testing.assert_close(sf[key], sr[key], rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+@pytest.mark.parametrize("slots", [DIRECT, RELAY], ids=["direct", "relay"])
+def test_fused_step_with_wide_first_layers_equals_autograd_step(kind, slots, monkeypatch):
+    """First layers 4x wider than their inputs (as the paper's networks: 14-17 inputs, 128-256
+    units) take their weight gradients as (aᵀ·dz)ᵀ, and the parameter gradient through a
+    column-major copy of W_p: still autograd's numbers."""
+    from hermpdqn.objectives._fused import FusedPDQNStep
+
+    transposed = []
+    original = FusedPDQNStep._weight_grad
+
+    def spy(self, dz, a, out):
+        transposed.append(4 * a.shape[1] <= dz.shape[1])
+        return original(self, dz, a, out)
+
+    monkeypatch.setattr(FusedPDQNStep, "_weight_grad", spy)
+    fast, ref = _updater_pair(kind, slots, hidden_sizes=(64, 8))
+    for i in range(10):
+        b = _batch(32, 5, len(slots), seed=i % 4)
+        mf, mr = fast.step(b), ref.step(b)
+        for key in sorted(mr.keys()):
+            torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    sf, sr = fast.loss.state_dict(), ref.loss.state_dict()
+    for key in sr:
+        torch.testing.assert_close(sf[key], sr[key], rtol=1e-4, atol=1e-5)
+    # Per step both first layers (actor, Q) took the transposed product, the other layers not.
+    assert sum(transposed) == 2 * 10 and not all(transposed)
 
 
 def test_fused_step_updates_the_policy_weights_in_place():

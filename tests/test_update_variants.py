@@ -45,3 +45,52 @@ def test_product_timer_multiplies_the_shapes_it_names(transposed: bool) -> None:
     finally:
         torch.mm = real_mm  # type: ignore[assignment]
     assert calls == [((8, 3), (3, 5), torch.bfloat16, torch.bfloat16)] * 2
+
+
+@pytest.mark.parametrize("transposed", [True, False])
+def test_weight_grad_timer_computes_the_same_product_both_ways(transposed: bool) -> None:
+    """Both orientations write dzᵀ·a: the timer's reoriented product is the plain one."""
+    torch.manual_seed(0)
+    outs = []
+    real_mm = torch.mm
+
+    def spy(a, b, out=None):
+        r = real_mm(a, b) if out is None else real_mm(a, b, out=out)
+        outs.append(tuple(r.shape))
+        return r
+
+    torch.mm = spy  # type: ignore[assignment]
+    try:
+        assert uv.weight_grad_timer(4, 8, 2, transposed, 3)() > 0
+    finally:
+        torch.mm = real_mm  # type: ignore[assignment]
+    assert outs == [(2, 8) if transposed else (8, 2)] * 3
+
+
+@pytest.mark.parametrize("column_major", [True, False])
+def test_param_grad_timer_multiplies_by_the_parameter_columns(column_major: bool) -> None:
+    seen = []
+    real_mm = torch.mm
+
+    def spy(a, b):
+        seen.append((tuple(b.shape), b.stride()))
+        return real_mm(a, b)
+
+    torch.mm = spy  # type: ignore[assignment]
+    try:
+        assert uv.param_grad_timer(4, 8, 2, 5, column_major, 2)() > 0
+    finally:
+        torch.mm = real_mm  # type: ignore[assignment]
+    assert seen == [((8, 2), (1, 8) if column_major else (5, 1))] * 2
+
+
+def test_plain_orientation_step_is_the_same_update() -> None:
+    """The baseline step (narrow products as written) updates the weights as the real one,
+    to float rounding, so the timing compares two orientations of one computation."""
+    real, plain = make_updater("relay"), make_updater("relay")
+    plain._fused.__class__ = uv.PlainOrientationStep
+    batches = [make_batch(32, 10, 3) for _ in range(3)]
+    real.step_many(batches)
+    plain.step_many(batches)
+    torch.testing.assert_close(plain._fused.flat, real._fused.flat, rtol=1e-5, atol=1e-6)
+    assert not torch.equal(plain._fused.flat, make_updater("relay")._fused.flat)

@@ -262,6 +262,33 @@ class FusedPDQNStep:
             return r.float() if out is None else out.copy_(r)
         return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
 
+    def _weight_grad(self, dz: Tensor, a: Tensor, out: Tensor) -> Tensor:
+        """``out <- dzᵀ·a``: a layer's weight gradient [out, in] from ∂L/∂z [B, out] and its
+        input a [B, in].
+
+        Where the layer has few inputs (the first layers: 14-17 features for 128-256 units) the
+        float32 product is taken as ``(aᵀ·dz)ᵀ``: the same sums, but MKL's one-thread sgemm
+        computes a wide, short result far faster than a tall, narrow one (AMD EPYC: 256x128 @
+        128x15 took 47-51 µs as ``dzᵀ·a``, 18-21 µs as ``(aᵀ·dz)ᵀ``; 256x128 @ 128x17: 31 vs
+        18 µs; benchmarks/RESULTS.md, ``update_variants_amd-epyc``). Inside the compiled graph the
+        transposed copy into ``out`` is one small fused loop.
+        """
+        if not self._low_precision(dz.t(), a) and 4 * a.shape[1] <= dz.shape[1]:
+            return out.copy_(torch.mm(a.t(), dz).t())
+        return self._mm(dz.t(), a, out=out)
+
+    def _param_grad(self, dz: Tensor, w_params: Tensor) -> Tensor:
+        """``dz·W_p``: ∂L/∂(action parameters) [R, P] through the Q-network's first layer,
+        whose parameter columns ``W_p`` [H, P] are a narrow, strided slice of its weight.
+
+        The product runs with ``W_p`` copied column-major (``P·H`` numbers): MKL's sgemm takes
+        a [256, 256] @ [256, 2] product in 14 µs so, in 77 µs with the row-major slice (AMD
+        EPYC, one thread; benchmarks/RESULTS.md, ``update_variants_amd-epyc``).
+        """
+        if self._low_precision(dz, w_params):
+            return self._mm(dz, w_params)
+        return torch.mm(dz, w_params.t().contiguous().t())
+
     def _addmm(self, bias: Tensor, a: Tensor, b: Tensor) -> Tensor:
         """``bias + a @ b``, the product in bfloat16 where :meth:`_low_precision`."""
         if self._low_precision(a, b):
@@ -295,12 +322,12 @@ class FusedPDQNStep:
             # InvertGradients (Hausknecht & Stone 2016), same rule as the autograd Function.
             width = net.high - net.low
             dz = dx * torch.where(dx < 0, (net.high - x) / width, (x - net.low) / width)
-        self._mm(dz.t(), acts[-1], out=g[-2])
+        self._weight_grad(dz, acts[-1], g[-2])
         torch.sum(dz, 0, out=g[-1])
         da = self._mm(dz, w[-2])
         for i in range(len(net.hidden) - 1, -1, -1):
             dz = _leaky_relu_backward(da, acts[i + 1], net.negative_slope, True)
-            self._mm(dz.t(), acts[i], out=g[2 * i])
+            self._weight_grad(dz, acts[i], g[2 * i])
             torch.sum(dz, 0, out=g[2 * i + 1])
             if i > 0:
                 da = self._mm(dz, w[2 * i])
@@ -398,18 +425,18 @@ class FusedPDQNStep:
                 dout_actor[: rows - b],
             ]
         )
-        self._mm(dout[:b].t(), acts[-1][:b], out=gq[-2])
+        self._weight_grad(dout[:b], acts[-1][:b], gq[-2])
         torch.sum(dout[:b], 0, out=gq[-1])
         da = self._mm(dout, wq[-2])
         for i in range(n_hidden - 1, 0, -1):
             dz = _leaky_relu_backward(da, acts[i][:rows], slope, True)
-            self._mm(dz[:b].t(), acts[i - 1][:b], out=gq[2 * i])
+            self._weight_grad(dz[:b], acts[i - 1][:b], gq[2 * i])
             torch.sum(dz[:b], 0, out=gq[2 * i + 1])
             da = self._mm(dz, wq[2 * i])
         dz1 = _leaky_relu_backward(da, acts[0][:rows], slope, True)
-        self._mm(dz1[:b].t(), torch.cat([feats, taken], 1), out=gq[0])
+        self._weight_grad(dz1[:b], torch.cat([feats, taken], 1), gq[0])
         torch.sum(dz1[:b], 0, out=gq[1])
-        dx = self._mm(dz1[b:], w0p).view(n_back - 1, b, -1)
+        dx = self._param_grad(dz1[b:], w0p).view(n_back - 1, b, -1)
         dx = (dx * copy_mask[: n_back - 1].unsqueeze(1)).sum(0) if self.multipass else dx[0]
         self._actor_backward(dx, z_a, x, acts_a)
 
