@@ -942,3 +942,16 @@ def test_pooled_table_pools_the_runs_of_several_labels(tmp_path: Path) -> None:
     # 0.9, 0.8, 1.0, 0.7: mean 0.85, sample std 0.129; IQM of 4 = mean of the middle two = 0.85
     assert "| both | `a`, `b` | 4 (2 seeds) | unrecorded | 0.850 ± 0.129 | 0.850 [" in text
     assert agg._pooled_table([], "relay", [("x", ("a",), "target")]) == "(no runs to pool yet)"
+
+
+def test_profile_run_applies_its_overrides(capsys) -> None:
+    """--override reaches the run's config (no update before 10^6 stored transitions: zero
+    gradient steps) and is named in the section's description."""
+    from benchmarks import profile_run
+
+    args = ["--episodes", "4", "--num-envs", "2", "--no-write"]
+    assert profile_run.main([*args, "--override", "optim.learning_starts=1000000"]) == 0
+    out = capsys.readouterr().out
+    assert "`optim.learning_starts=1000000`" in out and " 0 gradient steps." in out
+    assert profile_run.main(args) == 0
+    assert " 0 gradient steps." not in capsys.readouterr().out

@@ -169,7 +169,8 @@ class OptimConfig:
     hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
     accumulated in float32; weights, gradients, losses and Adam stay float32. On CPUs with
     bfloat16 matrix units (AMX) a relay update step takes 0.86x the time (benchmarks/RESULTS.md,
-    update_variants; a full relay pair's gradient steps 469/479 s against 607/609 s);
+    update_variants; a full relay pair's gradient steps 469/479 s against 607/609 s), on an AMD
+    EPYC with AVX-512 bfloat16 instructions 0.75-0.76x (update_variants_amd-epyc);
     it changes the numerics (about 3 significant digits per product), so its runs have their
     own learning results (benchmarks variant hermpdqn-bf16). The built-in networks only."""
     steps_per_call: int = 1

@@ -46,7 +46,9 @@ has at least this many multiply-adds (m·k·n); smaller ones stay float32. On th
 2-core CPU (AMX, oneDNN, one thread; benchmarks/RESULTS.md, ``update_variants``, under load)
 bfloat16 took 0.27-0.31x the float32 time for the relay network's large products (512x256 @
 (128x256)^T: 354 -> 97 us), 0.53-0.74x for products of 3-4 M multiply-adds, and 1.6-3x for
-those of 1 M and below (oneDNN's per-call cost: 128x14 @ (256x14)^T: 16 -> 49 us)."""
+those of 1 M and below (oneDNN's per-call cost: 128x14 @ (256x14)^T: 16 -> 49 us). On an AMD
+EPYC without AMX (AVX-512 bfloat16; ``update_variants_amd-epyc``) the same threshold holds:
+0.49-0.52x for the large products, 0.59-0.68x at 3-4 M, 1.0-1.5x at 1 M and below."""
 
 
 def check_matmul_precision(value: object) -> None:
@@ -107,7 +109,8 @@ class FusedPDQNStep:
             networks' forward and backward passes, online and target, take bfloat16 inputs and
             give bfloat16-rounded results (accumulated in float32), about 3 significant digits
             instead of 7. Weights, gradients, the losses, Adam and the soft updates stay float32.
-            Faster on CPUs with bfloat16 matrix units (AMX); it changes the numerics, so runs
+            Faster on CPUs with bfloat16 matrix units (AMX) or AVX-512 bfloat16 instructions
+            (AMD EPYC: a relay step 0.75x); it changes the numerics, so runs
             are not comparable bit for bit with float32 ones.
     """
 
