@@ -742,21 +742,30 @@ def _variant_comparison(
     num_envs: int = 32,
     base_networks: str | None = None,
     networks: str | None = None,
+    base_num_envs: int | None = None,
 ) -> str:
-    """``label`` against ``base`` on ``env``, both at ``num_envs``, paired by seed (as
-    :func:`_num_envs_comparison`); scored with ``base_networks`` / ``networks`` (None: each
-    run's own ``eval.networks``), named in the header where given."""
+    """``label`` against ``base`` on ``env``, both at ``num_envs`` (``base`` at
+    ``base_num_envs`` where given), paired by seed (as :func:`_num_envs_comparison`); scored
+    with ``base_networks`` / ``networks`` (None: each run's own ``eval.networks``), named in the
+    header where given."""
     other = _done_by_seed(runs, label, env, num_envs)
     if not other:
         return f"(no {label} {env} runs with {num_envs} environments yet)"
-    cells = _paired_cells(_done_by_seed(runs, base, env, num_envs), other, base_networks, networks)
+    base_width = num_envs if base_num_envs is None else base_num_envs
+    cells = _paired_cells(
+        _done_by_seed(runs, base, env, base_width), other, base_networks, networks
+    )
     base_name = f"{base}` ({base_networks})" if base_networks else f"{base}`"
     name = f"{label}` ({networks})" if networks else f"{label}`"
+    if base_width != num_envs:
+        base_name = f"{base}, {base_width} envs`" + (f" ({base_networks})" if base_networks else "")
+        name = f"{label}, {num_envs} envs`" + (f" ({networks})" if networks else "")
+    widths = f"{num_envs}" if base_width == num_envs else f"{base_width} / {num_envs}"
     return (
         f"| env | `{base_name}: success | `{name}: success | difference (paired, same seeds) | "
         f"95 % CI (paired bootstrap) | seeds better / not | `{base_name}: training loop (s, "
         f"median) | `{name}: training loop (s, median) |\n"
-        f"|---|---|---|---|---|---|---|---|\n| {env}, {num_envs} envs | {' | '.join(cells)} |"
+        f"|---|---|---|---|---|---|---|---|\n| {env}, {widths} envs | {' | '.join(cells)} |"
     )
 
 
@@ -955,6 +964,31 @@ def _wall_table(runs: Sequence[Run]) -> str:
             f"{_fmt(t_upd, 1)} | {_fmt(ms, 2)} | {_fmt(info.get('wall_final_eval_s'), 1)} | {_fmt(sr)} | {code} |"
         )
     return "\n".join(lines)
+
+
+def _relay_speed_width_parts(runs: Sequence[Run]) -> list[str]:
+    """Section 'The relay speed configuration: 128 environments': the annealed relay fast
+    configuration trained with 128 UAVs side by side (the width of the AMD EPYC's timing pair,
+    section run_speed_relay_ne128_...) against 32, paired by seed, target networks."""
+    label = "hermpdqn-bf16-spc4-lrdecay"
+    if not _done_by_seed(runs, label, "relay", 128):
+        return []
+    return [
+        "### The relay speed configuration: 128 environments",
+        f"`{label}` (bfloat16 products, 4 steps per compiled call, both learning rates annealed "
+        "to 10 %) with `num_envs=128`, the configuration of the relay timing pair on the AMD "
+        "EPYC (section `run_speed_relay_ne128_hermpdqn-bf16-spc4-lrdecay_compiled-bf16-spc4_"
+        "amd-epyc`), paired by seed with the same training at 32 environments: the first draw "
+        f"(`{label}`, the earlier CPU) and the second (`{label}-avg`, which trains as it, on the "
+        "AMD EPYC), both scored with their target networks. Only the collection width differs "
+        "(and, for the first draw, the CPU); wall-clock under whatever load the runs shared the "
+        "cores with.",
+        _variant_comparison(runs, "relay", label, label, 128, base_num_envs=32),
+        _variant_comparison(
+            runs, "relay", f"{label}-avg", label, 128, "target", "target", base_num_envs=32
+        ),
+        _table(runs, "relay", (label,), paper=False),
+    ]
 
 
 def _averaged_weights_parts(runs: Sequence[Run]) -> list[str]:
@@ -1273,6 +1307,7 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         ),
     ]
     parts += _averaged_weights_parts(runs)
+    parts += _relay_speed_width_parts(runs)
     agg = _aggregate_iqm(runs)
     if agg:
         parts.append(agg)

@@ -955,3 +955,37 @@ def test_profile_run_applies_its_overrides(capsys) -> None:
     assert "`optim.learning_starts=1000000`" in out and " 0 gradient steps." in out
     assert profile_run.main(args) == 0
     assert " 0 gradient steps." not in capsys.readouterr().out
+
+
+def test_variant_comparison_across_widths_pairs_seeds_of_two_widths(tmp_path: Path) -> None:
+    """base_num_envs: the base group at another width, paired by seed; both widths named."""
+    runs_dir = tmp_path / "runs"
+    for seed, (a, b) in zip((0, 1), ((0.90, 0.95), (0.92, 0.91)), strict=True):
+        _fake_run(runs_dir, "hermpdqn", "relay", seed, success=a, num_envs=32, wall_train_s=800)
+        _fake_run(runs_dir, "hermpdqn", "relay", seed, success=b, num_envs=128, wall_train_s=500)
+    runs = agg.load_runs(runs_dir)
+    text = agg._variant_comparison(runs, "relay", "hermpdqn", "hermpdqn", 128, base_num_envs=32)
+    assert "`hermpdqn, 32 envs`: success" in text and "`hermpdqn, 128 envs`: success" in text
+    row = next(line for line in text.splitlines() if line.startswith("| relay, 32 / 128 envs"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[1] == "0.910 ± 0.014 (2 seeds)" and cells[2] == "0.930 ± 0.028 (2 seeds)"
+    assert cells[3] == "+0.020" and cells[5] == "1 / 1" and cells[6:] == ["800", "500"]
+    parts = agg._relay_speed_width_parts(runs)
+    assert parts == []  # no hermpdqn-bf16-spc4-lrdecay runs at 128 envs
+
+
+def test_relay_speed_width_section_pairs_128_with_32_envs(tmp_path: Path) -> None:
+    runs_dir = tmp_path / "runs"
+    label = "hermpdqn-bf16-spc4-lrdecay"
+    for seed in (0, 1):
+        sr = 0.9 + seed / 100
+        _fake_run(runs_dir, label, "relay", seed, success=sr, online=0.5, num_envs=32)
+        _fake_run(runs_dir, f"{label}-avg", "relay", seed, success=0.8, online=0.5, num_envs=32)
+        _fake_run(runs_dir, label, "relay", seed, success=0.95, online=0.5, num_envs=128)
+    parts = agg._relay_speed_width_parts(agg.load_runs(runs_dir))
+    assert parts[0] == "### The relay speed configuration: 128 environments"
+    first = next(line for line in parts[2].splitlines() if line.startswith("| relay, 32 / 128"))
+    assert "| +0.045 |" in first and "| 2 / 0 |" in first  # 0.95 against 0.90 and 0.91
+    second = next(line for line in parts[3].splitlines() if line.startswith("| relay, 32 / 128"))
+    assert "| +0.150 |" in second  # 0.95 against the -avg runs' target networks (0.8)
+    assert "(target)" in parts[3]
