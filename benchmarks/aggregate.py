@@ -93,6 +93,7 @@ DISPLAY = {
     "hermpdqn-spc4-lrq1e-3-avg": "HER-MPDQN, compiled, 4 steps per call, Q rate 1e-3, average (τ = 3e-4)",
     "hermpdqn-spc4-lrq1e-3-lrdecay": "HER-MPDQN, compiled, 4 steps per call, Q rate 1e-3, annealed",
     "hermpdqn-bf16-spc4-lrdecay-avg": "HER-MPDQN, bfloat16, 4 steps per call, annealed, average (τ = 5e-5)",
+    "hermpdqn-bf16-spc4-lrdecay-f001": "HER-MPDQN, bfloat16, 4 steps per call, rates annealed to 1 %",
 }
 # The paper's Tables 1 and 2 (mean ± std over 7 seeds, 1000 evaluation episodes), as printed:
 # (success mean, success std, reward mean, reward std). The relay baselines' mean reward is
@@ -987,7 +988,10 @@ def _relay_speed_width_parts(runs: Sequence[Run]) -> list[str]:
         _variant_comparison(
             runs, "relay", f"{label}-avg", label, 128, "target", "target", base_num_envs=32
         ),
-        _table(runs, "relay", (label,), paper=False),
+        f"Annealed ten times further (`{label}-f001`: `optim.lr_final_fraction=0.01`, both "
+        "rates at 1 % of their base at the last episode), paired by seed with the runs above:",
+        _variant_comparison(runs, "relay", label, f"{label}-f001", 128),
+        _table(runs, "relay", (label, f"{label}-f001"), paper=False),
     ]
 
 

@@ -154,6 +154,14 @@ ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
         "hermpdqn",
         (*RELAY_FAST, "optim.lr_schedule=linear", "eval.networks=average", "eval.average_tau=5e-5"),
     ),
+    # Annealed ten times further, to 1 % of both rates at the last episode (run with
+    # --num-envs 128, paired by seed with lrdecay at that width): the annealing's gain on relay
+    # (+0.042 over constant rates, same CPU) came from damping the late swings of the policy;
+    # this asks whether damping them more lifts the seeds that still end below 0.95.
+    "hermpdqn-bf16-spc4-lrdecay-f001": (
+        "hermpdqn",
+        (*RELAY_FAST, "optim.lr_schedule=linear", "optim.lr_final_fraction=0.01"),
+    ),
 }
 """Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
 ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
@@ -190,6 +198,7 @@ def default_grid() -> list[tuple[str, str]]:
     grid += [
         ("hermpdqn-bf16-spc4-u2-lrdecay", "relay"),
         ("hermpdqn-bf16-spc4-lrdecay-avg", "relay"),
+        ("hermpdqn-bf16-spc4-lrdecay-f001", "relay"),
     ]
     return grid
 
