@@ -271,9 +271,10 @@ class FusedPDQNStep:
 
         Where the layer has few inputs (the first layers: 14-17 features for 128-256 units) the
         float32 product is taken as ``(aᵀ·dz)ᵀ``: the same sums, but MKL's one-thread sgemm
-        computes a wide, short result far faster than a tall, narrow one (AMD EPYC: 256x128 @
-        128x15 took 47-51 µs as ``dzᵀ·a``, 18-21 µs as ``(aᵀ·dz)ᵀ``; 256x128 @ 128x17: 31 vs
-        18 µs; benchmarks/RESULTS.md, ``update_variants_amd-epyc``). Inside the compiled graph the
+        computes a wide, short result faster than a tall, narrow one (AMD EPYC, two runs of
+        benchmarks/update_variants.py, section ``update_variants_amd-epyc``: [256 x 15] from
+        B = 128 rows 46.6-51.4 µs as ``dzᵀ·a``, 24.7-32.9 µs as ``(aᵀ·dz)ᵀ``; [128 x 14]
+        19.4-23.3 vs 12.9-18.8 µs; [256 x 17] about even). Inside the compiled graph the
         transposed copy into ``out`` is one small fused loop.
         """
         if not self._low_precision(dz.t(), a) and 4 * a.shape[1] <= dz.shape[1]:
@@ -285,8 +286,8 @@ class FusedPDQNStep:
         whose parameter columns ``W_p`` [H, P] are a narrow, strided slice of its weight.
 
         The product runs with ``W_p`` copied column-major (``P·H`` numbers): MKL's sgemm takes
-        a [256, 256] @ [256, 2] product in 14 µs so, in 77 µs with the row-major slice (AMD
-        EPYC, one thread; benchmarks/RESULTS.md, ``update_variants_amd-epyc``).
+        a [256, 256] @ [256, 2] product in 21-35 µs so, in 81-95 µs with the row-major slice (AMD
+        EPYC, one thread; section ``update_variants_amd-epyc``).
         """
         if self._low_precision(dz, w_params):
             return self._mm(dz, w_params)
