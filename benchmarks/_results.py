@@ -98,6 +98,13 @@ def write_text_atomic(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def check_section_tag(tag: str | None) -> None:
+    """ValueError unless ``tag`` (a ``--section-tag``, part of a RESULTS.md section name) is
+    None or letters, digits, ``-``, ``_`` and ``.``."""
+    if tag is not None and (not tag or not all(c.isalnum() or c in "-_." for c in tag)):
+        raise ValueError(f"--section-tag must be letters, digits, '-', '_' or '.', got {tag!r}")
+
+
 def update_section(name: str, title: str, body: str) -> None:
     """Replace (or append) section ``name`` of RESULTS.md with ``title`` + provenance + ``body``."""
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"

@@ -756,12 +756,15 @@ def _variant_comparison(
     cells = _paired_cells(
         _done_by_seed(runs, base, env, base_width), other, base_networks, networks
     )
-    base_name = f"{base}` ({base_networks})" if base_networks else f"{base}`"
-    name = f"{label}` ({networks})" if networks else f"{label}`"
-    if base_width != num_envs:
-        base_name = f"{base}, {base_width} envs`" + (f" ({base_networks})" if base_networks else "")
-        name = f"{label}, {num_envs} envs`" + (f" ({networks})" if networks else "")
-    widths = f"{num_envs}" if base_width == num_envs else f"{base_width} / {num_envs}"
+    two_widths = base_width != num_envs
+
+    def shown(group: str, width: int, nets: str | None) -> str:
+        return (
+            group + (f", {width} envs" if two_widths else "") + "`" + (f" ({nets})" if nets else "")
+        )
+
+    base_name, name = shown(base, base_width, base_networks), shown(label, num_envs, networks)
+    widths = f"{base_width} / {num_envs}" if two_widths else f"{num_envs}"
     return (
         f"| env | `{base_name}: success | `{name}: success | difference (paired, same seeds) | "
         f"95 % CI (paired bootstrap) | seeds better / not | `{base_name}: training loop (s, "

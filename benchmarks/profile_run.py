@@ -41,7 +41,7 @@ import torch  # noqa: E402
 from hydra import compose, initialize_config_dir  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from benchmarks._results import update_section  # noqa: E402
+from benchmarks._results import check_section_tag, update_section  # noqa: E402
 from hermpdqn.app.config import register_configs, validate  # noqa: E402
 from hermpdqn.app.metrics import RunLogger  # noqa: E402
 from hermpdqn.app.trainer import Trainer  # noqa: E402
@@ -164,6 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--section-tag", default=None, help="appended to the RESULTS.md section")
     p.add_argument("--no-write", action="store_true", help="print only, no RESULTS.md section")
     args = p.parse_args(argv)
+    check_section_tag(args.section_tag)
     torch.set_num_threads(1)
     overrides = [
         f"env={args.env}",
@@ -193,12 +194,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(body)
     if not args.no_write:
-        suffix = "" if args.compile_update == "auto" else f"_compile_{args.compile_update}"
-        title = f"Where a training run's time goes ({args.env}"
-        title += ")" if not suffix else f", optim.compile_update={args.compile_update})"
+        suffix, shown = "", [args.env]
+        if args.compile_update != "auto":
+            suffix += f"_compile_{args.compile_update}"
+            shown.append(f"optim.compile_update={args.compile_update}")
         if args.section_tag:
             suffix += f"_{args.section_tag}"
-            title = title[:-1] + f", {args.section_tag})"
+            shown.append(args.section_tag)
+        title = f"Where a training run's time goes ({', '.join(shown)})"
         update_section(f"profile_run_{args.env}{suffix}", title, body)
     return 0
 

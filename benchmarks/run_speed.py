@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import reproduce as rep  # noqa: E402
-from benchmarks._results import update_section  # noqa: E402
+from benchmarks._results import check_section_tag, update_section  # noqa: E402
 
 VARIANTS = {
     "compiled": ("optim.compile_update=true",),
@@ -178,8 +178,7 @@ def section_name(
     Raises:
         ValueError: on a tag that is not letters, digits, ``-``, ``_`` and ``.``.
     """
-    if tag is not None and (not tag or not all(c.isalnum() or c in "-_." for c in tag)):
-        raise ValueError(f"--section-tag must be letters, digits, '-', '_' or '.', got {tag!r}")
+    check_section_tag(tag)
     own_variants = tuple(variants) not in STANDARD_VARIANTS
     shown = [*([algo] if algo != "hermpdqn" else []), *(variants if own_variants else [])]
     shown += [tag] if tag else []

@@ -33,7 +33,7 @@ from collections.abc import Callable
 
 import torch
 
-from benchmarks._results import update_section
+from benchmarks._results import check_section_tag, update_section
 from benchmarks.update_throughput import BATCH, SETUPS, make_batch, make_updater
 from hermpdqn.objectives._fused import FusedPDQNStep
 
@@ -170,12 +170,7 @@ def main() -> None:
         help="its own RESULTS.md section update_variants_<TAG> (e.g. the CPU's name)",
     )
     args = parser.parse_args()
-    if args.section_tag is not None and not all(
-        c.isalnum() or c in "-_." for c in args.section_tag or "?"
-    ):
-        raise SystemExit(
-            f"--section-tag must be letters, digits, '-', '_' or '.', got {args.section_tag!r}"
-        )
+    check_section_tag(args.section_tag)
     torch.set_num_threads(1)
     repeats = 5 if args.quick else 9
     lines = [

@@ -989,3 +989,10 @@ def test_relay_speed_width_section_pairs_128_with_32_envs(tmp_path: Path) -> Non
     second = next(line for line in parts[3].splitlines() if line.startswith("| relay, 32 / 128"))
     assert "| +0.150 |" in second  # 0.95 against the -avg runs' target networks (0.8)
     assert "(target)" in parts[3]
+
+
+def test_profile_run_rejects_a_bad_section_tag_before_training() -> None:
+    from benchmarks import profile_run
+
+    with pytest.raises(ValueError, match="--section-tag"):
+        profile_run.main(["--episodes", "1", "--section-tag", "AMD EPYC", "--no-write"])
