@@ -39,7 +39,7 @@ import shutil
 import statistics
 import sys
 import warnings
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from statistics import NormalDist
@@ -63,8 +63,7 @@ from benchmarks.reproduce import (  # noqa: E402
 log = logging.getLogger(__name__)
 
 SECTION = "reproduction"
-BOOTSTRAP_RESAMPLES = 10_000
-BOOTSTRAP_SEED = 0
+from hermpdqn.stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED  # noqa: E402
 
 DISPLAY = {
     "hermpdqn": "HER-MPDQN",
@@ -355,80 +354,14 @@ def read_curve(run_dir: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ---------------------------------------------------------------------------------- statistics
-def iqm(x: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean(x, 0.25), as rliable)."""
-    x = np.sort(np.asarray(x, dtype=np.float64).reshape(-1))
-    cut = int(0.25 * x.size)
-    return float(x[cut : x.size - cut].mean())
-
-
-def stratified_bootstrap_ci(
-    scores: Sequence[np.ndarray],
-    statistic: Callable[[np.ndarray], float] = iqm,
-    *,
-    confidence: float = 0.95,
-    n_resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = BOOTSTRAP_SEED,
-) -> tuple[float, float]:
-    """Percentile interval of ``statistic`` under the stratified bootstrap (Agarwal et al. 2021).
-
-    ``scores`` holds one array of per-run scores per task (stratum); every resample draws, with
-    replacement, as many runs as each task has from that task alone, and applies ``statistic`` to
-    all drawn scores together. With one task this is the ordinary bootstrap over runs.
-    """
-    strata = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
-    if not strata or any(s.size == 0 for s in strata):
-        raise ValueError("every stratum needs at least one score")
-    rng = np.random.default_rng(seed)
-    stats = np.empty(n_resamples)
-    for i in range(n_resamples):
-        stats[i] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
-    alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
-    return float(lo), float(hi)
-
-
-def bootstrap_difference_ci(
-    a: Sequence[float],
-    b: Sequence[float],
-    *,
-    confidence: float = 0.95,
-    n_resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = BOOTSTRAP_SEED,
-) -> tuple[float, float]:
-    """Percentile interval of ``mean(a) - mean(b)``, resampling the seeds of each group apart."""
-    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
-    if x.size == 0 or y.size == 0:
-        raise ValueError("both groups need at least one score")
-    rng = np.random.default_rng(seed)
-    ix = rng.integers(0, x.size, (n_resamples, x.size))
-    iy = rng.integers(0, y.size, (n_resamples, y.size))
-    return _percentile_interval(x[ix].mean(1) - y[iy].mean(1), confidence)
-
-
-def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, float]:
-    """The central ``confidence`` percentile interval of bootstrap statistics."""
-    alpha = (1.0 - confidence) / 2.0
-    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
-    return float(lo), float(hi)
-
-
-def paired_difference_ci(
-    a: Sequence[float],
-    b: Sequence[float],
-    *,
-    confidence: float = 0.95,
-    n_resamples: int = BOOTSTRAP_RESAMPLES,
-    seed: int = BOOTSTRAP_SEED,
-) -> tuple[float, float]:
-    """Percentile interval of ``mean(a - b)`` for paired scores (the same seeds), resampling seeds."""
-    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
-    if d.size == 0:
-        raise ValueError("need at least one pair of scores")
-    rng = np.random.default_rng(seed)
-    return _percentile_interval(
-        d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1), confidence
-    )
+# One implementation with the sweep summary (hermpdqn.stats).
+from hermpdqn.stats import (  # noqa: E402
+    bootstrap_difference_ci,
+    iqm,
+    mean_std,
+    paired_difference_ci,
+    stratified_bootstrap_ci,
+)
 
 
 def _networks_table(runs: Sequence[Run], base: str = "online", other: str = "target") -> str:
@@ -492,12 +425,6 @@ def _same_training_text(
             text = f"{env}: {same} of {same + len(differ)} seeds score exactly as {what}"
             parts.append(text + (f"; not {', '.join(differ)}" if differ else ""))
     return "; ".join(parts) or "no pairs of runs to compare yet"
-
-
-def _mean_std(x: Sequence[float]) -> tuple[float, float]:
-    """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
-    a = np.asarray(x, dtype=np.float64)
-    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
 
 
 # ---------------------------------------------------------------------------------- outputs
@@ -581,7 +508,7 @@ def _group_rows(runs: Sequence[Run], env: str, labels: Sequence[str]) -> list[st
         if done:
             sr = [r.eval["success_rate"] for r in done]  # type: ignore[index]
             rw = [r.eval["mean_reward"] for r in done]  # type: ignore[index]
-            (sm, ss), (rm, rs) = _mean_std(sr), _mean_std(rw)
+            (sm, ss), (rm, rs) = mean_std(sr), mean_std(rw)
             ci = stratified_bootstrap_ci([np.array(sr)]) if len(done) > 1 else None
             # One seed has no spread: say so instead of printing a std of 0.
             cells = [
@@ -692,7 +619,7 @@ def _paired_cells(
         walls = [w for w in walls if w is not None]
         wall = f"{statistics.median(walls):.0f}" if walls else "—"
         if sr:
-            m, sd = _mean_std(sr)
+            m, sd = mean_std(sr)
             cells.append((f"{m:.3f} ± {sd:.3f} ({len(sr)} seeds)", wall))
         else:  # the group to compare with has no finished run yet
             cells.append(("— (0 seeds)", wall))
@@ -1111,7 +1038,7 @@ def _pooled_table(
         if not members:
             continue
         x = np.array([r.score(networks) for r in members], dtype=np.float64)
-        m, sd = _mean_std(x)
+        m, sd = mean_std(x)
         lo, hi = stratified_bootstrap_ci([x]) if x.size > 1 else (math.nan, math.nan)
         cpus = {", ".join(dict.fromkeys(r.cpus)) or "unrecorded" for r in members}
         lines.append(

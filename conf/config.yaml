@@ -1,17 +1,37 @@
 # Entry config of `python -m hermpdqn.train`. The schema (hermpdqn/app/config.py) comes first, so
 # a misspelt key or a wrongly typed value fails while composing, before anything is built.
+#
+# What a run trains is the task preset (conf/env: the paper's task and hyper-parameters), the
+# algorithm (conf/algo) and the experiment (conf/experiment, default: `default`, the fastest
+# configuration that learned best; `paper`: the paper's protocol, Tables 1-2). An experiment's
+# settings that depend on the task, or on the task and the algorithm, live in
+# conf/experiment_task/<experiment>/<env>.yaml and conf/experiment_algo/<experiment>/<env>_<algo>.yaml,
+# picked by the two interpolated entries below (Hydra's "specializing configuration"); where no
+# such file exists, nothing is added.
 defaults:
   - train_schema
   - env: direct
   - algo: hermpdqn
   - logger: wandb
+  - experiment: default
+  - optional experiment_task: ${experiment}/${env}
+  - optional experiment_algo: ${experiment}/${env}_${algo}
+  # `-m` runs its jobs in parallel: one job per core this process may use, one torch thread
+  # each (hermpdqn.train); `hydra/launcher=basic` runs them one after another.
+  - override hydra/launcher: joblib
   - _self_
 
 hydra:
   run:
     dir: outputs/${algo}-${env.preset}/seed${seed}-${now:%Y%m%d-%H%M%S}
   sweep:
-    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    # One folder per sweep, named by its start: it names the sweep's W&B groups too.
+    dir: multirun/${now:%Y%m%d-%H%M%S}
     subdir: ${algo}-${env.preset}-seed${seed}
   job:
     chdir: false
+  launcher:
+    n_jobs: ${hermpdqn_cores:}
+  callbacks:
+    sweep_summary:
+      _target_: hermpdqn.app.sweep.SweepSummaryCallback

@@ -13,9 +13,12 @@ to Hydra's ``range(A, B + 1)`` before Hydra parses the command line.
 
 from __future__ import annotations
 
+import logging
 import re
 import signal
 import sys
+import time
+from pathlib import Path
 
 import hydra
 from omegaconf import DictConfig
@@ -56,23 +59,67 @@ _exit_code = 0
 def main(cfg: DictConfig) -> float:
     """Train one run (one job of a multirun) and return its final evaluation success rate."""
     from hydra.core.hydra_config import HydraConfig
-
-    from hermpdqn.app.checkpoint import CheckpointError
-    from hermpdqn.app.config import ConfigError
-    from hermpdqn.app.trainer import run_training
+    from hydra.types import RunMode
 
     global _exit_code
     hc = HydraConfig.get()
+    multirun = hc.mode == RunMode.MULTIRUN
+    if multirun and cfg.num_threads is None and "joblib" in str(hc.launcher.get("_target_", "")):
+        # Parallel jobs share the cores: one torch thread each (two processes with torch's
+        # default threads stall each other badly). A single run keeps torch's default.
+        cfg.num_threads = 1
+    t0 = time.perf_counter()
+    status: dict[str, object] = {
+        "algo": cfg.algo,
+        "task": cfg.env.preset,
+        "experiment": cfg.experiment.name,
+        "seed": cfg.seed,
+    }
     try:
-        result = run_training(cfg, run_dir=hc.runtime.output_dir, sweep_dir=_sweep_dir(hc))
-    except ConfigError as err:
+        code, final = _train(cfg, hc.runtime.output_dir, str(hc.sweep.dir) if multirun else None)
+        status["status"] = {0: "completed", 1: "failed", 2: "failed"}.get(code, "interrupted")
+        status["error"] = _last_error
+    except Exception as err:
+        if not multirun:
+            raise
+        # One failed job must not end the sweep: it is recorded, and the summary names it.
+        logging.getLogger("hermpdqn.train").exception("job failed")
+        code, final = 1, None
+        status.update(status="failed", error=f"{type(err).__name__}: {err}".splitlines()[0])
+    _exit_code = max(_exit_code, code)
+    if final is not None:
+        status.update(success_rate=final["success_rate"], mean_reward=final["mean_reward"])
+    status.update(exit_code=code, wall_s=round(time.perf_counter() - t0, 3))
+    if multirun:
+        from hermpdqn.app.sweep import write_job_status
+
+        write_job_status(hc.runtime.output_dir, status)
+    return float("nan") if final is None else float(final["success_rate"])
+
+
+_last_error: str | None = None
+
+
+def _train(cfg: DictConfig, run_dir: str, sweep_dir: str | None) -> tuple[int, dict | None]:
+    """Run the training app on ``cfg``; (exit code, final evaluation or None). Errors that the
+    user can fix are one line on stderr."""
+    from hermpdqn.app.checkpoint import CheckpointError
+    from hermpdqn.app.config import ConfigError
+    from hermpdqn.app.metrics import WandbUnavailable
+    from hermpdqn.app.trainer import run_training
+
+    global _last_error
+    _last_error = None
+    try:
+        result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir)
+    except (ConfigError, WandbUnavailable) as err:
+        _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
-        _exit_code = 2
-        return float("nan")
+        return 2, None
     except CheckpointError as err:
+        _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
-        _exit_code = 1
-        return float("nan")
+        return 1, None
     if result.interrupted:
         print(
             f"interrupted by {result.interrupted} after {result.episodes} episodes; checkpoint: "
@@ -80,8 +127,8 @@ def main(cfg: DictConfig) -> float:
             "(plus the same overrides)",
             file=sys.stderr,
         )
-        _exit_code = 128 + int(getattr(signal, result.interrupted))
-        return float("nan")
+        _last_error = f"interrupted by {result.interrupted}"
+        return 128 + int(getattr(signal, result.interrupted)), None
     final = result.final_eval
     if final is not None:
         print(
@@ -98,18 +145,22 @@ def main(cfg: DictConfig) -> float:
         print(
             f"W&B offline files: {result.wandb_dir} (upload with `wandb sync {result.wandb_dir}`)"
         )
-    return float("nan") if final is None else float(final["success_rate"])
+    return 0, final
 
 
-def _sweep_dir(hc: object) -> str | None:
-    from hydra.types import RunMode
+def _print_sweep_summary() -> None:
+    from hermpdqn.app import sweep
 
-    if hc.mode == RunMode.MULTIRUN:  # type: ignore[attr-defined]
-        return str(hc.sweep.dir)  # type: ignore[attr-defined]
-    return None
+    if sweep.last_summary is not None:
+        print("\n" + sweep.summary_markdown(sweep.last_summary))
+        print(f"summary: {Path(sweep.last_summary['sweep_dir']) / 'summary.md'}")
+        if sweep.last_summary["failed"]:
+            global _exit_code
+            _exit_code = max(_exit_code, 1)
 
 
 if __name__ == "__main__":
     sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
     main()
+    _print_sweep_summary()
     sys.exit(_exit_code)

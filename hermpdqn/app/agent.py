@@ -31,6 +31,7 @@ from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
 from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
+from hermpdqn.objectives.precision import resolve_matmul_precision
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
@@ -127,7 +128,11 @@ class Agent:
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
-            matmul_precision=cfg.optim.matmul_precision,
+            matmul_precision=resolve_matmul_precision(
+                cfg.optim.matmul_precision,
+                device=cfg.device,
+                fused=PDQNUpdater.fused_supported(loss),
+            ),
             steps_per_call=cfg.optim.steps_per_call,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,
         )

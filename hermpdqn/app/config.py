@@ -15,14 +15,15 @@ HER-MPDQN, HER-PDQN, MP-DQN and P-DQN.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
-from hermpdqn.objectives import MATMUL_PRECISIONS
 from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
+from hermpdqn.objectives.precision import MATMUL_PRECISIONS
 
 ENV_NAMES = ("direct", "relay")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
@@ -163,16 +164,15 @@ class OptimConfig:
     direct budget, short runs and tests do not). Falls back to the eager step if compilation
     fails. Same maths, different float rounding: a compiled run does not reproduce an eager
     run's numbers."""
-    matmul_precision: str = "float32"
-    """Precision of the fused update's large matrix products: float32 (default, the paper's
-    numbers), or bfloat16: products of at least 3·2^20 multiply-adds (the relay network's
-    hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
-    accumulated in float32; weights, gradients, losses and Adam stay float32. On CPUs with
-    bfloat16 matrix units (AMX) a relay update step takes 0.86x the time (benchmarks/RESULTS.md,
-    update_variants; a full relay pair's gradient steps 469/479 s against 607/609 s), on an AMD
-    EPYC with AVX-512 bfloat16 instructions 0.75-0.76x (update_variants_amd-epyc);
-    it changes the numerics (about 3 significant digits per product), so its runs have their
-    own learning results (benchmarks variant hermpdqn-bf16). The built-in networks only."""
+    matmul_precision: str = "auto"
+    """Precision of the fused update's large matrix products: auto (default), float32 or
+    bfloat16. bfloat16: products of at least 3·2^20 multiply-adds (the relay network's hidden
+    layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
+    accumulated in float32; weights, gradients, losses and Adam stay float32. It changes the
+    numerics (about 3 significant digits per product). auto: bfloat16 on a CPU with fast
+    bfloat16 instructions (AMX or AVX-512 BF16), float32 everywhere else (an AVX2-only CPU runs
+    bfloat16 products several times slower; hermpdqn.objectives.precision). The run records its
+    choice in run.json (matmul_precision)."""
     steps_per_call: int = 1
     """With the compiled update: an episode's U gradient steps run this many at a time through
     one compiled graph (the same updates in the same order; the graph's per-call cost, dynamo's
@@ -334,18 +334,34 @@ class LoggerConfig:
 
     backend: str = "wandb"
     """wandb or none."""
-    mode: str = "offline"
-    """W&B mode: offline (default; upload later with `wandb sync`), online, or disabled."""
+    mode: str | None = None
+    """W&B mode: offline, online or disabled; null (default): WANDB_MODE from the environment
+    when set, else offline (upload later with `wandb sync`)."""
     project: str = "hermpdqn"
     """W&B project."""
     group: str | None = None
-    """W&B group; defaults to the sweep directory's name so the runs of one sweep share a group."""
+    """W&B group; null: <experiment->algo-task-<sweep folder> for the runs of a sweep (one group
+    per sweep and configuration), <experiment->algo-task-<run folder> for a single run (the
+    experiment named unless it is the default)."""
     name: str | None = None
-    """W&B run name; defaults to algo-env-seed<seed>."""
+    """W&B run name; null: algo-task-seed<seed>."""
 
     def __post_init__(self) -> None:
         _check_choice("logger.backend", self.backend, LOGGER_BACKENDS)
-        _check_choice("logger.mode", self.mode, WANDB_MODES)
+        if self.mode is not None:
+            _check_choice("logger.mode", self.mode, WANDB_MODES)
+
+
+@dataclass
+class ExperimentConfig:
+    """Which experiment a run belongs to (conf/experiment/<name>.yaml sets these)."""
+
+    name: str = "default"
+    """The conf/experiment file (default, paper, original, or a research variant)."""
+    label: str = ""
+    """What the experiment is, in a few words (tables and W&B)."""
+    compare_to: str | None = None
+    """The experiment it is measured against (null: none)."""
 
 
 @dataclass
@@ -401,6 +417,7 @@ class TrainConfig:
     exploration: ExplorationConfig = field(default_factory=ExplorationConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
+    experiment: ExperimentConfig = field(default_factory=ExperimentConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
     def __post_init__(self) -> None:
@@ -453,9 +470,20 @@ class TrainConfig:
         )
 
 
+def available_cores() -> int:
+    """Cores this process may run on (its CPU affinity, which a batch scheduler may narrow)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
 def register_configs() -> None:
-    """Register the schema in Hydra's ConfigStore (idempotent)."""
+    """Register the schema in Hydra's ConfigStore and the ``hermpdqn_cores`` resolver that sizes
+    the parallel launcher (idempotent)."""
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
+    if not OmegaConf.has_resolver("hermpdqn_cores"):
+        OmegaConf.register_new_resolver("hermpdqn_cores", available_cores)
 
 
 def validate(cfg: DictConfig) -> TrainConfig:

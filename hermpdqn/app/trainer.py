@@ -44,7 +44,7 @@ from hermpdqn.app.checkpoint import (
 )
 from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
-from hermpdqn.app.metrics import RunLogger
+from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 
 log = logging.getLogger(__name__)
@@ -469,21 +469,30 @@ def run_training(
         raise ConfigError(
             "invalid config value device='cuda': no CUDA device is available here; use device=cpu"
         )
+    if schema.logger.backend == "wandb" and resolve_wandb_mode(schema.logger.mode) == "online":
+        check_wandb_online()  # before anything is built: one line, no long wait
     resolved = OmegaConf.to_container(cfg, resolve=True)
     assert isinstance(resolved, dict)
     trainer = Trainer(schema, run_dir, resolved)
     if payload is not None:
         trainer.load_state_dict(payload)
+    log.info(
+        "update: %s, %s products, %d UAVs side by side, %d torch thread(s)",
+        trainer.agent.updater.update_path,
+        trainer.agent.updater.matmul_precision,
+        schema.num_envs,
+        torch.get_num_threads(),
+    )
     run_dir.mkdir(parents=True, exist_ok=True)
-    group = schema.logger.group or (Path(sweep_dir).name if sweep_dir else None)
-    name = schema.logger.name or f"{schema.algo}-{schema.env.preset}-seed{schema.seed}"
+    identity = run_identity(schema, run_dir, sweep_dir)
     logger = RunLogger(
         run_dir,
         backend=schema.logger.backend,
         mode=schema.logger.mode,
         project=schema.logger.project,
-        group=group,
-        name=name,
+        group=identity["group"],
+        name=identity["name"],
+        tags=identity["tags"],
         config=resolved,
         resume_id=trainer.wandb_id,
     )
@@ -505,6 +514,13 @@ def run_training(
             for networks, ev in final["by_networks"].items():
                 logged[f"final/success_rate_{networks}"] = ev["success_rate"]
             logger.log(logged, step=trainer.counters.episodes)
+            logger.summarize(
+                {
+                    "final/success_rate": final["success_rate"],
+                    "final/mean_reward": final["mean_reward"],
+                    "final/networks": final["networks"],
+                }
+            )
             _write_json_atomic(run_dir / "eval.json", final)
             result.final_eval = final
         _write_json_atomic(
@@ -516,7 +532,11 @@ def run_training(
                 "episodes": trainer.counters.episodes,
                 "env_steps": trainer.counters.env_steps,
                 "updates": trainer.counters.updates,
+                "experiment": schema.experiment.name,
                 "num_envs": schema.num_envs,
+                # What the update ran (auto choices resolved on this machine).
+                "update_path": trainer.agent.updater.update_path,
+                "matmul_precision": trainer.agent.updater.matmul_precision,
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):
                 # ~5 s with a warm inductor cache, tens of seconds cold.
@@ -541,6 +561,26 @@ def run_training(
         logger.close()
     result.episodes = trainer.counters.episodes
     return result
+
+
+def run_identity(
+    cfg: TrainConfig, run_dir: str | os.PathLike[str], sweep_dir: str | None = None
+) -> dict[str, Any]:
+    """W&B group, run name and tags of a run (``logger.group`` / ``logger.name`` win).
+
+    The group names the configuration and is unique per sweep: ``[experiment-]algo-task-<sweep
+    folder>`` (the experiment named unless it is ``default``), so the seeds of one sweep share a
+    group and two sweeps never do; a single run's group ends in its own run folder instead.
+    """
+    prefix = f"{cfg.algo}-{cfg.env.preset}"
+    if cfg.experiment.name != "default":
+        prefix = f"{cfg.experiment.name}-{prefix}"
+    where = Path(sweep_dir).name if sweep_dir else Path(run_dir).name
+    return {
+        "group": cfg.logger.group or f"{prefix}-{where}",
+        "name": cfg.logger.name or f"{cfg.algo}-{cfg.env.preset}-seed{cfg.seed}",
+        "tags": [f"algo:{cfg.algo}", f"task:{cfg.env.preset}", f"experiment:{cfg.experiment.name}"],
+    }
 
 
 def _draw_run_plots(run_dir: Path, episodes: list[Any], cfg: TrainConfig) -> list[Path]:
@@ -570,6 +610,7 @@ __all__ = [
     "TrainResult",
     "Trainer",
     "TrainingInterrupted",
+    "run_identity",
     "run_training",
     "updates_for_episode",
 ]

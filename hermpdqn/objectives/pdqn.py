@@ -23,7 +23,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -362,14 +362,7 @@ class PDQNUpdater:
                     self._sources.append(p)
                     self._targets.append(tgt.get(key))
         self._fused: FusedPDQNStep | None = None
-        # The fused step implements PDQNLoss.forward's own maths: a loss class that changes the
-        # maths (a subclass overriding forward) must run through its forward instead.
-        maths_unchanged = isinstance(loss, PDQNLoss) and type(loss).forward is PDQNLoss.forward
-        if (
-            fast
-            and maths_unchanged
-            and fused_supported(loss.actor_network.module, loss.qvalue_network.module)
-        ):
+        if fast and self.fused_supported(loss):
             self._fused = FusedPDQNStep(
                 loss,
                 self.actor_optim,
@@ -388,6 +381,7 @@ class PDQNUpdater:
                 f"matmul_precision={matmul_precision!r} needs the fused update (fast=True, the "
                 "built-in networks, PDQNLoss's own forward); this updater runs the autograd path"
             )
+        self._compiled = bool(compile_step and self._fused is not None)
         #: Polyak average of the online weights for evaluation only (None: not kept).
         self.average: PolyakAverage | None = None
         if average_tau is not None:
@@ -395,10 +389,33 @@ class PDQNUpdater:
                 loss.actor_network_params, loss.qvalue_network_params, average_tau
             )
 
+    @staticmethod
+    def fused_supported(loss: Any) -> bool:
+        """Whether the fused update can run ``loss``: a :class:`PDQNLoss` whose ``forward`` is
+        PDQNLoss's own (the fused step implements that maths; a subclass overriding ``forward``
+        changes it and must run through its forward instead) over the built-in networks."""
+        return (
+            isinstance(loss, PDQNLoss)
+            and type(loss).forward is PDQNLoss.forward
+            and fused_supported(loss.actor_network.module, loss.qvalue_network.module)
+        )
+
     @property
     def is_fast(self) -> bool:
         """Whether :meth:`step` runs the fused, hand-differentiated update."""
         return self._fused is not None
+
+    @property
+    def update_path(self) -> str:
+        """Which update runs: ``fused-compiled``, ``fused-eager`` or ``autograd-eager``."""
+        if self._fused is None:
+            return "autograd-eager"
+        return "fused-compiled" if self._compiled else "fused-eager"
+
+    @property
+    def matmul_precision(self) -> str:
+        """The precision of the update's large matrix products (float32 on the autograd path)."""
+        return "float32" if self._fused is None else self._fused.matmul_precision
 
     @property
     def compile_seconds(self) -> float | None:

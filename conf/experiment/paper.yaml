@@ -1,0 +1,14 @@
+# @package _global_
+# The paper's protocol, as it produced Tables 1-2 of benchmarks/RESULTS.md: the task presets'
+# hyper-parameters (paper §5), 8 UAVs side by side, the update compiled only for the relay budget
+# (optim.compile_update=null), one gradient step per call, float32 products, constant rates.
+experiment:
+  name: paper
+  label: paper's protocol
+  compare_to: null
+num_envs: 8
+optim:
+  compile_update: null
+  steps_per_call: 1
+  matmul_precision: float32
+  lr_schedule: constant

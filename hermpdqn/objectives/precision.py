@@ -1,0 +1,66 @@
+"""Which precision the fused update's large matrix products run in: ``optim.matmul_precision``.
+
+``auto`` (the default) is decided from the CPU at hand, by the instruction sets that make
+bfloat16 products fast: AMX (``amx_bf16``) and AVX-512 BF16 (``avx512_bf16``). On such CPUs a
+relay update step takes less time with bfloat16 products; on a CPU without them (AVX2 only, or
+AVX-512 without BF16) oneDNN emulates bfloat16 and the same update step takes several times as
+long (benchmarks/RESULTS.md, "The compiled update's speed options"), so ``auto`` keeps float32
+there. It also keeps float32 off the CPU and for updates that are not the fused step (the autograd
+path offers no bfloat16 products).
+
+This module reads ``/proc/cpuinfo`` only: it imports no torch, so the training app's schema can
+use it to validate a value without loading torch.
+"""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+MATMUL_PRECISIONS = ("auto", "float32", "bfloat16")
+"""Values of ``optim.matmul_precision``."""
+FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
+"""CPU flags (as ``/proc/cpuinfo`` names them) whose presence makes bfloat16 products fast."""
+
+
+def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
+    """The CPU feature flags of ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); empty where
+    the file does not exist (not Linux) or names none."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return frozenset()
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() in ("flags", "Features"):
+            return frozenset(value.split())
+    return frozenset()
+
+
+@functools.cache
+def _host_has_fast_bfloat16() -> bool:
+    return fast_bfloat16(cpu_flags())
+
+
+def fast_bfloat16(flags: frozenset[str] | None = None) -> bool:
+    """Whether a CPU with these ``flags`` (default: this machine's) runs bfloat16 products fast."""
+    if flags is None:
+        return _host_has_fast_bfloat16()
+    return any(f in flags for f in FAST_BF16_FLAGS)
+
+
+def resolve_matmul_precision(
+    value: str, *, device: str = "cpu", fused: bool = True, flags: frozenset[str] | None = None
+) -> str:
+    """``float32`` or ``bfloat16`` for a configured ``value`` (``auto``, ``float32``, ``bfloat16``).
+
+    ``auto`` becomes ``bfloat16`` only on a CPU device, for the fused update (``fused``), on a CPU
+    with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's); ``float32`` otherwise. An
+    explicit value is returned as it is.
+    """
+    if value not in MATMUL_PRECISIONS:
+        raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {value!r}")
+    if value != "auto":
+        return value
+    return "bfloat16" if device == "cpu" and fused and fast_bfloat16(flags) else "float32"

@@ -1,0 +1,98 @@
+"""Statistics over seeds: mean ± std, the interquartile mean and bootstrap intervals.
+
+One implementation for every table of the project: the sweep summary that a multirun writes
+(:mod:`hermpdqn.app.sweep`) and benchmarks/aggregate.py's tables of benchmarks/RESULTS.md. The
+IQM and the stratified bootstrap follow Agarwal et al. (2021), "Deep RL at the edge of the
+statistical precipice" (rliable).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+BOOTSTRAP_RESAMPLES = 10_000
+"""Bootstrap resamples of every interval."""
+BOOTSTRAP_SEED = 0
+"""Seed of the bootstrap's generator, so that a table is the same each time it is written."""
+
+
+def mean_std(x: Sequence[float]) -> tuple[float, float]:
+    """Mean and sample standard deviation (ddof = 1; 0 for a single value)."""
+    a = np.asarray(x, dtype=np.float64)
+    return float(a.mean()), float(a.std(ddof=1)) if a.size > 1 else 0.0
+
+
+def iqm(x: np.ndarray | Sequence[float]) -> float:
+    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean(x, 0.25), as rliable)."""
+    x = np.sort(np.asarray(x, dtype=np.float64).reshape(-1))
+    cut = int(0.25 * x.size)
+    return float(x[cut : x.size - cut].mean())
+
+
+def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, float]:
+    """The central ``confidence`` percentile interval of bootstrap statistics."""
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def stratified_bootstrap_ci(
+    scores: Sequence[np.ndarray | Sequence[float]],
+    statistic: Callable[[np.ndarray], float] = iqm,
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``statistic`` under the stratified bootstrap (Agarwal et al. 2021).
+
+    ``scores`` holds one array of per-run scores per task (stratum); every resample draws, with
+    replacement, as many runs as each task has from that task alone, and applies ``statistic`` to
+    all drawn scores together. With one task this is the ordinary bootstrap over runs.
+    """
+    strata = [np.asarray(s, dtype=np.float64).reshape(-1) for s in scores]
+    if not strata or any(s.size == 0 for s in strata):
+        raise ValueError("every stratum needs at least one score")
+    rng = np.random.default_rng(seed)
+    stats = np.empty(n_resamples)
+    for i in range(n_resamples):
+        stats[i] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))
+    return _percentile_interval(stats, confidence)
+
+
+def bootstrap_difference_ci(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``mean(a) - mean(b)``, resampling the seeds of each group apart."""
+    x, y = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    if x.size == 0 or y.size == 0:
+        raise ValueError("both groups need at least one score")
+    rng = np.random.default_rng(seed)
+    ix = rng.integers(0, x.size, (n_resamples, x.size))
+    iy = rng.integers(0, y.size, (n_resamples, y.size))
+    return _percentile_interval(x[ix].mean(1) - y[iy].mean(1), confidence)
+
+
+def paired_difference_ci(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    confidence: float = 0.95,
+    n_resamples: int = BOOTSTRAP_RESAMPLES,
+    seed: int = BOOTSTRAP_SEED,
+) -> tuple[float, float]:
+    """Percentile interval of ``mean(a - b)`` for paired scores (the same seeds), resampling seeds."""
+    d = np.asarray(a, dtype=np.float64) - np.asarray(b, dtype=np.float64)
+    if d.size == 0:
+        raise ValueError("need at least one pair of scores")
+    rng = np.random.default_rng(seed)
+    return _percentile_interval(
+        d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1), confidence
+    )
