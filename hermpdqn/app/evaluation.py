@@ -73,6 +73,7 @@ def evaluate_policy(
     seed: int,
     num_envs: int = 100,
     return_trajectories: int = 0,
+    on_round: Callable[[int], None] | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` greedy episodes; return success rate, mean reward and mean length.
 
@@ -85,6 +86,8 @@ def evaluate_policy(
         num_envs: episodes run side by side.
         return_trajectories: also return the UAV (and supply) positions of the first few episodes,
             for plots of trajectories (paper Fig. 7).
+        on_round: called after each round of episodes run side by side with the number of
+            episodes scored so far (a progress display).
 
     Returns:
         ``{"success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length",
@@ -116,6 +119,8 @@ def evaluate_policy(
         lengths.append(before.sum(-1))
         if len(trajectories) < return_trajectories:
             trajectories.extend(_trajectories(rollout, return_trajectories - len(trajectories)))
+        if on_round is not None:
+            on_round(sum(int(w.numel()) for w in successes))
     # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
     result: dict[str, Any] = {
         "success_rate": float(torch.cat(successes)[:episodes].double().mean()),

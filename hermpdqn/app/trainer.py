@@ -24,7 +24,6 @@ import json
 import logging
 import os
 import signal
-import sys
 import time
 from collections.abc import Iterable
 from dataclasses import dataclass, field
@@ -45,6 +44,7 @@ from hermpdqn.app.checkpoint import (
 from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
+from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 
 log = logging.getLogger(__name__)
@@ -238,18 +238,40 @@ class Trainer:
 
     # ------------------------------------------------------------------ evaluation
     def evaluate(
-        self, episodes: int, *, trajectories: int = 0, networks: str | None = None
+        self,
+        episodes: int,
+        *,
+        trajectories: int = 0,
+        networks: str | None = None,
+        show_progress: bool = False,
     ) -> dict[str, Any]:
         """Greedy evaluation on the fixed evaluation seed (paper protocol when episodes = 1000),
-        acting with ``networks`` (online, target or average; default ``eval.networks``)."""
-        return evaluate_policy(
-            self.agent.greedy_policy(networks or self.cfg.eval.networks),
-            lambda n: factory.make_env(self.cfg, num_envs=n, training=False),
-            episodes=episodes,
-            seed=self.cfg.eval.seed,
-            num_envs=self.cfg.eval.num_envs,
-            return_trajectories=trajectories,
-        )
+        acting with ``networks`` (online, target or average; default ``eval.networks``);
+        ``show_progress``: report its progress as training does (``progress``)."""
+        networks = networks or self.cfg.eval.networks
+        progress = None
+        if show_progress and self.cfg.progress is not False:
+            progress = EvaluationProgress(
+                episodes, label=f"{self._label} final evaluation ({networks} networks)",
+                show=self.cfg.progress,
+            )  # fmt: skip
+        try:
+            return evaluate_policy(
+                self.agent.greedy_policy(networks),
+                lambda n: factory.make_env(self.cfg, num_envs=n, training=False),
+                episodes=episodes,
+                seed=self.cfg.eval.seed,
+                num_envs=self.cfg.eval.num_envs,
+                return_trajectories=trajectories,
+                on_round=progress,
+            )
+        finally:
+            if progress is not None:
+                progress.close()
+
+    @property
+    def _label(self) -> str:
+        return f"{self.cfg.algo} {self.cfg.env.preset} s{self.cfg.seed}"
 
     # ------------------------------------------------------------------ training
     def _signal(self, signum: int, frame: Any) -> None:
@@ -275,7 +297,14 @@ class Trainer:
         cfg, c = self.cfg, self.counters
         if c.episodes >= cfg.episodes:
             return
-        progress = _Progress(cfg, c.episodes)
+        progress = TrainingProgress(
+            cfg.episodes,
+            initial=c.episodes,
+            label=self._label,
+            interval=cfg.log_interval_episodes,
+            show=cfg.progress,
+        )
+        last_eval: float | None = None
         t_start, steps_start, updates_start, t_update = (
             time.perf_counter(),
             c.env_steps,
@@ -323,7 +352,13 @@ class Trainer:
                     self.agent.set_episode(c.episodes)
                 if finished.num_episodes == 0:
                     continue
-                progress.update(c)
+                progress.update(
+                    c.episodes,
+                    c.recent_success,
+                    env_steps_per_s=(c.env_steps - steps_start)
+                    / max(time.perf_counter() - t_start, 1e-9),
+                    last_eval=last_eval,
+                )
                 if c.episodes >= c.next_log or c.episodes >= cfg.episodes:
                     elapsed = time.perf_counter() - t_start
                     record = self._train_metrics()
@@ -335,7 +370,9 @@ class Trainer:
                     logger.log(record, step=c.episodes)
                     c.next_log = c.episodes + cfg.log_interval_episodes
                 if cfg.eval.interval_episodes and c.episodes >= c.next_eval:
-                    logger.log(self._periodic_eval(), step=c.episodes)
+                    evaluated = self._periodic_eval()
+                    last_eval = evaluated["eval/success_rate"]
+                    logger.log(evaluated, step=c.episodes)
                     c.next_eval = (
                         c.episodes // cfg.eval.interval_episodes + 1
                     ) * cfg.eval.interval_episodes
@@ -368,11 +405,15 @@ class Trainer:
         keys, the eval.json of the paper's protocol) and with the other networks too, both under
         ``by_networks``."""
         chosen = self.cfg.eval.networks
-        result = self.evaluate(episodes, trajectories=trajectories, networks=chosen)
+        result = self.evaluate(
+            episodes, trajectories=trajectories, networks=chosen, show_progress=True
+        )
         by_networks = {chosen: {k: v for k, v in result.items() if k != "trajectories"}}
         for networks in self.agent.available_networks:
             if networks != chosen:
-                by_networks[networks] = self.evaluate(episodes, networks=networks)
+                by_networks[networks] = self.evaluate(
+                    episodes, networks=networks, show_progress=True
+                )
         return {**result, "networks": chosen, "by_networks": by_networks}
 
     def _train_metrics(self) -> dict[str, Any]:
@@ -394,40 +435,6 @@ class Trainer:
         for k, v in c.recent_losses.items():
             record[f"losses/{k}"] = sum(v) / len(v)
         return record
-
-
-class _Progress:
-    """tqdm bar of episodes, success rate and speed; on a terminal only unless forced."""
-
-    def __init__(self, cfg: TrainConfig, initial: int) -> None:
-        show = sys.stderr.isatty() if cfg.progress is None else cfg.progress
-        self.bar = None
-        if show:
-            from tqdm import tqdm
-
-            self.bar = tqdm(
-                total=cfg.episodes,
-                initial=initial,
-                unit="ep",
-                desc=f"{cfg.algo} {cfg.env.name} s{cfg.seed}",
-                dynamic_ncols=True,
-            )
-
-    def update(self, c: _Counters) -> None:
-        if self.bar is None:
-            return
-        self.bar.n = min(c.episodes, self.bar.total)
-        s = list(c.recent_success)
-        self.bar.set_postfix(
-            sr10=f"{sum(s[-10:]) / max(len(s[-10:]), 1):.2f}",
-            sr100=f"{sum(s) / max(len(s), 1):.2f}",
-            refresh=False,
-        )
-        self.bar.refresh()
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 def _tensors_only(obj: Any) -> Any:
