@@ -17,8 +17,9 @@ defaults:
   - optional experiment_task: ${experiment}/${env}
   - optional experiment_algo: ${experiment}/${env}_${algo}
   # `-m` runs its jobs in parallel: one job per core this process may use, one torch thread
-  # each (hermpdqn.train); `hydra/launcher=basic` runs them one after another.
-  - override hydra/launcher: joblib
+  # each (conf/hydra/launcher/parallel.yaml, hermpdqn.train); `hydra/launcher=basic` runs them
+  # one after another.
+  - override hydra/launcher: parallel
   - _self_
 
 hydra:
@@ -27,11 +28,10 @@ hydra:
   sweep:
     # One folder per sweep, named by its start: it names the sweep's W&B groups too.
     dir: multirun/${now:%Y%m%d-%H%M%S}
-    subdir: ${algo}-${env.preset}-seed${seed}
+    # algo-task-seed<k>, plus the values of any other swept key (hermpdqn.app.config.swept_suffix)
+    subdir: ${algo}-${env.preset}-seed${seed}${hermpdqn_swept:${hydra.overrides.task}}
   job:
     chdir: false
-  launcher:
-    n_jobs: ${hermpdqn_cores:}
   callbacks:
     sweep_summary:
       _target_: hermpdqn.app.sweep.SweepSummaryCallback

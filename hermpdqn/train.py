@@ -14,6 +14,7 @@ to Hydra's ``range(A, B + 1)`` before Hydra parses the command line.
 from __future__ import annotations
 
 import logging
+import os
 import re
 import signal
 import sys
@@ -70,6 +71,7 @@ def main(cfg: DictConfig) -> float:
         cfg.num_threads = 1
     t0 = time.perf_counter()
     status: dict[str, object] = {
+        "started_at": time.time(),
         "algo": cfg.algo,
         "task": cfg.env.preset,
         "experiment": cfg.experiment.name,
@@ -89,7 +91,9 @@ def main(cfg: DictConfig) -> float:
     _exit_code = max(_exit_code, code)
     if final is not None:
         status.update(success_rate=final["success_rate"], mean_reward=final["mean_reward"])
-    status.update(exit_code=code, wall_s=round(time.perf_counter() - t0, 3))
+    status.update(
+        exit_code=code, wall_s=round(time.perf_counter() - t0, 3), ended_at=time.time()
+    )
     if multirun:
         from hermpdqn.app.sweep import write_job_status
 
@@ -159,8 +163,23 @@ def _print_sweep_summary() -> None:
             _exit_code = max(_exit_code, 1)
 
 
+def swept_keys(argv: list[str]) -> list[str]:
+    """The keys that the command-line overrides sweep (``a=1,2``, ``range(...)``, ...)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    overrides = [a for a in argv if not a.startswith("-")]
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception:  # Hydra reports a malformed override itself, with its own message
+        return []
+    return [o.key_or_group for o in parsed if o.is_sweep_override()]
+
+
 if __name__ == "__main__":
     sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
+    from hermpdqn.app.config import SWEPT_KEYS_ENV
+
+    os.environ[SWEPT_KEYS_ENV] = ",".join(swept_keys(sys.argv[1:]))
     main()
     _print_sweep_summary()
     sys.exit(_exit_code)

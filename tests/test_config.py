@@ -33,7 +33,7 @@ def test_every_env_algo_pair_composes(env: str, algo: str) -> None:
 
 
 def test_task_hyperparameters_follow_the_paper() -> None:
-    direct, relay = _compose("env=direct"), _compose("env=relay")
+    direct, relay = _compose("env=direct", "experiment=paper"), _compose("env=relay", "experiment=paper")
     assert (direct.episodes, relay.episodes) == (2000, 30000)
     assert (direct.replay.capacity, relay.replay.capacity) == (50_000, 150_000)
     assert (direct.optim.lr_qvalue, direct.optim.lr_actor) == (1e-2, 1e-3)
@@ -92,7 +92,7 @@ def test_original_presets_flip_the_disagreements() -> None:
         ("optim.updates_multiplier=0", "optim.updates_multiplier=0: must be a positive integer"),
         (
             "optim.matmul_precision=float16",
-            "optim.matmul_precision='float16': allowed values are float32, bfloat16",
+            "optim.matmul_precision='float16': allowed values are auto, float32, bfloat16",
         ),
     ],
 )
@@ -145,11 +145,13 @@ def test_expand_ranges_is_inclusive() -> None:
 @pytest.mark.parametrize(
     ("overrides", "planned", "compiled"),
     [
-        (("env=direct",), 2000 * 40, False),  # the paper's direct budget stays eager
-        (("env=relay",), 30000 * 10, True),  # relay: U of a full 100-step episode is 10
-        (("env=direct", "episodes=20"), 20 * 40, False),  # a short run: auto stays eager
-        (("env=direct", "episodes=20", "optim.compile_update=true"), 800, True),
+        # experiment=paper leaves optim.compile_update null (auto)
+        (("env=direct", "experiment=paper"), 2000 * 40, False),  # the paper's direct budget
+        (("env=relay", "experiment=paper"), 30000 * 10, True),  # U of a 100-step episode: 10
+        (("env=direct", "experiment=paper", "episodes=20"), 20 * 40, False),  # a short run
+        (("env=direct", "experiment=paper", "episodes=20", "optim.compile_update=true"), 800, True),
         (("env=relay", "optim.compile_update=false"), 300000, False),
+        (("env=direct",), 2000 * 40, True),  # the default experiment compiles
     ],
 )
 def test_compile_update_auto_follows_the_planned_updates(
@@ -160,3 +162,50 @@ def test_compile_update_auto_follows_the_planned_updates(
     cfg = _compose(*overrides)
     assert planned_updates(cfg) == planned
     assert should_compile_update(cfg) is compiled
+
+
+@pytest.mark.parametrize("algo", ["hermpdqn", "herpdqn", "mpdqn", "pdqn"])
+def test_defaults_are_the_fast_tuned_configuration(algo: str) -> None:
+    """No override: UAVs side by side, the compiled update with 4 steps per call and auto
+    precision for every algorithm; the learning choices measured better only where measured."""
+    direct, relay = _compose("env=direct", f"algo={algo}"), _compose("env=relay", f"algo={algo}")
+    for cfg, width in ((direct, 16), (relay, 128)):
+        assert cfg.experiment.name == "default"
+        assert cfg.num_envs == width
+        assert cfg.optim.compile_update is True and cfg.optim.steps_per_call == 4
+        assert cfg.optim.matmul_precision == "auto"
+        assert cfg.episodes == {16: 2000, 128: 30000}[width]  # the paper's budgets
+    # α_Q = 1e-3 on the direct task for the hindsight algorithms (measured better for both),
+    # the paper's 1e-2 for MP-DQN and P-DQN (measured worse at 1e-3).
+    assert direct.optim.lr_qvalue == (1e-3 if algo in ("hermpdqn", "herpdqn") else 1e-2)
+    # The relay annealing was measured for HER-MPDQN only.
+    assert relay.optim.lr_schedule == ("linear" if algo == "hermpdqn" else "constant")
+    assert relay.optim.lr_qvalue == 1e-3 and relay.optim.lr_actor == 1e-5
+
+
+@pytest.mark.parametrize("env", ["direct", "relay"])
+def test_experiment_paper_is_the_tables_protocol(env: str) -> None:
+    cfg = _compose(f"env={env}", "experiment=paper")
+    assert cfg.num_envs == 8 and cfg.optim.steps_per_call == 1
+    assert cfg.optim.compile_update is None and cfg.optim.matmul_precision == "float32"
+    assert cfg.optim.lr_schedule == "constant"
+    assert cfg.optim.lr_qvalue == {"direct": 1e-2, "relay": 1e-3}[env]
+
+
+@pytest.mark.parametrize("env", ["direct", "relay"])
+def test_experiment_original_is_the_original_preset_under_the_paper_protocol(env: str) -> None:
+    via_experiment = _compose(f"env={env}", "experiment=original")
+    via_preset = _compose(f"env={env}_original", "experiment=paper")
+    assert via_experiment.env == via_preset.env
+    assert via_experiment.env.preset == f"{env}_original"
+    assert via_experiment.optim == via_preset.optim and via_experiment.num_envs == 8
+
+
+def test_an_unknown_experiment_is_refused() -> None:
+    with pytest.raises(MissingConfigException, match="experiment"):
+        _compose("experiment=papr")
+
+
+def test_command_line_overrides_beat_the_defaults() -> None:
+    cfg = _compose("env=relay", "num_envs=32", "optim.lr_schedule=constant")
+    assert cfg.num_envs == 32 and cfg.optim.lr_schedule == "constant"

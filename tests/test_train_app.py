@@ -28,7 +28,11 @@ from hermpdqn.app.trainer import run_training
 ROOT = Path(__file__).resolve().parent.parent
 CONF = str(ROOT / "conf")
 # Small enough to finish in seconds, large enough that updates, relabelling and evaluation run.
+# The paper's protocol with one UAV (experiment=paper num_envs=1): eager updates, so that the tests
+# need no compilation; the defaults' own shape is tested in tests/test_user_command.py.
 TINY = [
+    "experiment=paper",
+    "num_envs=1",
     "logger=none",
     "episodes=4",
     "eval_episodes=20",

@@ -478,12 +478,35 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+SWEPT_KEYS_ENV = "HERMPDQN_SWEPT_KEYS"
+"""Environment variable through which the launching process tells its jobs (also those in
+joblib's worker processes, which inherit it) which keys the command line sweeps."""
+_NAMED_IN_RUN_DIR = ("seed", "algo", "env")
+
+
+def swept_suffix(task_overrides: Any) -> str:
+    """The run folder's suffix naming the job's values of the swept keys other than seed, algo
+    and env (which the folder names already), e.g. ``-optim.lr_qvalue=0.001``; empty when the
+    sweep varies nothing else. Without it, two jobs that differ only in such a key would share a
+    run folder and the second would resume the first."""
+    swept = [k for k in os.environ.get(SWEPT_KEYS_ENV, "").split(",") if k]
+    if not swept:
+        return ""
+    values = dict(str(o).split("=", 1) for o in task_overrides if "=" in str(o))
+    parts = [
+        f"{k}={values[k]}" for k in swept if k not in _NAMED_IN_RUN_DIR and k in values
+    ]
+    return "-" + ",".join(parts).replace("/", "_") if parts else ""
+
+
 def register_configs() -> None:
     """Register the schema in Hydra's ConfigStore and the ``hermpdqn_cores`` resolver that sizes
     the parallel launcher (idempotent)."""
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
     if not OmegaConf.has_resolver("hermpdqn_cores"):
         OmegaConf.register_new_resolver("hermpdqn_cores", available_cores)
+    if not OmegaConf.has_resolver("hermpdqn_swept"):
+        OmegaConf.register_new_resolver("hermpdqn_swept", swept_suffix)
 
 
 def validate(cfg: DictConfig) -> TrainConfig:

@@ -1,3 +1,4 @@
 # @package _global_
+# The authors' code's dynamics train with the direct task's defaults.
 defaults:
-  - direct
+  - /experiment_task/default/direct

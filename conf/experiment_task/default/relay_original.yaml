@@ -1,3 +1,4 @@
 # @package _global_
+# The authors' code's dynamics train with the relay task's defaults.
 defaults:
-  - relay
+  - /experiment_task/default/relay
