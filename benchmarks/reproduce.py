@@ -58,115 +58,38 @@ ENV_TASK = {
     "relay_original": "relay",
 }
 """conf/env preset -> task it belongs to."""
-DIRECT_FAST = ("optim.compile_update=true", "optim.steps_per_call=4")
-"""The direct task's fast configuration of issue 6's speed goal (with --num-envs 32)."""
-RELAY_FAST = (
-    "optim.compile_update=true",
-    "optim.matmul_precision=bfloat16",
-    "optim.steps_per_call=4",
+VARIANTS: tuple[tuple[str, str], ...] = (
+    *((a, "paper") for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")),
+    ("hermpdqn", "nogsm"),
+    ("herpdqn", "gsm"),
+    ("hermpdqn", "eq14"),
+    ("hermpdqn", "reach"),
+    ("hermpdqn", "lrdecay"),
+    ("hermpdqn", "avg"),
+    *((a, "lrq1e-3") for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")),
+    ("hermpdqn", "lrq3e-4"),
+    ("hermpdqn", "compiled"),
+    ("hermpdqn", "bf16"),
+    ("hermpdqn", "spc4"),
+    ("hermpdqn", "bf16-spc4"),
+    ("hermpdqn", "spc4-lrq1e-3"),
+    ("hermpdqn", "spc4-lrq1e-3-avg"),
+    ("hermpdqn", "spc4-lrq1e-3-lrdecay"),
+    ("hermpdqn", "bf16-spc4-lrdecay"),
+    ("hermpdqn", "bf16-spc4-u2"),
+    ("hermpdqn", "bf16-spc4-u2-lrdecay"),
+    ("hermpdqn", "bf16-spc4-lrdecay-avg"),
+    ("hermpdqn", "bf16-spc4-lrdecay-f001"),
+    ("hermpdqn", "default"),
 )
-"""The relay task's fast configuration (with --num-envs 64 for the speed goal; 32 for the
-learning variants built on it): the direct one plus the bfloat16 products."""
-ALGO_VARIANTS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "hermpdqn": ("hermpdqn", ()),
-    "herpdqn": ("herpdqn", ()),
-    "mpdqn": ("mpdqn", ()),
-    "pdqn": ("pdqn", ()),
-    "hermpdqn-nogsm": ("hermpdqn", ("env.goal_switching=false",)),
-    "herpdqn-gsm": ("herpdqn", ("env.goal_switching=true",)),
-    # Eq. 14 read literally: failed terminals (leaving the arena) bootstrap from 0, which the
-    # agent exploits; the default (loss.absorbing_failure=true) bootstraps them from -1/(1-γ).
-    "hermpdqn-eq14": ("hermpdqn", ("loss.absorbing_failure=false",)),
-    # Goal switching with the original code's stage-1 sub-goal rule: a hindsight goal is reached
-    # by flying through it, whatever the action (hermpdqn/data/hindsight.py, "Why catch").
-    "hermpdqn-reach": ("hermpdqn", ("replay.gsm_subgoal=reach",)),
-    # Beyond the paper: both learning rates annealed linearly to 10 % of their base over the
-    # training budget (hermpdqn/objectives/lr_schedule.py), against the late-training swings
-    # of the greedy policy.
-    "hermpdqn-lrdecay": ("hermpdqn", ("optim.lr_schedule=linear",)),
-    # Beyond the paper: scored with an evaluation-only Polyak average of the online weights
-    # (eval.average_tau = 3e-4 per step, ~83 direct / ~330 relay episodes) instead of the target networks;
-    # training is bit for bit the default run's.
-    "hermpdqn-avg": ("hermpdqn", ("eval.networks=average", "eval.average_tau=3e-4")),
-    # Beyond the paper: the direct task's Q-network learning rate at 1e-3 for all four algorithms
-    # (the paper's and the authors' code's 1e-2 makes the greedy policy swing late in training;
-    # 1e-3 is the relay task's rate). A HER-MPDQN probe on seeds 0 and 20 scored 0.931 / 0.964
-    # against 0.674 / 0.867; the baselines check whether the paper's ordering holds at this rate.
-    **{
-        f"{a}-lrq1e-3": (a, ("optim.lr_qvalue=1e-3",))
-        for a in ("hermpdqn", "herpdqn", "mpdqn", "pdqn")
-    },
-    # Beyond the paper: the relay task's Q-network learning rate at 3e-4 (paper: 1e-3). The
-    # relay agent's periodic evaluations (seeds 0, 1, 20, 100) stay between 0.69 and 0.92 from
-    # episode 13 000 on and swing between evaluations; most failures leave the arena before the
-    # catch, the supply near the edge (relay_failures.py). The same lever that lifted the direct
-    # task; on four seeds it did not lift this one (README).
-    "hermpdqn-lrq3e-4": ("hermpdqn", ("optim.lr_qvalue=3e-4",)),
-    # The direct task with the compiled update (the relay budget compiles by default): the
-    # fast configuration's own learning results (with --num-envs 32), since compiled and eager
-    # runs of a seed round differently and so train differently.
-    "hermpdqn-compiled": ("hermpdqn", ("optim.compile_update=true",)),
-    # The relay task with the update's large matrix products in bfloat16 (AMX; the relay update
-    # step 12-15 % faster on this machine): its own learning results (with --num-envs 32, paired
-    # by seed with the float32 32-env runs), since it changes the numerics.
-    "hermpdqn-bf16": ("hermpdqn", ("optim.matmul_precision=bfloat16",)),
-    # The fast configurations of issue 6's speed goals (with --num-envs 32 direct, 64 relay):
-    # four gradient steps per call of the compiled graph (the same updates; float rounding
-    # differs from one step per call, so they have their own learning results), and on the relay
-    # task the bfloat16 products.
-    "hermpdqn-spc4": ("hermpdqn", DIRECT_FAST),
-    "hermpdqn-bf16-spc4": ("hermpdqn", RELAY_FAST),
-    # The direct task's fast configuration (with --num-envs 32) at the lower Q learning rate
-    # that lifted it to 0.954 with 8 environments, eager (hermpdqn-lrq1e-3): whether one
-    # configuration meets both the speed goal and the 0.95 aim.
-    "hermpdqn-spc4-lrq1e-3": ("hermpdqn", (*DIRECT_FAST, "optim.lr_qvalue=1e-3")),
-    # Against that configuration's low seeds (0.82-0.91 of 7): the same training scored with
-    # the evaluation-only average (training bit for bit spc4-lrq1e-3's, so its target-network
-    # scores must repeat), and both learning rates annealed linearly to 10 %.
-    "hermpdqn-spc4-lrq1e-3-avg": (
-        "hermpdqn",
-        (*DIRECT_FAST, "optim.lr_qvalue=1e-3", "eval.networks=average", "eval.average_tau=3e-4"),
-    ),
-    "hermpdqn-spc4-lrq1e-3-lrdecay": (
-        "hermpdqn",
-        (*DIRECT_FAST, "optim.lr_qvalue=1e-3", "optim.lr_schedule=linear"),
-    ),
-    # Beyond the paper, on the relay task's fast configuration (with --num-envs 32, paired by
-    # seed with hermpdqn-bf16, which trains bit for bit as bf16-spc4): the relay agent's
-    # periodic evaluations level off near 0.91 from episode ~19 000 on and keep swinging, so
-    # the budget of episodes is not what limits it. Two levers against that: both learning
-    # rates annealed linearly to 10 % (lrdecay), and twice the paper's gradient steps after
-    # each episode (u2: optim.updates_multiplier=2, about 1.6x the run's time); and both (u2's
-    # probe runs learned faster, seed 0 at 0.98 by episode 9000, then swung as the default does,
-    # which is what the annealing damps).
-    "hermpdqn-bf16-spc4-lrdecay": ("hermpdqn", (*RELAY_FAST, "optim.lr_schedule=linear")),
-    "hermpdqn-bf16-spc4-u2": ("hermpdqn", (*RELAY_FAST, "optim.updates_multiplier=2")),
-    "hermpdqn-bf16-spc4-u2-lrdecay": (
-        "hermpdqn",
-        (*RELAY_FAST, "optim.updates_multiplier=2", "optim.lr_schedule=linear"),
-    ),
-    # The annealed runs scored with a long evaluation-only average of the online weights as
-    # well (training bit for bit lrdecay's on the same CPU): τ = 5e-5 spans ~20 000 of a run's
-    # ~187 000 gradient steps, the last ~3000 episodes, where the annealed rates move the
-    # weights little, so the average is of one policy's neighbourhood (as in SWA), not of
-    # policies from different stages.
-    "hermpdqn-bf16-spc4-lrdecay-avg": (
-        "hermpdqn",
-        (*RELAY_FAST, "optim.lr_schedule=linear", "eval.networks=average", "eval.average_tau=5e-5"),
-    ),
-    # Annealed ten times further, to 1 % of both rates at the last episode (run with
-    # --num-envs 128, paired by seed with lrdecay at that width): the annealing's gain on relay
-    # (+0.042 over constant rates, same CPU) came from damping the late swings of the policy;
-    # this asks whether damping them more lifts the seeds that still end below 0.95.
-    "hermpdqn-bf16-spc4-lrdecay-f001": (
-        "hermpdqn",
-        (*RELAY_FAST, "optim.lr_schedule=linear", "optim.lr_final_fraction=0.01"),
-    ),
+"""(conf/algo preset, conf/experiment) of every plan row. What each experiment changes, and what
+it is compared against, is in its file under conf/experiment/."""
+ALGO_VARIANTS: dict[str, tuple[str, str]] = {
+    (algo if experiment == "paper" else f"{algo}-{experiment}"): (algo, experiment)
+    for algo, experiment in VARIANTS
 }
-"""Label of a plan row -> (conf/algo preset, extra overrides): the four paper algorithms, the relay
-ablation (nogsm, gsm), eq14, reach, lrdecay, avg, the direct lrq1e-3 rows, relay lrq3e-4, the
-direct task's compiled update, the relay task's bfloat16 products and the fast configurations
-(spc4: four steps per compiled call)."""
+"""Label of a plan row (run folder names: ``<label>-<env>-seed<seed>``) -> (algo, experiment):
+the algorithm's name alone for the paper's protocol, ``<algo>-<experiment>`` otherwise."""
 INTERRUPTED_EXITS = {
     128 + int(signal.SIGINT),
     128 + int(signal.SIGTERM),
@@ -244,8 +167,9 @@ class RunSpec:
 
     def overrides(self, run_dir: Path) -> list[str]:
         """The ``hermpdqn.train`` command-line overrides of this run."""
-        out = [f"env={self.env}", f"algo={self.algo}", f"seed={self.seed}"]
-        out += list(ALGO_VARIANTS[self.label][1])
+        experiment = ALGO_VARIANTS[self.label][1]
+        out = [f"env={self.env}", f"algo={self.algo}", f"experiment={experiment}"]
+        out.append(f"seed={self.seed}")
         if self.episodes is not None:
             out.append(f"episodes={self.episodes}")
         if self.num_envs is not None:

@@ -78,7 +78,12 @@ def main(cfg: DictConfig) -> float:
         "seed": cfg.seed,
     }
     try:
-        code, final = _train(cfg, hc.runtime.output_dir, str(hc.sweep.dir) if multirun else None)
+        code, final = _train(
+            cfg,
+            hc.runtime.output_dir,
+            str(hc.sweep.dir) if multirun else None,
+            list(hc.overrides.task),
+        )
         status["status"] = {0: "completed", 1: "failed", 2: "failed"}.get(code, "interrupted")
         status["error"] = _last_error
     except Exception as err:
@@ -91,9 +96,7 @@ def main(cfg: DictConfig) -> float:
     _exit_code = max(_exit_code, code)
     if final is not None:
         status.update(success_rate=final["success_rate"], mean_reward=final["mean_reward"])
-    status.update(
-        exit_code=code, wall_s=round(time.perf_counter() - t0, 3), ended_at=time.time()
-    )
+    status.update(exit_code=code, wall_s=round(time.perf_counter() - t0, 3), ended_at=time.time())
     if multirun:
         from hermpdqn.app.sweep import write_job_status
 
@@ -104,23 +107,26 @@ def main(cfg: DictConfig) -> float:
 _last_error: str | None = None
 
 
-def _train(cfg: DictConfig, run_dir: str, sweep_dir: str | None) -> tuple[int, dict | None]:
+def _train(
+    cfg: DictConfig, run_dir: str, sweep_dir: str | None, overrides: list[str]
+) -> tuple[int, dict | None]:
     """Run the training app on ``cfg``; (exit code, final evaluation or None). Errors that the
     user can fix are one line on stderr."""
     from hermpdqn.app.checkpoint import CheckpointError
     from hermpdqn.app.config import ConfigError
     from hermpdqn.app.metrics import WandbUnavailable
+    from hermpdqn.app.run_dir import RunDirError
     from hermpdqn.app.trainer import run_training
 
     global _last_error
     _last_error = None
     try:
-        result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir)
+        result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir, overrides=overrides)
     except (ConfigError, WandbUnavailable) as err:
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
         return 2, None
-    except CheckpointError as err:
+    except (CheckpointError, RunDirError) as err:
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
         return 1, None

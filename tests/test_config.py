@@ -33,7 +33,10 @@ def test_every_env_algo_pair_composes(env: str, algo: str) -> None:
 
 
 def test_task_hyperparameters_follow_the_paper() -> None:
-    direct, relay = _compose("env=direct", "experiment=paper"), _compose("env=relay", "experiment=paper")
+    direct, relay = (
+        _compose("env=direct", "experiment=paper"),
+        _compose("env=relay", "experiment=paper"),
+    )
     assert (direct.episodes, relay.episodes) == (2000, 30000)
     assert (direct.replay.capacity, relay.replay.capacity) == (50_000, 150_000)
     assert (direct.optim.lr_qvalue, direct.optim.lr_actor) == (1e-2, 1e-3)

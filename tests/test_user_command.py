@@ -149,7 +149,9 @@ def test_basic_launcher_runs_the_jobs_one_after_another(tmp_path: Path) -> None:
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (sweep,) = (tmp_path / "multirun").iterdir()
-    a, b = (json.loads((sweep / f"hermpdqn-direct-seed{s}" / "job.json").read_text()) for s in (0, 1))
+    a, b = (
+        json.loads((sweep / f"hermpdqn-direct-seed{s}" / "job.json").read_text()) for s in (0, 1)
+    )
     assert a["ended_at"] <= b["started_at"]
 
 
@@ -254,3 +256,18 @@ def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:
     final = [ln for ln in proc.stderr.splitlines() if "final evaluation (target networks)" in ln]
     assert final and final[-1].endswith("elapsed " + final[-1].split("elapsed ")[-1])
     assert "20/20 episodes" in final[-1]
+
+
+def test_matmul_precision_auto_keeps_float32_without_large_products() -> None:
+    """The direct networks have no product large enough for bfloat16: auto keeps float32 there,
+    even on a CPU that runs bfloat16 fast; the relay networks have them."""
+    from hermpdqn.objectives.precision import has_large_products
+
+    direct, relay = (
+        has_large_products(2 * 128, [128, 64]),
+        has_large_products(3 * 128, [256, 128, 64]),
+    )
+    assert (direct, relay) == (False, True)
+    amx = cpu_flags(AMX)
+    assert resolve_matmul_precision("auto", large_products=direct, flags=amx) == "float32"
+    assert resolve_matmul_precision("auto", large_products=relay, flags=amx) == "bfloat16"

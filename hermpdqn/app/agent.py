@@ -31,7 +31,7 @@ from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
 from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
-from hermpdqn.objectives.precision import resolve_matmul_precision
+from hermpdqn.objectives.precision import has_large_products, resolve_matmul_precision
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
@@ -132,6 +132,8 @@ class Agent:
                 cfg.optim.matmul_precision,
                 device=cfg.device,
                 fused=PDQNUpdater.fused_supported(loss),
+                # The multi-pass Q-network sees K·B rows, the largest batch of any product.
+                large_products=has_large_products(env.num_actions * cfg.optim.batch_size, hidden),
             ),
             steps_per_call=cfg.optim.steps_per_call,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,

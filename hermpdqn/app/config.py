@@ -403,7 +403,11 @@ class TrainConfig:
     resume: str | None = None
     """Checkpoint to resume from (a file, or a run directory holding checkpoints/last.pt)."""
     progress: bool | None = None
-    """Progress bar: None shows it only on a terminal."""
+    """Progress display: None (default) a bar on a terminal and plain lines elsewhere; true: the
+    bar; false: nothing."""
+    overwrite: bool = False
+    """Let a fresh run replace the records of another run left in its run directory without a
+    checkpoint (otherwise refused)."""
     num_threads: int | None = None
     """torch intra-op threads of this run (None: torch's default). Parallel jobs on few cores
     want 1: two processes with torch's default threads stall each other badly."""
@@ -493,9 +497,7 @@ def swept_suffix(task_overrides: Any) -> str:
     if not swept:
         return ""
     values = dict(str(o).split("=", 1) for o in task_overrides if "=" in str(o))
-    parts = [
-        f"{k}={values[k]}" for k in swept if k not in _NAMED_IN_RUN_DIR and k in values
-    ]
+    parts = [f"{k}={values[k]}" for k in swept if k not in _NAMED_IN_RUN_DIR and k in values]
     return "-" + ",".join(parts).replace("/", "_") if parts else ""
 
 

@@ -45,23 +45,19 @@ from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
+from hermpdqn.app.run_dir import (
+    RESUME_OVERRIDABLE,
+    RunDirLock,
+    check_fresh_run_dir,
+    check_resume_overrides,
+    remove_stale_temp_files,
+    truncate_metrics,
+)
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 
 log = logging.getLogger(__name__)
 # The periodic evaluation's keys logged as eval/<key> (for eval.networks).
 _EVAL_LOGGED = ("success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length")
-
-# Keys of a resumed run that come from the current command line rather than the checkpoint:
-# they change how long to train and how to report, never what is being trained.
-RESUME_OVERRIDABLE = (
-    "episodes",
-    "eval_episodes",
-    "resume",
-    "progress",
-    "logger",
-    "eval",
-    "checkpoint",
-)
 
 
 class TrainingInterrupted(Exception):
@@ -456,11 +452,27 @@ def _merge_for_resume(current: DictConfig, stored: dict[str, Any]) -> DictConfig
 
 
 def run_training(
-    cfg: DictConfig, run_dir: str | os.PathLike[str], sweep_dir: str | None = None
+    cfg: DictConfig,
+    run_dir: str | os.PathLike[str],
+    sweep_dir: str | None = None,
+    overrides: list[str] | None = None,
 ) -> TrainResult:
-    """Validate ``cfg``, build a run (or resume one), train, evaluate and record it."""
+    """Validate ``cfg``, build a run (or resume one), train, evaluate and record it.
+
+    ``overrides``: the command line's overrides (Hydra's ``hydra.overrides.task``); a resumed run
+    refuses those that would change what the checkpoint trains (:mod:`hermpdqn.app.run_dir`).
+    The run holds the run directory's lock from before anything is written to its end.
+    """
     validate(cfg)  # every range check, before anything is built
     run_dir = Path(run_dir)
+    with RunDirLock(run_dir):
+        remove_stale_temp_files(run_dir)
+        return _run_training(cfg, run_dir, sweep_dir, overrides or [])
+
+
+def _run_training(
+    cfg: DictConfig, run_dir: Path, sweep_dir: str | None, overrides: list[str]
+) -> TrainResult:
     checkpoint: Path | None = None
     if cfg.resume:
         checkpoint = resolve_checkpoint(cfg.resume)
@@ -469,8 +481,14 @@ def run_training(
     payload = None
     if checkpoint is not None:
         payload = load_checkpoint(checkpoint)
+        check_resume_overrides(overrides, cfg, payload["config"])
         cfg = _merge_for_resume(cfg, payload["config"])
-        log.info("resuming from %s at episode %d", checkpoint, payload["counters"]["episodes"])
+        episode = int(payload["counters"]["episodes"])
+        log.info("resuming from %s at episode %d", checkpoint, episode)
+        if truncate_metrics(run_dir, episode):
+            log.info("metrics.jsonl cut back to episode %d (the checkpoint's)", episode)
+    else:
+        check_fresh_run_dir(run_dir, overwrite=bool(cfg.overwrite))
     schema = validate(cfg)
     if schema.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError(

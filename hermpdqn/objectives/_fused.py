@@ -40,15 +40,9 @@ _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
 logger = logging.getLogger(__name__)
 
 MATMUL_PRECISIONS = ("float32", "bfloat16")
-BF16_MIN_MACS = 3 * 2**20
-"""With ``matmul_precision="bfloat16"``, a product ``[m, k] @ [k, n]`` runs in bfloat16 when it
-has at least this many multiply-adds (m·k·n); smaller ones stay float32. On this project's
-2-core CPU (AMX, oneDNN, one thread; benchmarks/RESULTS.md, ``update_variants``, under load)
-bfloat16 took 0.27-0.31x the float32 time for the relay network's large products (512x256 @
-(128x256)^T: 354 -> 97 us), 0.53-0.74x for products of 3-4 M multiply-adds, and 1.6-3x for
-those of 1 M and below (oneDNN's per-call cost: 128x14 @ (256x14)^T: 16 -> 49 us). On an AMD
-EPYC without AMX (AVX-512 bfloat16; ``update_variants_amd-epyc``) the same threshold holds:
-0.49-0.52x for the large products, 0.59-0.68x at 3-4 M, 1.0-1.5x at 1 M and below."""
+# The threshold of the bfloat16 products lives with the precision choice (one place); its
+# measurements are in benchmarks/RESULTS.md ("The compiled update's speed options").
+from hermpdqn.objectives.precision import BF16_MIN_MACS  # noqa: E402
 
 
 def check_matmul_precision(value: object) -> None:

@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-import torch
+if TYPE_CHECKING:  # the config schema imports LR_SCHEDULES: no torch import for it
+    import torch
 
 LR_SCHEDULES = ("constant", "linear", "cosine")
 

@@ -15,6 +15,7 @@ use it to validate a value without loading torch.
 from __future__ import annotations
 
 import functools
+import itertools
 from pathlib import Path
 
 MATMUL_PRECISIONS = ("auto", "float32", "bfloat16")
@@ -50,12 +51,31 @@ def fast_bfloat16(flags: frozenset[str] | None = None) -> bool:
     return any(f in flags for f in FAST_BF16_FLAGS)
 
 
+BF16_MIN_MACS = 3 * 2**20
+"""With bfloat16 products, a product ``[m, k] @ [k, n]`` runs in bfloat16 when it has at least
+this many multiply-adds (m·k·n); smaller ones stay float32 (oneDNN's per-call cost makes them
+slower in bfloat16). The fused update reads it from here."""
+
+
+def has_large_products(rows: int, hidden_sizes: list[int] | tuple[int, ...]) -> bool:
+    """Whether a network with these hidden layers, on batches of ``rows`` rows (the multi-pass
+    Q-network sees K·B), has a hidden-to-hidden product of at least :data:`BF16_MIN_MACS`."""
+    return any(rows * a * b >= BF16_MIN_MACS for a, b in itertools.pairwise(hidden_sizes))
+
+
 def resolve_matmul_precision(
-    value: str, *, device: str = "cpu", fused: bool = True, flags: frozenset[str] | None = None
+    value: str,
+    *,
+    device: str = "cpu",
+    fused: bool = True,
+    large_products: bool = True,
+    flags: frozenset[str] | None = None,
 ) -> str:
     """``float32`` or ``bfloat16`` for a configured ``value`` (``auto``, ``float32``, ``bfloat16``).
 
-    ``auto`` becomes ``bfloat16`` only on a CPU device, for the fused update (``fused``), on a CPU
+    ``auto`` becomes ``bfloat16`` only on a CPU device, for the fused update (``fused``) of
+    networks with products large enough to run in bfloat16 (``large_products``: the relay
+    networks have them, the direct ones do not, and an update with none gains nothing), on a CPU
     with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's); ``float32`` otherwise. An
     explicit value is returned as it is.
     """
@@ -63,4 +83,5 @@ def resolve_matmul_precision(
         raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {value!r}")
     if value != "auto":
         return value
-    return "bfloat16" if device == "cpu" and fused and fast_bfloat16(flags) else "float32"
+    fast = device == "cpu" and fused and large_products and fast_bfloat16(flags)
+    return "bfloat16" if fast else "float32"

@@ -1,0 +1,204 @@
+"""Our default direct run beside the authors' code: whole process against whole process.
+
+Given a checkout of the authors' code (the public repository No-human-is-limited/HER-MPDQN) and
+of gym-hybrid (thomashirtz/gym-hybrid), each a work tree or a bare git directory, this script
+
+1. ``--setup``: builds a separate virtual environment for the authors' code the way
+   ``shared/reference/original-implementation.md`` describes (torch 2.13.0 CPU, numpy < 2,
+   gym 0.17.1, click, gym-hybrid with the authors' ``env.py``) and applies its two shims: gym's
+   Monitor no longer raises at the script's 101st step, and the script no longer loads a
+   checkpoint that is not in the repository;
+2. runs, one after another on the otherwise idle machine, ``python -m hermpdqn.train`` on the
+   defaults (seed 0, W&B off) with a cold and then a warm inductor cache, and the authors'
+   ``HER_MPDQN_simple_task.py --seed 0 --episodes 2000 --evaluation-episodes 1000``;
+3. writes each process's wall-clock and final greedy success rate, and the ratio of the authors'
+   time to ours, into its RESULTS.md section (``against_original``), naming the CPU's vector
+   features.
+
+Run: ``python benchmarks/against_original.py --original DIR --gym-hybrid DIR --setup``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._results import cpu_model, update_section  # noqa: E402
+
+SCRIPT = "HER_MPDQN_simple_task.py"
+ORIGINAL_PACKAGES = ("torch==2.13.0", "numpy==1.26.4", "gym==0.17.1", "click")
+
+
+def _materialise(source: Path, dest: Path) -> Path:
+    """Copy a work tree, or export a bare git directory's HEAD, to ``dest``."""
+    if dest.exists():
+        shutil.rmtree(dest)
+    if (source / "HEAD").is_file() and (source / "objects").is_dir():  # a bare git directory
+        dest.mkdir(parents=True)
+        archive = subprocess.run(
+            ["git", f"--git-dir={source}", "archive", "HEAD"], check=True, capture_output=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
+    else:
+        shutil.copytree(source, dest, ignore=shutil.ignore_patterns(".git"))
+    return dest
+
+
+def setup(original: Path, gym_hybrid: Path, work: Path) -> Path:
+    """The authors' code with its shims under ``work``, and its venv's python."""
+    code = _materialise(original, work / "original")
+    script = code / SCRIPT
+    text = script.read_text()
+    # Shim 2: the script loads a 2000-episode checkpoint that the repository does not hold.
+    script.write_text(
+        re.sub(r"^(\s*)(agent\.load_models\()", r"\1pass  # \2", text, count=1, flags=re.M)
+    )
+    hybrid = _materialise(gym_hybrid, work / "gym-hybrid")
+    # gym-hybrid registers the Moving/Sliding envs of the authors' env.py.
+    shutil.copy(
+        code / "src" / "gym-simple-task" / "env.py", hybrid / "gym_hybrid" / "environments.py"
+    )
+    venv = work / "venv-original"
+    python = venv / "bin" / "python"
+    if not python.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
+    subprocess.run([str(python), "-m", "pip", "install", "-q", *ORIGINAL_PACKAGES], check=True)
+    subprocess.run(
+        [str(python), "-m", "pip", "install", "-q", "--no-deps", str(hybrid)], check=True
+    )
+    # Shim 1: the script runs 100 steps and the env reports done at the 101st, so gym's Monitor
+    # would raise on the first time-out; it records the episode instead.
+    recorder = next(
+        venv.glob("lib/python*/site-packages/gym/wrappers/monitoring/stats_recorder.py")
+    )
+    rec = recorder.read_text()
+    recorder.write_text(
+        re.sub(
+            r"^(\s*)\S.*Tried to reset environment which is not done.*$",
+            r"\1self.save_complete()",
+            rec,
+            flags=re.M,
+        )
+    )
+    return python
+
+
+def _timed(cmd: Sequence[str], cwd: Path, env: dict[str, str], log: Path) -> tuple[float, str]:
+    t0 = time.perf_counter()
+    with log.open("w") as out:
+        proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"error: {' '.join(cmd)} exited {proc.returncode}; see {log}")
+    return wall, log.read_text()
+
+
+def run_ours(work: Path, seed: int, cache: Path, label: str) -> dict[str, object]:
+    run_dir = work / f"ours-{label}"
+    shutil.rmtree(run_dir, ignore_errors=True)
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache), "WANDB_MODE": "disabled"}
+    cmd = [sys.executable, "-m", "hermpdqn.train", f"seed={seed}", "logger=none",
+           "progress=false", f"hydra.run.dir={run_dir}"]  # fmt: skip
+    wall, _ = _timed(cmd, ROOT, env, work / f"ours-{label}.log")
+    ev = json.loads((run_dir / "eval.json").read_text())
+    run = json.loads((run_dir / "run.json").read_text())
+    return {
+        "process": f"ours, defaults, {label} inductor cache",
+        "wall_s": wall,
+        "train_s": run["wall_train_s"],
+        "compile_s": run["wall_compile_s"],
+        "success_rate": ev["success_rate"],
+    }
+
+
+def run_original(python: Path, work: Path, seed: int, episodes: int) -> dict[str, object]:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    cmd = [str(python), SCRIPT, "--seed", str(seed), "--episodes", str(episodes),
+           "--evaluation-episodes", "1000"]  # fmt: skip
+    wall, out = _timed(cmd, work / "original", env, work / "original.log")
+    tail = out.split("Evaluating agent over", 1)[-1].splitlines()
+    success = float(tail[1]) if len(tail) > 1 else float("nan")
+    train = re.search(r"Training time: ([\d.]+) seconds", out)
+    return {
+        "process": "the authors' code (1 thread)",
+        "wall_s": wall,
+        "train_s": float(train.group(1)) if train else None,
+        "compile_s": None,
+        "success_rate": success,
+    }
+
+
+def _table(rows: list[dict[str, object]]) -> str:
+    theirs = next(r for r in rows if r["process"].startswith("the authors"))
+    lines = [
+        "| process | whole process (s) | training loop (s) | compile (s) | final greedy success | authors' time / this |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        compile_s = "—" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
+        train_s = "—" if r["train_s"] is None else f"{r['train_s']:.1f}"
+        lines.append(
+            f"| {r['process']} | {r['wall_s']:.1f} | {train_s} | {compile_s} "
+            f"| {r['success_rate']:.3f} | {theirs['wall_s'] / r['wall_s']:.2f}x |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--original", type=Path, required=True, help="HER-MPDQN checkout or git dir")
+    p.add_argument("--gym-hybrid", type=Path, required=True, help="gym-hybrid checkout or git dir")
+    p.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "runs" / "against_original")
+    p.add_argument("--setup", action="store_true", help="build the authors' venv and shims first")
+    p.add_argument(
+        "--setup-only", action="store_true", help="build the venv and shims, run nothing"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--episodes", type=int, default=2000, help="the authors' training episodes")
+    p.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
+    args = p.parse_args(argv)
+    work = args.work.resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    python = work / "venv-original" / "bin" / "python"
+    if args.setup or not python.exists():
+        python = setup(args.original.resolve(), args.gym_hybrid.resolve(), work)
+    if args.setup_only:
+        return 0
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="inductor-") as cache:
+        for label in ("cold", "warm"):
+            rows.append(run_ours(work, args.seed, Path(cache), label))
+            print(rows[-1], flush=True)
+    rows.append(run_original(python, work, args.seed, args.episodes))
+    print(rows[-1], flush=True)
+    body = (
+        f"Seed {args.seed}, the direct task, one after another on the otherwise idle machine "
+        f"({cpu_model()}). Ours: `python -m hermpdqn.train seed={args.seed} logger=none` (the "
+        "defaults; torch's default threads), first with an empty inductor cache (the first run "
+        "of this code on a machine), then with the cache that run left. The authors' code: "
+        f"`{SCRIPT} --seed {args.seed} --episodes {args.episodes} --evaluation-episodes 1000` "
+        "with the two shims of `against_original.py`, one thread (it is single-threaded "
+        "Python). Each final greedy success rate is over 1000 episodes of that code's own "
+        "evaluation.\n\n" + _table(rows) + "\n"
+    )
+    if args.no_write:
+        print(body)
+    else:
+        update_section("against_original", "Against the authors' code (direct task)", body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

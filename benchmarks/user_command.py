@@ -1,0 +1,135 @@
+"""The user's own sweep, exactly as typed: ``python -m hermpdqn.train env=X algo=Y seed=0..6 -m``.
+
+Runs that command (nothing added: the defaults, the parallel launcher, W&B offline) in a scratch
+folder, times the whole sweep, and writes its RESULTS.md section (``user_command_<task>``) from
+the sweep's own ``summary.json``: per seed the final greedy success rate and the wall-clock of
+the run, the mean ± std and IQM with its 95 % bootstrap interval, the update path and matmul
+precision the runs chose on this CPU, and the CPU's vector features.
+
+``--sweep-dir DIR`` records a sweep of that command that already ran (its wall-clock is then the
+span from the first job's start to the last job's end, without Hydra's start-up).
+
+Run: ``python benchmarks/user_command.py --env relay [--algo hermpdqn] [--seeds 0..6]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from benchmarks._results import check_section_tag, cpu_model, update_section  # noqa: E402
+from hermpdqn.app.sweep import summarize_sweep  # noqa: E402
+
+
+def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, float]:
+    """Run the user's command in ``scratch``; the sweep folder and the process's wall-clock."""
+    scratch.mkdir(parents=True, exist_ok=True)
+    before = set((scratch / "multirun").glob("*"))
+    cmd = [
+        sys.executable,
+        "-m",
+        "hermpdqn.train",
+        f"env={env}",
+        f"algo={algo}",
+        f"seed={seeds}",
+        "-m",
+    ]
+    t0 = time.perf_counter()
+    with (scratch / f"{env}-{algo}.log").open("w") as log:
+        proc = subprocess.run(cmd, cwd=scratch, stdout=log, stderr=subprocess.STDOUT)
+    wall = time.perf_counter() - t0
+    (sweep,) = set((scratch / "multirun").glob("*")) - before
+    if proc.returncode != 0:
+        print(f"warning: the sweep exited {proc.returncode}; see {log.name}", file=sys.stderr)
+    return sweep, wall
+
+
+def section_body(sweep: Path, command: str, wall: float | None, note: str) -> str:
+    summary = summarize_sweep(sweep)
+    jobs = {}
+    for job_file in sorted(sweep.glob("*/job.json")):
+        job = json.loads(job_file.read_text())
+        run_file = job_file.parent / "run.json"
+        job["run"] = json.loads(run_file.read_text()) if run_file.is_file() else {}
+        # Jobs of code from before job.json kept their times: the job's config file is written
+        # when it starts, job.json when it ends.
+        job.setdefault("started_at", (job_file.parent / ".hydra" / "config.yaml").stat().st_mtime)
+        job.setdefault("ended_at", job_file.stat().st_mtime)
+        jobs[job["seed"]] = job
+    span = max(j["ended_at"] for j in jobs.values()) - min(j["started_at"] for j in jobs.values())
+    if wall is None:
+        wall_text = f"{span:.0f} s from the first job's start to the last job's end"
+    else:
+        wall_text = f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)"
+    runs = [j["run"] for j in jobs.values() if j["run"]]
+    paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products" for r in runs})
+    lines = [
+        f"`{command}`, nothing else: {len(jobs)} jobs on {cpu_model()}, "
+        f"{os.cpu_count()} cores, the default launcher (one job per core, one torch thread each). "
+        f"Sweep wall-clock: **{wall_text}**. Update: {'; '.join(paths)}. {note}".rstrip(),
+        "",
+        "| seed | final greedy success (target networks) | online networks | run wall-clock (s) | compile (s) |",
+        "|---|---|---|---|---|",
+    ]
+    for seed, j in sorted(jobs.items()):
+        if j["status"] != "completed":
+            lines.append(f"| {seed} | {j['status']}: {j.get('error')} | — | — | — |")
+            continue
+        ev = json.loads((sweep / f"{j['algo']}-{j['task']}-seed{seed}" / "eval.json").read_text())
+        online = ev["by_networks"].get("online", {}).get("success_rate")
+        compile_s = j["run"].get("wall_compile_s")
+        lines.append(
+            f"| {seed} | {j['success_rate']:.3f} | {'—' if online is None else f'{online:.3f}'} "
+            f"| {j['wall_s']:.0f} | {'—' if compile_s is None else f'{compile_s:.1f}'} |"
+        )
+    for g in summary["groups"]:
+        if g["completed"]:
+            lo, hi = g["success_iqm_ci95"]
+            lines += [
+                "",
+                f"Over {g['completed']} seeds: **{g['success_mean']:.3f} ± {g['success_std']:.3f}** "
+                f"(IQM {g['success_iqm']:.3f} [{lo:.3f}, {hi:.3f}]), lowest seed "
+                f"{min(g['success_by_seed'].values()):.3f}, mean reward {g['mean_reward']:.2f}.",
+            ]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", required=True, choices=["direct", "relay"])
+    p.add_argument("--algo", default="hermpdqn", choices=["hermpdqn", "herpdqn", "mpdqn", "pdqn"])
+    p.add_argument("--seeds", default="0..6", help="the seed range, as the user types it")
+    p.add_argument("--sweep-dir", type=Path, help="record a sweep of the command that already ran")
+    p.add_argument("--scratch", type=Path, default=ROOT / "benchmarks" / "runs" / "user_command")
+    p.add_argument("--note", default="", help="a sentence on the machine's load during the sweep")
+    p.add_argument("--section-tag", help="suffix of the section name (a second CPU, say)")
+    args = p.parse_args(argv)
+    try:
+        check_section_tag(args.section_tag)
+    except ValueError as err:
+        p.error(str(err))
+    command = f"python -m hermpdqn.train env={args.env} algo={args.algo} seed={args.seeds} -m"
+    if args.sweep_dir is None:
+        sweep, wall = run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())
+    else:
+        sweep, wall = args.sweep_dir.resolve(), None
+    body = section_body(sweep, command, wall, args.note)
+    name = f"user_command_{args.env}_{args.algo}" + (
+        f"_{args.section_tag}" if args.section_tag else ""
+    )
+    update_section(name, f"The user's command: {args.env}, {args.algo}, seeds {args.seeds}", body)
+    print(body)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

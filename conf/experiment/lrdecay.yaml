@@ -1,0 +1,10 @@
+# @package _global_
+# Research variant on the paper's protocol (benchmarks/reproduce.py runs it as hermpdqn-lrdecay).
+defaults:
+  - paper
+experiment:
+  name: lrdecay
+  label: learning rates annealed linearly to 10 %
+  compare_to: paper
+optim:
+  lr_schedule: linear

@@ -1,0 +1,10 @@
+# @package _global_
+# Research variant on the paper's protocol (benchmarks/reproduce.py runs it as hermpdqn-reach).
+defaults:
+  - paper
+experiment:
+  name: reach
+  label: GSM sub-goals reached by flying through (original rule)
+  compare_to: paper
+replay:
+  gsm_subgoal: reach

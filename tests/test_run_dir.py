@@ -1,0 +1,137 @@
+"""A run directory's rules: one process, no silent change on resume, no run over another run,
+no episode logged twice, no debris (hermpdqn.app.run_dir) — unit cases and the real CLI."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from hermpdqn.app.run_dir import (
+    RunDirError,
+    RunDirLock,
+    check_fresh_run_dir,
+    remove_stale_temp_files,
+    truncate_metrics,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+TINY = [
+    "experiment=paper", "num_envs=1", "logger=none", "episodes=4", "eval_episodes=10",
+    "eval.episodes=10", "eval.interval_episodes=2", "optim.updates_per_episode=3",
+    "optim.learning_starts=32", "optim.batch_size=32", "replay.capacity=1000", "progress=false",
+]  # fmt: skip
+
+
+def _cli(*args: str, cwd: Path, wait: bool = True):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
+    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
+    cmd = [sys.executable, "-m", "hermpdqn.train", *args]
+    if not wait:
+        return subprocess.Popen(
+            cmd, cwd=cwd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
+    return subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+
+
+def test_a_second_process_is_refused_while_the_first_holds_the_lock(tmp_path: Path) -> None:
+    # flock locks belong to the open file: a second open in this process conflicts too.
+    busy = rf"in use by another process \(pid {os.getpid()}\)"
+    with RunDirLock(tmp_path / "run"), pytest.raises(RunDirError, match=busy):  # noqa: SIM117
+        with RunDirLock(tmp_path / "run"):
+            pass
+    with RunDirLock(tmp_path / "run"):  # released on exit
+        pass
+
+
+def test_two_processes_on_one_run_directory(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    first = _cli(*TINY, "episodes=400", f"hydra.run.dir={run_dir}", cwd=tmp_path, wait=False)
+    try:
+        deadline = time.time() + 120
+        while not (run_dir / "metrics.jsonl").exists() and time.time() < deadline:
+            time.sleep(0.2)
+        second = _cli(*TINY, "episodes=400", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+        assert second.returncode == 1
+        assert "Traceback" not in second.stderr
+        assert f"is in use by another process (pid {first.pid})" in second.stderr
+    finally:
+        first.kill()
+        first.wait()
+    # The OS released the killed process's lock: the directory is usable again.
+    with RunDirLock(run_dir):
+        pass
+
+
+def test_resume_refuses_an_override_that_changes_the_run(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    assert _cli(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    before = (run_dir / "metrics.jsonl").read_text()
+    for override, shown in (
+        ("env=relay", "env.preset='direct'"),
+        ("seed=3", "seed=0"),
+        ("optim.lr_qvalue=0.5", "optim.lr_qvalue=0.01"),
+        ("num_envs=2", "num_envs=1"),
+    ):
+        proc = _cli(f"resume={run_dir}", override, "logger=none", cwd=tmp_path)
+        assert proc.returncode == 2, proc.stderr[-2000:]
+        (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+        assert f"cannot resume with {override.split('=')[0]}" in line and shown in line
+        assert "Traceback" not in proc.stderr
+    assert (run_dir / "metrics.jsonl").read_text() == before
+    # Resumable keys may change: a longer budget continues the run.
+    proc = _cli(*TINY, "episodes=6", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    episodes = [
+        json.loads(x)["episode"] for x in (run_dir / "metrics.jsonl").read_text().splitlines()
+    ]
+    assert max(episodes) == 6
+
+
+def test_a_fresh_run_never_appends_to_another_runs_records(tmp_path: Path) -> None:
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / "metrics.jsonl").write_text('{"episode": 10}\n')
+    proc = _cli(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert proc.returncode == 1 and "already holds a run" in proc.stderr
+    assert "overwrite=true" in proc.stderr
+    assert (run_dir / "metrics.jsonl").read_text() == '{"episode": 10}\n'
+    proc = _cli(*TINY, "overwrite=true", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    first = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
+    assert first["episode"] != 10 or "train/success_rate_10" in first
+
+
+def test_truncate_metrics_keeps_the_checkpoints_episodes(tmp_path: Path) -> None:
+    path = tmp_path / "metrics.jsonl"
+    path.write_text(
+        "".join(json.dumps({"episode": e, "x": e}) + "\n" for e in (10, 20, 30, 40)) + '{"epi'
+    )
+    assert truncate_metrics(tmp_path, 20) == 3  # two later records and a half-written line
+    assert [json.loads(x)["episode"] for x in path.read_text().splitlines()] == [10, 20]
+    assert truncate_metrics(tmp_path, 20) == 0
+
+
+def test_stale_temporary_files_are_removed(tmp_path: Path) -> None:
+    (tmp_path / "checkpoints").mkdir()
+    stale = [tmp_path / ".eval.json.tmp", tmp_path / "checkpoints" / ".last.pt.abc123.tmp"]
+    for p in stale:
+        p.write_text("half")
+    keep = tmp_path / "checkpoints" / "last.pt"
+    keep.write_text("whole")
+    assert sorted(remove_stale_temp_files(tmp_path)) == sorted(stale)
+    assert keep.exists() and not any(p.exists() for p in stale)
+
+
+def test_check_fresh_run_dir_overwrite_clears_the_records(tmp_path: Path) -> None:
+    (tmp_path / "eval.json").write_text("{}")
+    with pytest.raises(RunDirError, match="eval.json"):
+        check_fresh_run_dir(tmp_path, overwrite=False)
+    check_fresh_run_dir(tmp_path, overwrite=True)
+    assert not (tmp_path / "eval.json").exists()
+    check_fresh_run_dir(tmp_path, overwrite=False)  # an empty folder is fine
