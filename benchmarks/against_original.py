@@ -167,6 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=2000, help="the authors' training episodes")
+    p.add_argument("--note", default="", help="a sentence on the machine's load during the runs")
     p.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
     args = p.parse_args(argv)
     work = args.work.resolve()
@@ -184,14 +185,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows.append(run_original(python, work, args.seed, args.episodes))
     print(rows[-1], flush=True)
     body = (
-        f"Seed {args.seed}, the direct task, one after another on the otherwise idle machine "
+        f"Seed {args.seed}, the direct task, one process after another "
         f"({cpu_model()}). Ours: `python -m hermpdqn.train seed={args.seed} logger=none` (the "
         "defaults; torch's default threads), first with an empty inductor cache (the first run "
         "of this code on a machine), then with the cache that run left. The authors' code: "
         f"`{SCRIPT} --seed {args.seed} --episodes {args.episodes} --evaluation-episodes 1000` "
         "with the two shims of `against_original.py`, one thread (it is single-threaded "
         "Python). Each final greedy success rate is over 1000 episodes of that code's own "
-        "evaluation.\n\n" + _table(rows) + "\n"
+        f"evaluation. {args.note}\n\n" + _table(rows) + "\n"
     )
     if args.no_write:
         print(body)

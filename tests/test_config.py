@@ -97,6 +97,9 @@ def test_original_presets_flip_the_disagreements() -> None:
             "optim.matmul_precision=float16",
             "optim.matmul_precision='float16': allowed values are auto, float32, bfloat16",
         ),
+        ("seed=-1", "seed=-1: must be an integer from 0 to 4611686018427387904"),
+        ("seed=18446744073709551617", "seed=18446744073709551617: must be an integer from 0"),
+        ("optim.max_grad_norm=-1", "optim.max_grad_norm=-1.0: must be a positive number, or 0"),
     ],
 )
 def test_bad_values_name_the_key(override: str, message: str) -> None:

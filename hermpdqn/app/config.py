@@ -35,6 +35,9 @@ LOGGER_BACKENDS = ("wandb", "none")
 WANDB_MODES = ("offline", "online", "disabled")
 DEVICES = ("cpu", "cuda")
 EVAL_NETWORKS = ("target", "online", "average")
+MAX_SEED = 2**62
+"""Largest training seed: the run derives its generators' seeds by adding small offsets, and
+torch and numpy take seeds below 2**63 and 2**64."""
 COMPILE_MIN_UPDATES = 100_000
 """optim.compile_update=null compiles the update of runs planning at least this many gradient
 steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
@@ -136,7 +139,7 @@ class OptimConfig:
     lr_actor: float = 1e-3
     """Adam learning rate of the actor-parameter network α_θx."""
     max_grad_norm: float = 1.0
-    """Gradient-norm clip of both networks (<= 0 disables)."""
+    """Gradient-norm clip of both networks (0 disables)."""
     tau: float = 0.001
     """Soft target-update rate τ after every gradient step."""
     batch_size: int = 128
@@ -195,6 +198,12 @@ class OptimConfig:
                 "must be a positive number",
             )
         _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
+        _check(
+            self.max_grad_norm >= 0 and math.isfinite(self.max_grad_norm),
+            "optim.max_grad_norm",
+            self.max_grad_norm,
+            "must be a positive number, or 0 for no clipping",
+        )
         _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("optim.matmul_precision", self.matmul_precision, MATMUL_PRECISIONS)
         _check(
@@ -426,10 +435,12 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         _check(
-            isinstance(self.seed, int) and not isinstance(self.seed, bool),
+            isinstance(self.seed, int)
+            and not isinstance(self.seed, bool)
+            and 0 <= self.seed <= MAX_SEED,
             "seed",
             self.seed,
-            "must be an integer",
+            f"must be an integer from 0 to {MAX_SEED} (2**62)",
         )
         _check(self.episodes > 0, "episodes", self.episodes, "must be a positive integer")
         _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes, "must be >= 0")
