@@ -16,7 +16,15 @@ def _register_gymnasium_ids() -> None:
         ("hermpdqn/RelayNavigation-v0", "hermpdqn.envs.gym_facade:RelayNavigationGymEnv"),
     ):
         if env_id not in registry:
-            register(id=env_id, entry_point=entry_point)
+            # gymnasium.make returns the env itself, not wrapped: gymnasium's wrappers do not
+            # forward attributes, so GoalEnv code (HER's compute_reward, SB3's check_env) would
+            # not reach compute_reward through OrderEnforcing / PassiveEnvChecker. The env
+            # enforces the reset-before-step order itself, and passes gymnasium's checker
+            # (tests/test_gym_facade.py). Behind other wrappers:
+            # env.get_wrapper_attr("compute_reward").
+            register(
+                id=env_id, entry_point=entry_point, order_enforce=False, disable_env_checker=True
+            )
 
 
 _register_gymnasium_ids()

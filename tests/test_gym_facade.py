@@ -97,3 +97,31 @@ def test_bad_actions() -> None:
     with pytest.raises(ValueError, match="dict"):
         env.step((0, np.zeros(2, np.float32)))
     assert DirectNavigationEnv.num_actions == 2
+
+
+@pytest.mark.parametrize("env_id", ["hermpdqn/DirectNavigation-v0", "hermpdqn/RelayNavigation-v0"])
+def test_gymnasium_make_reaches_compute_reward_and_passes_the_checker(env_id: str) -> None:
+    """GoalEnv code calls ``env.compute_reward`` on what ``gymnasium.make`` returns; gymnasium's
+    wrappers do not forward it, so the ids register the env unwrapped, and it still passes
+    gymnasium's own checker and refuses a step before reset."""
+    import gymnasium
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make(env_id)
+    obs, _ = env.reset(seed=0)
+    reached = env.compute_reward(obs["desired_goal"], obs["desired_goal"], {})
+    missed = env.compute_reward(obs["desired_goal"] + 1.0, obs["desired_goal"], {})
+    assert float(reached) == 0.0 and float(missed) == -1.0
+    assert env.get_wrapper_attr("compute_reward") == env.compute_reward
+    fresh = gymnasium.make(env_id)
+    with pytest.raises(RuntimeError, match="reset"):
+        fresh.step(fresh.action_space.sample())
+    check_env(gymnasium.make(env_id), skip_render_check=True)
+
+
+@pytest.mark.parametrize("env_id", ["hermpdqn/DirectNavigation-v0", "hermpdqn/RelayNavigation-v0"])
+def test_stable_baselines3_check_env_passes_on_gymnasium_make(env_id: str) -> None:
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        sb3_checker.check_env(gym.make(env_id))
