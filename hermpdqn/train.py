@@ -117,12 +117,13 @@ def _train(
     from hermpdqn.app.metrics import WandbUnavailable
     from hermpdqn.app.run_dir import RunDirError
     from hermpdqn.app.trainer import run_training
+    from hermpdqn.data.protocol import ReplayBufferError
 
     global _last_error
     _last_error = None
     try:
         result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir, overrides=overrides)
-    except (ConfigError, WandbUnavailable) as err:
+    except (ConfigError, WandbUnavailable, ReplayBufferError) as err:
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
         return 2, None

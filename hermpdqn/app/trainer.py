@@ -54,6 +54,7 @@ from hermpdqn.app.run_dir import (
     truncate_metrics,
 )
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
+from hermpdqn.data.protocol import check_replay_buffer
 
 log = logging.getLogger(__name__)
 # The periodic evaluation's keys logged as eval/<key> (for eval.networks).
@@ -157,6 +158,7 @@ class Trainer:
         self.env.set_seed(cfg.seed)
         self.agent = factory.make_agent(cfg, self.env)
         self.replay = factory.make_replay(cfg, self.env)
+        check_replay_buffer(self.replay, f"replay._target_={cfg.replay._target_}")
         restrict = getattr(self.replay, "restrict_sample_keys", None)
         loss_keys = getattr(self.agent.loss, "in_keys", None)
         if cfg.replay.sample_loss_keys_only and restrict is not None and loss_keys is not None:

@@ -10,6 +10,7 @@ from hermpdqn.data.hindsight import (
     relabel_probability,
     segment_offsets,
 )
+from hermpdqn.data.protocol import PlainReplay, ReplayBufferProtocol, check_replay_buffer
 
 __all__ = [
     "STRATEGIES",
@@ -17,7 +18,10 @@ __all__ = [
     "EpisodesWritten",
     "HindsightRelabeller",
     "HindsightReplayBuffer",
+    "PlainReplay",
+    "ReplayBufferProtocol",
     "Strategy",
+    "check_replay_buffer",
     "relabel_probability",
     "segment_offsets",
 ]
