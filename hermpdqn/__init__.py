@@ -28,3 +28,15 @@ def _register_gymnasium_ids() -> None:
 
 
 _register_gymnasium_ids()
+
+# The Python API (hermpdqn.api), loaded on first use so that `import hermpdqn` stays light.
+_API = ("compose_config", "train_agent", "load_policy", "evaluate_policy", "GymnasiumPolicy")
+__all__ = [*_API, "__version__"]
+
+
+def __getattr__(name: str) -> object:  # PEP 562
+    if name in _API:
+        from hermpdqn import api
+
+        return getattr(api, name)
+    raise AttributeError(f"module 'hermpdqn' has no attribute {name!r}")

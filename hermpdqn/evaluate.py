@@ -19,7 +19,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint, resolve_checkpoint
+from hermpdqn.app.checkpoint import CheckpointError, resolve_checkpoint
 from hermpdqn.plotting import plot_episode_grid
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,11 @@ class EvaluateArgs:
     plot: bool = False
     """Draw the first episodes' trajectories to a PNG (paper Fig. 7)."""
     plot_file: str | None = None
-    """Where the PNG goes (default: trajectories.png beside the checkpoint's run directory)."""
+    """Where the PNG goes (default: beside the output file, <output>.trajectories.png, else
+    trajectories.png in the current directory; never beside the checkpoint)."""
+    device: str = "cpu"
+    """Where the networks run: cpu or cuda (tensors are mapped there on load, so a checkpoint
+    trained on CUDA evaluates on a CPU machine)."""
     plot_episodes: int = 4
     """How many episodes to draw."""
     seed: int | None = None
@@ -55,52 +59,24 @@ class EvaluateArgs:
 
 def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     """Rebuild env and policy from a checkpoint and evaluate it; returns the eval.json dict."""
-    from hermpdqn.app import factory
-    from hermpdqn.app.agent import Agent
-    from hermpdqn.app.config import TrainConfig, register_configs, validate
-    from hermpdqn.app.evaluation import evaluate_policy
+    from hermpdqn.api import evaluate_policy, load_policy
 
-    register_configs()
     path = resolve_checkpoint(args.checkpoint)
-    state = load_checkpoint(path)
-    cfg_node = OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"])
-    if args.max_steps is not None:
-        cfg_node.env.eval_max_steps = args.max_steps
-    cfg = validate(cfg_node)
-    env = factory.make_env(cfg, num_envs=1, training=True)
-    agent = Agent.from_config(cfg, env)
-    if "agent" in state:  # a training checkpoint
-        agent.load_state_dict(state["agent"])
-        networks = args.networks or cfg.eval.networks
-        if networks not in agent.available_networks:
-            raise CheckpointError(
-                f"{path} holds the {', '.join(agent.available_networks)} networks, not "
-                f"{networks!r} (an average is kept only by runs with eval.networks=average)"
-            )
-        policy = agent.greedy_policy(networks)
-    else:  # a policy file (networks and config only, see Trainer.export_policy)
-        agent.load_policy_state_dict(state["policy"])
-        networks = state.get("networks", "online")  # files written before eval.networks: online
-        if args.networks not in (None, networks):
-            raise CheckpointError(
-                f"{path} is a policy file with the {networks} networks only, not the "
-                f"{args.networks} ones; evaluate a training checkpoint (checkpoints/last.pt) "
-                "for those"
-            )
-        policy = agent.policy
+    policy = load_policy(path, device=args.device, networks=args.networks, max_steps=args.max_steps)
+    cfg = policy.config
     n_plot = args.plot_episodes if args.plot else 0
     result = evaluate_policy(
-        policy,
-        lambda n: factory.make_env(cfg, num_envs=n, training=False),
-        episodes=args.episodes,
-        seed=cfg.eval.seed if args.seed is None else args.seed,
-        num_envs=args.num_envs or cfg.eval.num_envs,
-        return_trajectories=n_plot,
+        policy, episodes=args.episodes, seed=args.seed, num_envs=args.num_envs, trajectories=n_plot
     )
-    result["networks"] = networks
+    result["networks"] = policy.networks
     episodes = result.pop("trajectories", [])
     if args.plot:
-        png = Path(args.plot_file) if args.plot_file else path.parent.parent / "trajectories.png"
+        if args.plot_file:
+            png = Path(args.plot_file)
+        elif args.output:
+            png = Path(args.output).with_suffix(".trajectories.png")
+        else:
+            png = Path("trajectories.png")
         plot_episode_grid(png, episodes, title=f"{cfg.algo} on {cfg.env.name} (seed {cfg.seed})")
         result_png = str(png)
     else:
@@ -122,6 +98,13 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"episodes must be a positive integer, got {args.episodes}")
         from hermpdqn.app.config import EVAL_NETWORKS
 
+        if args.device not in ("cpu", "cuda"):
+            raise ValueError(f"device={args.device!r}: allowed values are cpu, cuda")
+        if args.device == "cuda":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ValueError("device='cuda': no CUDA device is available here; use device=cpu")
         if args.networks not in (None, *EVAL_NETWORKS):
             raise ValueError(
                 f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"

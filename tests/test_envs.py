@@ -590,3 +590,27 @@ def test_get_state_set_state_continues_exactly(cls: type) -> None:
     b.set_state(saved)
     second = steps(b, 5)
     assert all(torch.equal(x, y) for x, y in zip(first, second, strict=True))
+
+
+@pytest.mark.parametrize(
+    ("mask", "message"),
+    [
+        (torch.tensor([[0.5], [0.0], [1.0], [0.0]]), "must be boolean"),
+        (torch.tensor([[2], [0], [1], [0]]), r"must be 0 or 1, got \[2\]"),
+        (torch.tensor([True, False, True]), r"shape \[4\] or \[4, 1\]"),
+    ],
+)
+def test_a_bad_reset_mask_is_refused_before_any_env_resets(
+    mask: torch.Tensor, message: str
+) -> None:
+    env = DirectNavigationEnv(num_envs=4, seed=0)
+    env.reset()
+    before = env.get_state()
+    with pytest.raises(ValueError, match=message):
+        env._reset(TensorDict({"_reset": mask}, []))
+    after = env.get_state()
+    assert torch.equal(before["generator"], after["generator"])  # nothing drawn
+    for k, v in before["state"].items():
+        assert torch.equal(v, after["state"][k]), k  # nothing half-applied
+    ok = env._reset(TensorDict({"_reset": torch.tensor([1, 0, 0, 0])}, []))
+    assert ok.batch_size == torch.Size([4])

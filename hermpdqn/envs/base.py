@@ -403,12 +403,31 @@ class NavigationEnvBase(EnvBase):
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
         """Start new episodes where ``tensordict["_reset"]`` is True (everywhere if absent)."""
         reset = None if tensordict is None else tensordict.get("_reset", None)
-        self._reset_state(None if reset is None else reset.reshape(self.num_envs).to(torch.bool))
+        self._reset_state(None if reset is None else self._reset_mask(reset))
         return TensorDict._new_unsafe(
             self._reset_entries(self._s, self.num_envs),
             batch_size=self.batch_size,
             device=self.device,
         )
+
+    def _reset_mask(self, reset: torch.Tensor) -> torch.Tensor:
+        """``"_reset"`` as a bool mask [num_envs], validated before anything changes: booleans, or
+        integers that are all 0 or 1, of num_envs elements ([N] or [N, 1])."""
+        if reset.numel() != self.num_envs or reset.shape[:1] != (self.num_envs,):
+            raise ValueError(
+                f'"_reset" must have shape [{self.num_envs}] or [{self.num_envs}, 1], '
+                f"got {list(reset.shape)}"
+            )
+        if reset.dtype == torch.bool:
+            return reset.reshape(self.num_envs)
+        if reset.is_floating_point() or reset.is_complex():
+            raise ValueError(f'"_reset" must be boolean (or 0/1 integers), got dtype {reset.dtype}')
+        bad = (reset != 0) & (reset != 1)
+        if bool(bad.any()):
+            raise ValueError(
+                f'"_reset" integers must be 0 or 1, got {reset.reshape(-1)[bad.reshape(-1)].tolist()}'
+            )
+        return reset.reshape(self.num_envs).to(torch.bool)
 
     def _reset_entries(self, state: dict[str, torch.Tensor], n: int) -> dict[str, Any]:
         """Output entries of ``n`` UAVs at the start of an episode (done flags all False)."""
