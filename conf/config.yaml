@@ -32,6 +32,24 @@ hydra:
     subdir: ${algo}-${env.preset}-seed${seed}${hermpdqn_swept:${hydra.overrides.task}}
   job:
     chdir: false
+  help:
+    app_name: hermpdqn.train
+    header: |-
+      python -m hermpdqn.train [KEY=VALUE ...] [-m]: train HER-MPDQN or a baseline on a UAV
+      navigation task. `seed=0..6 -m` sweeps seeds 0 to 6 in parallel; `--cfg job` prints the
+      composed config; a bad key or value fails before anything is built.
+    footer: |-
+      Powered by Hydra (https://hydra.cc). Use --hydra-help for Hydra's own options.
+    template: |-
+      ${hydra.help.header}
+
+      == Config groups (group=option) ==
+      $APP_CONFIG_GROUPS
+
+      == Keys (key=schema default: what it does; `--cfg job` shows the composed values) ==
+      ${hermpdqn_help:}
+
+      ${hydra.help.footer}
   callbacks:
     sweep_summary:
       _target_: hermpdqn.app.sweep.SweepSummaryCallback

@@ -215,3 +215,28 @@ def test_an_unknown_experiment_is_refused() -> None:
 def test_command_line_overrides_beat_the_defaults() -> None:
     cfg = _compose("env=relay", "num_envs=32", "optim.lr_schedule=constant")
     assert cfg.num_envs == 32 and cfg.optim.lr_schedule == "constant"
+
+
+def test_help_lists_every_key_with_its_description_without_importing_torch() -> None:
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "hermpdqn.train", "--help"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "optim.lr_qvalue=0.01: Adam learning rate of the Q-network" in proc.stdout
+    assert "experiment: " in proc.stdout and "paper" in proc.stdout
+    # The schema and the CLI's composition load no torch: --help and a bad key answer at once.
+    probe = subprocess.run(
+        [sys.executable, "-c", "import sys, hermpdqn.train; print('torch' in sys.modules)"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert probe.stdout.strip() == "False", probe.stderr

@@ -512,12 +512,69 @@ def swept_suffix(task_overrides: Any) -> str:
     return "-" + ",".join(parts).replace("/", "_") if parts else ""
 
 
+def schema_help(width: int = 100) -> str:
+    """Every key of the training config with its type, default and one-line description (the
+    docstring under its field), for ``--help``. Read from this module's source with ``ast``:
+    attribute docstrings are not kept at run time."""
+    import ast
+    import dataclasses
+    import inspect
+    import sys
+    import textwrap
+
+    tree = ast.parse(inspect.getsource(sys.modules[__name__]))
+    docs: dict[str, dict[str, str]] = {}
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef):
+            fields: dict[str, str] = {}
+            body = node.body
+            for item, nxt in zip(body, [*body[1:], None], strict=True):
+                if (
+                    isinstance(item, ast.AnnAssign)
+                    and isinstance(item.target, ast.Name)
+                    and isinstance(nxt, ast.Expr)
+                    and isinstance(nxt.value, ast.Constant)
+                    and isinstance(nxt.value.value, str)
+                ):
+                    fields[item.target.id] = " ".join(nxt.value.value.split())
+            docs[node.name] = fields
+    lines: list[str] = []
+
+    def walk(cls: type, prefix: str) -> None:
+        for f in dataclasses.fields(cls):
+            default = (
+                f.default
+                if f.default is not dataclasses.MISSING
+                else f.default_factory()  # type: ignore[misc]
+                if f.default_factory is not dataclasses.MISSING
+                else None
+            )
+            if dataclasses.is_dataclass(default):
+                walk(type(default), f"{prefix}{f.name}.")
+                continue
+            text = docs.get(cls.__name__, {}).get(f.name, "")
+            head = f"{prefix}{f.name}={default!r}"
+            lines.append(
+                textwrap.fill(
+                    f"{head}: {text}" if text else head,
+                    width=width,
+                    initial_indent="  ",
+                    subsequent_indent="      ",
+                )
+            )
+
+    walk(TrainConfig, "")
+    return "\n".join(lines)
+
+
 def register_configs() -> None:
     """Register the schema in Hydra's ConfigStore and the ``hermpdqn_cores`` resolver that sizes
     the parallel launcher (idempotent)."""
     ConfigStore.instance().store(name="train_schema", node=TrainConfig)
     if not OmegaConf.has_resolver("hermpdqn_cores"):
         OmegaConf.register_new_resolver("hermpdqn_cores", available_cores)
+    if not OmegaConf.has_resolver("hermpdqn_help"):
+        OmegaConf.register_new_resolver("hermpdqn_help", schema_help)
     if not OmegaConf.has_resolver("hermpdqn_swept"):
         OmegaConf.register_new_resolver("hermpdqn_swept", swept_suffix)
 
