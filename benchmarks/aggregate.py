@@ -1103,7 +1103,7 @@ def results_markdown(runs: Sequence[Run], figures: Sequence[Path], out_dir: Path
         "### Failed terminals: bootstrapped from -1/(1-γ) (default) or from 0 (eq. 14 literally)",
         "Under the paper's sparse reward, leaving the arena ends an episode with a higher return "
         "than trying for the goal; bootstrapped from 0 (`loss.absorbing_failure=false`), "
-        "HER-MPDQN learns to leave (README, 'Leaving the arena'). Same agent, environment and "
+        "HER-MPDQN learns to leave (docs/failed_terminals.md). Same agent, environment and "
         "reward; only the bootstrap of failed terminal steps differs.",
         "Direct:\n\n" + _table(runs, "direct", ("hermpdqn", "hermpdqn-eq14"), paper=False),
         "Relay:\n\n" + _table(runs, "relay", ("hermpdqn", "hermpdqn-eq14"), paper=False),

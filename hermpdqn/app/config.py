@@ -40,10 +40,8 @@ MAX_SEED = 2**62
 torch and numpy take seeds below 2**63 and 2**64."""
 COMPILE_MIN_UPDATES = 100_000
 """optim.compile_update=null compiles the update of runs planning at least this many gradient
-steps: the relay budget (300 000) compiles, the direct one (80 000) does not. Measured on the
-2-core machine (benchmarks/RESULTS.md, run_speed): a full direct pair took 175/177 s compiled vs
-179/183 s eager, 2-3 %, while compiled float rounding changes the trajectory of a run; eager
-direct runs reproduce Table 1 bit for bit. Per step, compiled: 1.25-1.3x relay, 1.5x direct."""
+steps: the relay budget (300 000) compiles, the direct one (80 000) does not, because the one-off
+compile costs about what it saves on a direct run (benchmarks/RESULTS.md, run_speed)."""
 
 
 class ConfigError(ValueError):
@@ -123,7 +121,7 @@ class LossConfig:
     """Bootstrap a terminal step that is not a success (leaving the arena) from -1/(1-γ), the
     value of never reaching the goal. False: from 0, eq. 14 read literally; under the sparse
     reward that makes leaving the arena early look better than trying for the goal, and the
-    agent learns to leave (README, "Leaving the arena")."""
+    agent learns to leave (docs/failed_terminals.md)."""
 
     def __post_init__(self) -> None:
         _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma, "must be in [0, 1)")
@@ -161,12 +159,11 @@ class OptimConfig:
     lr_final_fraction: float = 0.1
     """Factor of the base learning rates at the last episode (linear / cosine only)."""
     compile_update: bool | None = None
-    """torch.compile the fused update step (1.25-1.5x faster per step on this project's 2-core
-    CPU machine, after a one-off compile of 5-60 s): true, false, or null (default, auto): on
-    when the run plans at least COMPILE_MIN_UPDATES gradient steps (the relay budget does; the
-    direct budget, short runs and tests do not). Falls back to the eager step if compilation
-    fails. Same maths, different float rounding: a compiled run does not reproduce an eager
-    run's numbers."""
+    """torch.compile the fused update step (faster per step, after a one-off compile that a warm
+    inductor cache makes short): true, false, or null (auto): on when the run plans at least
+    COMPILE_MIN_UPDATES gradient steps. The default experiment sets true. Falls back to the
+    eager step if compilation fails. Same maths, different float rounding: a compiled run does
+    not reproduce an eager run's numbers."""
     matmul_precision: str = "auto"
     """Precision of the fused update's large matrix products: auto (default), float32 or
     bfloat16. bfloat16: products of at least 3·2^20 multiply-adds (the relay network's hidden
@@ -309,12 +306,10 @@ class EvalConfig:
     networks: str = "target"
     """Which weights act greedily in evaluations and in the exported policy.pt: target (default),
     the target networks, i.e. the Polyak average (τ-EMA) of the online weights the soft updates
-    maintain, or online, the networks being trained (what the paper's numbers presumably use).
-    Averaging smooths the late-training swings of the online networks; measured on the finished
-    runs of benchmarks/RESULTS.md it raised the final success of every HER-MPDQN seed (direct
-    0.792 -> 0.872, relay 0.852 -> 0.906, 7 seeds each). The final evaluation scores both (eval.json
-    ``by_networks``). average: a Polyak average of the online weights at a rate of its own
-    (eval.average_tau), kept for evaluation only, so it does not change training."""
+    maintain; online, the networks being trained (what the paper's numbers presumably use); or
+    average, a Polyak average at a rate of its own (eval.average_tau), kept for evaluation only,
+    so it does not change training. The final evaluation scores online and target both
+    (eval.json ``by_networks``); why target is the default: docs/scoring.md."""
     average_tau: float = 3e-4
     """Rate per gradient step of the evaluation-only average (eval.networks=average): it spans
     about 1/average_tau gradient steps (3e-4: ~3300 steps, 83 direct episodes)."""
