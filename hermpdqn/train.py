@@ -78,7 +78,7 @@ def main(cfg: DictConfig) -> float:
         "seed": cfg.seed,
     }
     try:
-        code, final = _train(
+        code, final = _train_or_stop(
             cfg,
             hc.runtime.output_dir,
             str(hc.sweep.dir) if multirun else None,
@@ -105,6 +105,50 @@ def main(cfg: DictConfig) -> float:
 
 
 _last_error: str | None = None
+
+
+class _Interrupted(BaseException):
+    """SIGINT / SIGTERM outside the training loop (start-up, printing): stop with one line."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame: object) -> None:
+    raise _Interrupted(signum)
+
+
+def install_signal_handlers() -> None:
+    """SIGINT and SIGTERM raise :class:`_Interrupted` until the training loop installs its own
+    handlers (which checkpoint and stop), so start-up is interruptible with exit 128 + signal
+    and no traceback."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _raise_interrupted)
+
+
+def _train_or_stop(
+    cfg: DictConfig, run_dir: str, sweep_dir: str | None, overrides: list[str]
+) -> tuple[int, dict | None]:
+    """:func:`_train`, with a signal outside the training loop ending it in one line."""
+    global _last_error
+    try:
+        return _train(cfg, run_dir, sweep_dir, overrides)
+    except (_Interrupted, KeyboardInterrupt) as stop:
+        signum = stop.signum if isinstance(stop, _Interrupted) else int(signal.SIGINT)
+        name = signal.Signals(signum).name
+        resumable = (Path(run_dir) / "checkpoints" / "last.pt").is_file()
+        print(
+            f"interrupted by {name} outside the training loop; "
+            + (
+                f"resume with: python -m hermpdqn.train resume={run_dir}"
+                if resumable
+                else "nothing to resume"
+            ),
+            file=sys.stderr,
+        )
+        _last_error = f"interrupted by {name}"
+        return 128 + signum, None
 
 
 def _train(
@@ -183,10 +227,15 @@ def swept_keys(argv: list[str]) -> list[str]:
 
 
 if __name__ == "__main__":
+    install_signal_handlers()
     sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
     from hermpdqn.app.config import SWEPT_KEYS_ENV
 
     os.environ[SWEPT_KEYS_ENV] = ",".join(swept_keys(sys.argv[1:]))
-    main()
+    try:
+        main()
+    except _Interrupted as stop:  # during Hydra's composition or the summary, before any run
+        print(f"interrupted by {stop.args[0]} before training started", file=sys.stderr)
+        sys.exit(128 + stop.signum)
     _print_sweep_summary()
     sys.exit(_exit_code)

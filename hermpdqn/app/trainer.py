@@ -253,6 +253,16 @@ class Trainer:
                 episodes, label=f"{self._label} final evaluation ({networks} networks)",
                 show=self.cfg.progress,
             )  # fmt: skip
+
+        def on_round(done: int) -> None:
+            if progress is not None:
+                progress(done)
+            # The final evaluation (show_progress) stops at a signal too, between two rounds of
+            # episodes; the checkpoint written before it lets a resumed run evaluate again. A
+            # periodic evaluation is short and the training loop stops right after it.
+            if show_progress and self._pending_signal is not None:
+                raise TrainingInterrupted(self._pending_signal)
+
         try:
             return evaluate_policy(
                 self.agent.greedy_policy(networks),
@@ -261,7 +271,7 @@ class Trainer:
                 seed=self.cfg.eval.seed,
                 num_envs=self.cfg.eval.num_envs,
                 return_trajectories=trajectories,
-                on_round=progress,
+                on_round=on_round,
             )
         finally:
             if progress is not None:
