@@ -156,7 +156,7 @@ def _train(
 ) -> tuple[int, dict | None]:
     """Run the training app on ``cfg``; (exit code, final evaluation or None). Errors that the
     user can fix are one line on stderr."""
-    from hermpdqn.app.checkpoint import CheckpointError
+    from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
     from hermpdqn.app.config import ConfigError
     from hermpdqn.app.metrics import WandbUnavailable
     from hermpdqn.app.run_dir import RunDirError
@@ -171,9 +171,13 @@ def _train(
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
         return 2, None
-    except (CheckpointError, RunDirError) as err:
+    except (CheckpointError, RunDirError, RunWriteError) as err:
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)
+        return 1, None
+    except OSError as err:  # a run file that cannot be written (a full disk, say)
+        _last_error = f"cannot write {err.filename or run_dir!r}: {err.strerror or err}"
+        print(f"error: {_last_error}", file=sys.stderr)
         return 1, None
     if result.interrupted:
         print(
@@ -214,6 +218,23 @@ def _print_sweep_summary() -> None:
             _exit_code = max(_exit_code, 1)
 
 
+def output_dir_problem(argv: list[str]) -> str | None:
+    """Why the run or sweep folder asked for on the command line (``hydra.run.dir=``,
+    ``hydra.sweep.dir=``; else the current directory) cannot be created, or None. Checked before
+    Hydra starts, which would otherwise fail with a traceback."""
+    asked = [
+        a.split("=", 1)[1] for a in argv if a.startswith(("hydra.run.dir=", "hydra.sweep.dir="))
+    ]
+    for raw in asked or ["."]:
+        path = Path(raw).absolute()
+        existing = next(p for p in (path, *path.parents) if p.exists())
+        if not existing.is_dir():
+            return f"cannot create the run directory {raw!r}: {existing} is a file, not a directory"
+        if not os.access(existing, os.W_OK | os.X_OK):
+            return f"cannot create the run directory {raw!r}: {existing} is not writable"
+    return None
+
+
 def swept_keys(argv: list[str]) -> list[str]:
     """The keys that the command-line overrides sweep (``a=1,2``, ``range(...)``, ...)."""
     from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -229,6 +250,9 @@ def swept_keys(argv: list[str]) -> list[str]:
 if __name__ == "__main__":
     install_signal_handlers()
     sys.argv = [sys.argv[0], *expand_ranges(sys.argv[1:])]
+    if (problem := output_dir_problem(sys.argv[1:])) is not None:
+        print(f"error: {problem}", file=sys.stderr)
+        sys.exit(2)
     from hermpdqn.app.config import SWEPT_KEYS_ENV
 
     os.environ[SWEPT_KEYS_ENV] = ",".join(swept_keys(sys.argv[1:]))

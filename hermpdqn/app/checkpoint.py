@@ -27,6 +27,14 @@ class CheckpointError(RuntimeError):
     """A checkpoint file cannot be read safely: missing, truncated, corrupted or not ours."""
 
 
+class RunWriteError(OSError):
+    """A run's file could not be written (a full disk, a read-only folder); names the file."""
+
+    def __init__(self, path: str | os.PathLike[str], reason: str) -> None:
+        super().__init__(f"cannot write {str(path)!r}: {reason}; the previous file is intact")
+        self.path = str(path)
+
+
 def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
     """``torch.save`` to ``path`` through a temporary file and an atomic rename."""
     path = Path(path)
@@ -38,6 +46,16 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike[str]) -> Path:
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
+    except OSError as err:
+        Path(tmp).unlink(missing_ok=True)
+        raise RunWriteError(path, err.strerror or str(err)) from None
+    except RuntimeError as err:
+        Path(tmp).unlink(missing_ok=True)
+        # torch's writer reports a failed write (a full disk) as "[enforce fail ...] file write
+        # failed"; the previous file at ``path`` is untouched.
+        if "write" in str(err).lower():
+            raise RunWriteError(path, "the write failed (is the disk full?)") from None
+        raise
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
