@@ -28,6 +28,18 @@ PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
 # ---------------------------------------------------------------------------------- the plan
+def _composed(spec: rep.RunSpec):
+    """The training config a plan row runs (its overrides, composed as the app does)."""
+    from hydra import compose, initialize_config_dir
+
+    from hermpdqn.app.config import register_configs, validate
+
+    register_configs()
+    overrides = [o for o in spec.overrides(Path("r")) if not o.startswith("hydra.")]
+    with initialize_config_dir(config_dir=str(rep.ROOT / "conf"), version_base="1.3"):
+        return validate(compose("config", overrides=overrides))
+
+
 def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     plan = rep.make_plan()
     assert len(plan) == (4 * 2 + 2 + 2 + 2 + 1 + 3 + 4 + 1 + 1 + 1 + 2 + 8) * 7 == 245
@@ -43,10 +55,16 @@ def test_default_plan_is_the_papers_grid_plus_presets_and_ablation() -> None:
     assert ("hermpdqn-lrq1e-3", "direct") in pairs and ("hermpdqn-lrq1e-3", "relay") not in pairs
     assert {(f"{a}-lrq1e-3", "direct") for a in rep.PAPER_ALGOS} <= pairs
     lrq = next(s for s in plan if s.label == "hermpdqn-lrq1e-3")
-    assert "optim.lr_qvalue=1e-3" in lrq.overrides(Path("r")) and lrq.algo == "hermpdqn"
+    assert "experiment=lrq1e-3" in lrq.overrides(Path("r")) and lrq.algo == "hermpdqn"
+    assert _composed(lrq).optim.lr_qvalue == 1e-3
     assert ("hermpdqn-lrq3e-4", "relay") in pairs and ("hermpdqn-lrq3e-4", "direct") not in pairs
     lrq_relay = next(s for s in plan if s.label == "hermpdqn-lrq3e-4")
-    assert "optim.lr_qvalue=3e-4" in lrq_relay.overrides(Path("r"))
+    assert "experiment=lrq3e-4" in lrq_relay.overrides(Path("r"))
+    assert _composed(lrq_relay).optim.lr_qvalue == 3e-4
+    # The paper's rows run the paper's protocol, each variant its experiment on top of it.
+    paper = next(s for s in plan if s.label == "hermpdqn" and s.env == "direct")
+    assert "experiment=paper" in paper.overrides(Path("r"))
+    assert _composed(paper).num_envs == 8 and _composed(paper).optim.lr_qvalue == 1e-2
     assert ("hermpdqn-compiled", "direct") in pairs and ("hermpdqn-compiled", "relay") not in pairs
     assert {s.seed for s in plan} == {0, 1, 20, 40, 60, 80, 100}
     assert all(s.paper_budget for s in plan)
@@ -57,13 +75,15 @@ def test_run_names_and_overrides() -> None:
     assert spec.name == "hermpdqn-nogsm-relay-seed20"
     assert spec.budget == 30000
     o = spec.overrides(Path("/r/x"))
-    assert o[:3] == ["env=relay", "algo=hermpdqn", "seed=20"]
-    assert "env.goal_switching=false" in o
+    assert o[:4] == ["env=relay", "algo=hermpdqn", "experiment=nogsm", "seed=20"]
+    assert not _composed(spec).env.goal_switching
     assert {"num_threads=1", "logger=none", "progress=false"} <= set(o)
     assert o[-1] == "hydra.run.dir=/r/x"
     assert not any(x.startswith("episodes=") for x in o)
-    gsm = rep.RunSpec("herpdqn-gsm", "relay", 0).overrides(Path("d"))
-    assert "algo=herpdqn" in gsm and "env.goal_switching=true" in gsm
+    gsm_spec = rep.RunSpec("herpdqn-gsm", "relay", 0)
+    gsm = gsm_spec.overrides(Path("d"))
+    assert "algo=herpdqn" in gsm and "experiment=gsm" in gsm
+    assert _composed(gsm_spec).env.goal_switching
     # A reduced budget lives in its own directory; the paper's budget given explicitly does not.
     reduced = rep.RunSpec("pdqn", "direct", 1, episodes=300, num_envs=8, extra=("optim.tau=0.01",))
     assert reduced.name == "pdqn-direct-seed1-ep300-ne8" and not reduced.paper_budget
