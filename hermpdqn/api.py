@@ -118,7 +118,7 @@ def load_policy(
                     "for those"
                 )
             policy = agent.policy
-    except (KeyError, RuntimeError) as err:
+    except (KeyError, RuntimeError, ValueError) as err:
         raise CheckpointError(
             f"{str(file)!r} does not fit its own config (networks of another shape, or keys "
             f"missing): {str(err).splitlines()[0]}"

@@ -493,6 +493,20 @@ def _run_training(
     payload = None
     if checkpoint is not None:
         payload = load_checkpoint(checkpoint)
+        missing = [
+            k for k in ("agent", "counters", "config", "env", "collector") if k not in payload
+        ]
+        if "policy" in payload and "agent" not in payload:
+            raise CheckpointError(
+                f"{str(checkpoint)!r} is a policy file (networks only): it holds no optimisers, "
+                "replay buffer or counters to resume from; resume from a run directory or its "
+                "checkpoints/last.pt, or evaluate it with python -m hermpdqn.evaluate"
+            )
+        if missing:
+            raise CheckpointError(
+                f"checkpoint {str(checkpoint)!r} lacks {', '.join(missing)}: it is not a complete "
+                "training checkpoint"
+            )
         check_resume_overrides(overrides, cfg, payload["config"])
         cfg = _merge_for_resume(cfg, payload["config"])
         episode = int(payload["counters"]["episodes"])
@@ -512,7 +526,13 @@ def _run_training(
     assert isinstance(resolved, dict)
     trainer = Trainer(schema, run_dir, resolved)
     if payload is not None:
-        trainer.load_state_dict(payload)
+        try:
+            trainer.load_state_dict(payload)
+        except (KeyError, RuntimeError, ValueError) as err:
+            raise CheckpointError(
+                f"checkpoint {str(checkpoint)!r} does not fit its own configuration (networks "
+                f"of another shape, or state missing): {str(err).splitlines()[0][:200]}"
+            ) from None
     log.info(
         "update: %s, %s products, %d UAVs side by side, %d torch thread(s)",
         trainer.agent.updater.update_path,
