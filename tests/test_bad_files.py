@@ -50,7 +50,7 @@ def _variants(run_dir: Path, out: Path) -> dict[str, tuple[Path, str]]:
         "missing keys": (save_checkpoint(missing, out / "missing.pt"), "lacks agent"),
         "networks of another shape": (
             save_checkpoint(other_task, out / "other.pt"),
-            "does not fit its own configuration",
+            "does not fit its own config",
         ),
         "truncated": (out / "truncated.pt", "truncated or corrupted"),
     }
