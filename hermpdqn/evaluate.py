@@ -1,5 +1,8 @@
 """``python -m hermpdqn.evaluate checkpoint=PATH [episodes=1000] [output=FILE.json] [plot=true]``.
 
+A Hydra app like the training one (``--help`` lists every key, ``--cfg job`` prints them, a
+misspelt key fails at once); it writes nothing but ``output`` and the plot.
+
 Greedy evaluation of a trained policy with the paper's protocol (success rate eq. 18, mean
 reward, mean length), on a checkpoint alone: the environment and the networks are rebuilt from
 the resolved config stored in it, and it is loaded with ``weights_only=True``. ``plot=true``
@@ -84,32 +87,30 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     return {"result": result, "png": result_png}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Parse ``key=value`` arguments, evaluate, print (and optionally write) the results."""
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__)
-        return 0
+def _check(args: EvaluateArgs) -> None:
+    """Range checks the schema's types cannot express; ValueError naming the key."""
+    if args.episodes <= 0:
+        raise ValueError(f"episodes must be a positive integer, got {args.episodes}")
+    from hermpdqn.app.config import EVAL_NETWORKS
+
+    if args.device not in ("cpu", "cuda"):
+        raise ValueError(f"device={args.device!r}: allowed values are cpu, cuda")
+    if args.device == "cuda":
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError("device='cuda': no CUDA device is available here; use device=cpu")
+    if args.networks not in (None, *EVAL_NETWORKS):
+        raise ValueError(
+            f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"
+        )
+
+
+def run(args: EvaluateArgs) -> int:
+    """Evaluate, print (and optionally write) the results; the exit status."""
     try:
-        node = OmegaConf.merge(OmegaConf.structured(EvaluateArgs), OmegaConf.from_dotlist(argv))
-        args = OmegaConf.to_object(node)
-        assert isinstance(args, EvaluateArgs)
-        if args.episodes <= 0:
-            raise ValueError(f"episodes must be a positive integer, got {args.episodes}")
-        from hermpdqn.app.config import EVAL_NETWORKS
-
-        if args.device not in ("cpu", "cuda"):
-            raise ValueError(f"device={args.device!r}: allowed values are cpu, cuda")
-        if args.device == "cuda":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ValueError("device='cuda': no CUDA device is available here; use device=cpu")
-        if args.networks not in (None, *EVAL_NETWORKS):
-            raise ValueError(
-                f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"
-            )
-    except (OmegaConfBaseException, ValueError) as err:
+        _check(args)
+    except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     try:
@@ -137,5 +138,49 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def _register() -> None:
+    from hydra.core.config_store import ConfigStore
+    from omegaconf import OmegaConf as _OC
+
+    from hermpdqn.app.config import register_configs, schema_help
+
+    register_configs()
+    ConfigStore.instance().store(name="evaluate_schema", node=EvaluateArgs)
+    if not _OC.has_resolver("hermpdqn_evaluate_help"):
+        _OC.register_new_resolver("hermpdqn_evaluate_help", lambda: schema_help("evaluate"))
+
+
+_exit_code = 0
+
+
+def _hydra_main() -> None:
+    import hydra
+
+    @hydra.main(version_base="1.3", config_path="conf", config_name="evaluate")
+    def app(cfg: Any) -> None:
+        global _exit_code
+        try:
+            args = OmegaConf.to_object(cfg)
+        except OmegaConfBaseException as err:  # e.g. checkpoint=??? left unset
+            print(
+                f"error: {str(err).splitlines()[0]} (checkpoint=PATH is required)", file=sys.stderr
+            )
+            _exit_code = 2
+            return
+        assert isinstance(args, EvaluateArgs)
+        _exit_code = run(args)
+
+    app()
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    from hermpdqn.train import _Interrupted, install_signal_handlers
+
+    install_signal_handlers()
+    _register()
+    try:
+        _hydra_main()
+    except _Interrupted as stop:
+        print(f"interrupted by {stop.args[0]}", file=sys.stderr)
+        sys.exit(128 + stop.signum)
+    sys.exit(_exit_code)

@@ -123,3 +123,31 @@ def test_evaluate_cli_plots_beside_its_output_never_beside_the_checkpoint(
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert bad.returncode == 2 and "device='tpu': allowed values are cpu, cuda" in bad.stderr
+
+
+def test_evaluate_is_a_hydra_app_that_writes_nothing_unasked(tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+
+    def cli(*args: str) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            [sys.executable, "-m", "hermpdqn.evaluate", *args],
+            cwd=tmp_path, env=env, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+
+    helped = cli("--help")
+    assert helped.returncode == 0 and "device='cpu': Where the networks run" in helped.stdout
+    assert "seed=None" in helped.stdout and "networks=None" in helped.stdout
+    assert "checkpoint: ???" in cli("--cfg", "job").stdout
+    missing = cli("episodes=3")
+    assert missing.returncode == 2 and "checkpoint=PATH is required" in missing.stderr
+    typo = cli("checkpoint=x.pt", "episods=3")
+    assert typo.returncode != 0 and "episods" in typo.stderr
+    assert list(tmp_path.iterdir()) == []  # no run folder, no log file

@@ -507,32 +507,42 @@ def swept_suffix(task_overrides: Any) -> str:
     return "-" + ",".join(parts).replace("/", "_") if parts else ""
 
 
-def schema_help(width: int = 100) -> str:
-    """Every key of the training config with its type, default and one-line description (the
-    docstring under its field), for ``--help``. Read from this module's source with ``ast``:
-    attribute docstrings are not kept at run time."""
+def field_docs(module: str) -> dict[str, dict[str, str]]:
+    """Per class of ``module``, the docstring under each of its fields (read from the source
+    with ``ast``: attribute docstrings are not kept at run time)."""
     import ast
-    import dataclasses
     import inspect
     import sys
+
+    docs: dict[str, dict[str, str]] = {}
+    for node in ast.parse(inspect.getsource(sys.modules[module])).body:
+        if isinstance(node, ast.ClassDef):
+            body = node.body
+            docs[node.name] = {
+                item.target.id: " ".join(nxt.value.value.split())
+                for item, nxt in zip(body, [*body[1:], None], strict=True)
+                if isinstance(item, ast.AnnAssign)
+                and isinstance(item.target, ast.Name)
+                and isinstance(nxt, ast.Expr)
+                and isinstance(nxt.value, ast.Constant)
+                and isinstance(nxt.value.value, str)
+            }
+    return docs
+
+
+def schema_help(schema: str = "train", width: int = 100) -> str:
+    """Every key of the training config (``schema="evaluate"``: of ``hermpdqn.evaluate``'s) with
+    its default and one-line description, for ``--help``."""
+    import dataclasses
     import textwrap
 
-    tree = ast.parse(inspect.getsource(sys.modules[__name__]))
-    docs: dict[str, dict[str, str]] = {}
-    for node in tree.body:
-        if isinstance(node, ast.ClassDef):
-            fields: dict[str, str] = {}
-            body = node.body
-            for item, nxt in zip(body, [*body[1:], None], strict=True):
-                if (
-                    isinstance(item, ast.AnnAssign)
-                    and isinstance(item.target, ast.Name)
-                    and isinstance(nxt, ast.Expr)
-                    and isinstance(nxt.value, ast.Constant)
-                    and isinstance(nxt.value.value, str)
-                ):
-                    fields[item.target.id] = " ".join(nxt.value.value.split())
-            docs[node.name] = fields
+    if schema == "evaluate":
+        from hermpdqn import evaluate
+
+        root: type = evaluate.EvaluateArgs
+        docs = field_docs("hermpdqn.evaluate")
+    else:
+        root, docs = TrainConfig, field_docs(__name__)
     lines: list[str] = []
 
     def walk(cls: type, prefix: str) -> None:
@@ -558,7 +568,7 @@ def schema_help(width: int = 100) -> str:
                 )
             )
 
-    walk(TrainConfig, "")
+    walk(root, "")
     return "\n".join(lines)
 
 
