@@ -3,36 +3,18 @@ exit 1, one line naming the file and what is wrong, no traceback, and nothing wr
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from hermpdqn.app.checkpoint import load_checkpoint, save_checkpoint
-
-ROOT = Path(__file__).resolve().parent.parent
-TINY = [
-    "experiment=paper", "num_envs=2", "logger=none", "episodes=4", "eval_episodes=10",
-    "eval.interval_episodes=0", "optim.updates_per_episode=2", "optim.learning_starts=32",
-    "optim.batch_size=32", "replay.capacity=1000", "progress=false",
-]  # fmt: skip
-
-
-def _cli(module: str, *args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    return subprocess.run(
-        [sys.executable, "-m", module, *args], cwd=cwd, env=env, capture_output=True, text=True,
-        timeout=300,
-    )  # fmt: skip
+from tests.cli import TINY, run_cli
 
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("bad")
-    assert _cli("hermpdqn.train", *TINY, f"hydra.run.dir={root}/run", cwd=root).returncode == 0
+    assert run_cli("hermpdqn.train", *TINY, f"hydra.run.dir={root}/run", cwd=root).returncode == 0
     return root / "run"
 
 
@@ -63,7 +45,7 @@ def test_bad_checkpoints_given_to_resume_give_one_line(run_dir: Path, tmp_path: 
     cases = _variants(run_dir, tmp_path)
     cases["a policy.pt"] = (run_dir / "policy.pt", "is a policy file (networks only)")
     for kind, (path, says) in cases.items():
-        proc = _cli(
+        proc = run_cli(
             "hermpdqn.train",
             f"resume={path}",
             "logger=none",
@@ -81,7 +63,7 @@ def test_bad_checkpoints_given_to_evaluate_give_one_line(run_dir: Path, tmp_path
     for kind, (path, says) in _variants(run_dir, tmp_path).items():
         if kind == "missing keys":
             says = "does not fit its own config"
-        proc = _cli("hermpdqn.evaluate", f"checkpoint={path}", "episodes=5", cwd=tmp_path)
+        proc = run_cli("hermpdqn.evaluate", f"checkpoint={path}", "episodes=5", cwd=tmp_path)
         assert proc.returncode == 1, (kind, proc.stderr[-1500:])
         assert "Traceback" not in proc.stderr, kind
         (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]

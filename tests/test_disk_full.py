@@ -3,17 +3,11 @@ non-zero exit, and the previous checkpoint intact."""
 
 from __future__ import annotations
 
-import os
 import subprocess
-import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
-TINY = [
-    "experiment=paper", "num_envs=2", "logger=none", "episodes=4", "eval_episodes=10",
-    "eval.interval_episodes=0", "optim.updates_per_episode=2", "optim.learning_starts=32",
-    "optim.batch_size=32", "replay.capacity=1000", "progress=false",
-]  # fmt: skip
+from tests.cli import TINY, run_cli
+
 # Loaded at interpreter start-up (sitecustomize): torch.save fails as a full disk does.
 ENOSPC_HOOK = """
 import errno, os
@@ -25,13 +19,8 @@ if os.environ.get("HERMPDQN_TEST_ENOSPC"):
 """
 
 
-def _cli(*args: str, cwd: Path, **env_extra: str) -> subprocess.CompletedProcess[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled", **env_extra}
-    env["PYTHONPATH"] = os.pathsep.join([str(cwd / "hook"), str(ROOT), env.get("PYTHONPATH", "")])
-    return subprocess.run(
-        [sys.executable, "-m", "hermpdqn.train", *args],
-        cwd=cwd, env=env, capture_output=True, text=True, timeout=300,
-    )  # fmt: skip
+def _cli(*args: str, cwd: Path, **env: str) -> subprocess.CompletedProcess[str]:
+    return run_cli("hermpdqn.train", *args, cwd=cwd, paths=(cwd / "hook",), **env)
 
 
 def test_a_full_disk_gives_one_line_and_keeps_the_previous_checkpoint(tmp_path: Path) -> None:

@@ -4,35 +4,21 @@ seconds, with exit 128 + signal, one line and no traceback, and the run resumes 
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parent.parent
-TINY = [
-    "experiment=paper", "num_envs=4", "logger=none", "episodes=8", "eval.interval_episodes=0",
-    "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
-    "replay.capacity=1000", "progress=null", "eval.num_envs=10",
-]  # fmt: skip
+from tests.cli import TINY, start_cli
 
-
-def _start(*args: str, cwd: Path) -> subprocess.Popen[str]:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled"}
-    env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")])
-    return subprocess.Popen(
-        [sys.executable, "-m", "hermpdqn.train", *args], cwd=cwd, env=env,
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+# Four UAVs, the progress lines on (they say when the final evaluation begins).
+SHAPE = [*TINY, "num_envs=4", "episodes=8", "progress=null", "eval.num_envs=10"]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_during_start_up_exits_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
-    proc = _start(*TINY, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
+    proc = start_cli("hermpdqn.train", *SHAPE, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
     time.sleep(1.0)  # importing and composing
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
@@ -47,7 +33,9 @@ def test_a_signal_during_the_final_evaluation_stops_it_and_resume_finishes(
 ) -> None:
     run_dir = tmp_path / "run"
     # A long final evaluation (the progress lines say when it has begun).
-    proc = _start(*TINY, "eval_episodes=20000", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    proc = start_cli(
+        "hermpdqn.train", *SHAPE, "eval_episodes=20000", f"hydra.run.dir={run_dir}", cwd=tmp_path
+    )
     assert proc.stderr is not None
     for line in proc.stderr:
         if "final evaluation" in line:
@@ -60,7 +48,9 @@ def test_a_signal_during_the_final_evaluation_stops_it_and_resume_finishes(
     assert "Traceback" not in err and not (run_dir / "eval.json").exists()
     assert (run_dir / "checkpoints" / "last.pt").is_file()
     # Resuming the interrupted run evaluates again, to the end.
-    again = _start(*TINY, "eval_episodes=30", f"hydra.run.dir={run_dir}", cwd=tmp_path)
+    again = start_cli(
+        "hermpdqn.train", *SHAPE, "eval_episodes=30", f"hydra.run.dir={run_dir}", cwd=tmp_path
+    )
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0, err[-2000:]
     assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 30
