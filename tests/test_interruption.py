@@ -54,3 +54,22 @@ def test_a_signal_during_the_final_evaluation_stops_it_and_resume_finishes(
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0, err[-2000:]
     assert json.loads((run_dir / "eval.json").read_text())["episodes"] == 30
+
+
+def test_a_signal_stops_hermpdqn_evaluate_in_one_line(tmp_path: Path) -> None:
+    from tests.cli import run_cli
+
+    run_dir = tmp_path / "run"
+    assert (
+        run_cli("hermpdqn.train", *TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    )
+    proc = start_cli(
+        "hermpdqn.evaluate", f"checkpoint={run_dir / 'policy.pt'}", "episodes=1000000", cwd=tmp_path
+    )
+    time.sleep(8.0)  # loading, then evaluating
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert time.perf_counter() - t0 < 10
+    assert proc.returncode == 128 + int(signal.SIGTERM), err[-2000:]
+    assert "Traceback" not in err and "interrupted by SIGTERM" in err
