@@ -70,7 +70,14 @@ class TrainingProgress:
         env_steps_per_s: float | None = None,
         last_eval: float | None = None,
     ) -> None:
-        """After a batch: ``episodes`` done, the success flags of the last (up to 100) episodes."""
+        """After a batch: ``episodes`` done, the success flags of the last (up to 100) episodes.
+        Called once per collector batch that ends an episode: it does nothing more than compare
+        two integers unless it draws."""
+        if self.mode == "off":
+            return
+        due = episodes >= self.next_line or episodes >= self.total
+        if self.mode == "lines" and not due:
+            return
         s = list(recent_success)
         sr100 = sum(s) / max(len(s), 1)
         if self.mode == "bar":
@@ -81,7 +88,7 @@ class TrainingProgress:
                 postfix["eval"] = f"{last_eval:.2f}"
             self.bar.set_postfix(postfix, refresh=False)
             self.bar.refresh()
-        elif self.mode == "lines" and (episodes >= self.next_line or episodes >= self.total):
+        else:
             self.next_line = (episodes // self.interval + 1) * self.interval
             elapsed = time.perf_counter() - self.t0
             done = episodes - self.initial
