@@ -38,6 +38,11 @@ def _percentile_interval(stats: np.ndarray, confidence: float) -> tuple[float, f
     return float(lo), float(hi)
 
 
+def _resampled_means(x: np.ndarray, rng: np.random.Generator, n_resamples: int) -> np.ndarray:
+    """Means of ``n_resamples`` resamples of ``x`` with replacement, each of ``x.size`` values."""
+    return x[rng.integers(0, x.size, (n_resamples, x.size))].mean(1)
+
+
 def stratified_bootstrap_ci(
     scores: Sequence[np.ndarray | Sequence[float]],
     statistic: Callable[[np.ndarray], float] = iqm,
@@ -75,9 +80,8 @@ def bootstrap_difference_ci(
     if x.size == 0 or y.size == 0:
         raise ValueError("both groups need at least one score")
     rng = np.random.default_rng(seed)
-    ix = rng.integers(0, x.size, (n_resamples, x.size))
-    iy = rng.integers(0, y.size, (n_resamples, y.size))
-    return _percentile_interval(x[ix].mean(1) - y[iy].mean(1), confidence)
+    mx = _resampled_means(x, rng, n_resamples)
+    return _percentile_interval(mx - _resampled_means(y, rng, n_resamples), confidence)
 
 
 def paired_difference_ci(
@@ -93,6 +97,4 @@ def paired_difference_ci(
     if d.size == 0:
         raise ValueError("need at least one pair of scores")
     rng = np.random.default_rng(seed)
-    return _percentile_interval(
-        d[rng.integers(0, d.size, (n_resamples, d.size))].mean(1), confidence
-    )
+    return _percentile_interval(_resampled_means(d, rng, n_resamples), confidence)
