@@ -96,3 +96,32 @@ def test_target_policy_acts_with_a_snapshot_of_the_target_weights() -> None:
     # It acts: same greedy interface as the online policy.
     td = policy(env.reset())
     assert td[keys.ACTION_TYPE].shape == (4,)
+
+
+def test_scores_equal_per_episode_values_with_a_partial_last_round() -> None:
+    """37 episodes in rounds of 10: the last round runs 7 more envs than it scores; the running
+    totals equal the means over the first 37 episodes' own values, computed here from the same
+    rollouts."""
+    from hermpdqn.app.evaluation import evaluation_rollouts, first_episode_steps
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = validate(compose("config", overrides=["env=direct", "logger=none"]))
+
+    def make(n: int):
+        return factory.make_env(cfg, num_envs=n, training=False)
+
+    policy = ConstantPolicy(0, 0.6, make(1).param_dim)
+    ev = evaluate_policy(policy, make, episodes=37, seed=5, num_envs=10)
+    won, ret, length = [], [], []
+    for r in evaluation_rollouts(policy, make, episodes=37, seed=5, num_envs=10):
+        before = first_episode_steps(r["next", keys.DONE].squeeze(-1))
+        won.append((r["next", keys.SUCCESS].squeeze(-1) & before).any(-1))
+        ret.append((r["next", keys.REWARD].squeeze(-1) * before).sum(-1))
+        length.append(before.sum(-1))
+    won_t, ret_t, len_t = (torch.cat(x)[:37].double() for x in (won, ret, length))
+    assert len(torch.cat(won)) == 40
+    assert 0 < ev["success_rate"] < 1  # a case where the truncation matters
+    assert ev["success_rate"] == float(won_t.mean())
+    assert ev["mean_reward"] == float(ret_t.mean())
+    assert ev["mean_length"] == float(len_t.mean())

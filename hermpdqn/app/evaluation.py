@@ -94,40 +94,42 @@ def evaluate_policy(
         "episodes"}`` and, if asked,
         ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
-    successes: list[torch.Tensor] = []
-    returns: list[torch.Tensor] = []
-    lengths: list[torch.Tensor] = []
-    failures: list[torch.Tensor] = []
-    timeouts: list[torch.Tensor] = []
+    # Running counts and sums, not per-episode lists: memory stays that of one round of
+    # ``num_envs`` episodes however many episodes are scored. Rewards, lengths and the counts
+    # are whole numbers, so their float64 sums are exact and the means equal those of the
+    # per-episode values.
+    totals = dict.fromkeys(("success", "failure", "timeout", "reward", "length"), 0.0)
+    scored = 0
     trajectories: list[Episode] = []
     for rollout in evaluation_rollouts(
         policy, make_env, episodes=episodes, seed=seed, num_envs=num_envs
     ):
-        done = rollout["next", keys.DONE].squeeze(-1)  # [N, T]
+        take = min(rollout.shape[0], episodes - scored)  # the last round may run more envs
+        done = rollout["next", keys.DONE].squeeze(-1)[:take]  # [N, T]
         before = first_episode_steps(done)
-        reward = rollout["next", keys.REWARD].squeeze(-1)
-        success = rollout["next", keys.SUCCESS].squeeze(-1)
+        reward = rollout["next", keys.REWARD].squeeze(-1)[:take]
+        success = rollout["next", keys.SUCCESS].squeeze(-1)[:take]
         won = (success & before).any(-1)
-        successes.append(won)
         # How the other episodes ended, at their first done step: a terminal state that is
         # not the goal (leaving the arena) or the horizon.
         first_done = done & before
-        terminated = rollout["next", keys.TERMINATED].squeeze(-1)
-        failures.append((first_done & terminated).any(-1) & ~won)
-        timeouts.append((first_done & ~terminated).any(-1) & ~won)
-        returns.append((reward * before).sum(-1))
-        lengths.append(before.sum(-1))
+        terminated = rollout["next", keys.TERMINATED].squeeze(-1)[:take]
+        totals["success"] += float(won.double().sum())
+        totals["failure"] += float(((first_done & terminated).any(-1) & ~won).double().sum())
+        totals["timeout"] += float(((first_done & ~terminated).any(-1) & ~won).double().sum())
+        totals["reward"] += float((reward * before).double().sum())
+        totals["length"] += float(before.double().sum())
+        scored += take
         if len(trajectories) < return_trajectories:
             trajectories.extend(_trajectories(rollout, return_trajectories - len(trajectories)))
         if on_round is not None:
-            on_round(sum(int(w.numel()) for w in successes))
-    # Means in float64 so that e.g. 43 successes in 50 episodes reads 0.86, not 0.8600000143.
+            on_round(scored)
     result: dict[str, Any] = {
-        "success_rate": float(torch.cat(successes)[:episodes].double().mean()),
-        "failure_rate": float(torch.cat(failures)[:episodes].double().mean()),
-        "timeout_rate": float(torch.cat(timeouts)[:episodes].double().mean()),
-        "mean_reward": float(torch.cat(returns)[:episodes].double().mean()),
-        "mean_length": float(torch.cat(lengths)[:episodes].double().mean()),
+        "success_rate": totals["success"] / scored,
+        "failure_rate": totals["failure"] / scored,
+        "timeout_rate": totals["timeout"] / scored,
+        "mean_reward": totals["reward"] / scored,
+        "mean_length": totals["length"] / scored,
         "episodes": int(episodes),
     }
     if return_trajectories:

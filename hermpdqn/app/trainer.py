@@ -45,6 +45,7 @@ from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
+from hermpdqn.app.resources import check_run_fits
 from hermpdqn.app.run_dir import (
     RESUME_OVERRIDABLE,
     RunDirLock,
@@ -520,6 +521,7 @@ def _run_training(
         raise ConfigError(
             "invalid config value device='cuda': no CUDA device is available here; use device=cpu"
         )
+    check_run_fits(schema, run_dir)  # sizes against this machine's memory and disk
     if schema.logger.backend == "wandb" and resolve_wandb_mode(schema.logger.mode) == "online":
         check_wandb_online()  # before anything is built: one line, no long wait
     resolved = OmegaConf.to_container(cfg, resolve=True)

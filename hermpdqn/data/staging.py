@@ -243,3 +243,9 @@ def _aligned_length(at_least: int, t: int) -> int:
     while length < at_least:
         length *= 2
     return length
+
+
+def ring_length_for(episode_steps: int, t: int) -> int:
+    """Ring length that holds every env's unfinished episode of up to ``episode_steps`` steps,
+    with batches of ``T = t`` steps (the length the ring grows to; memory estimates use it)."""
+    return _aligned_length(max(_MIN_LENGTH, episode_steps + t), t)
