@@ -48,13 +48,126 @@ class ConfigError(ValueError):
     """A configuration value is out of its allowed range; the message names the key."""
 
 
-def _check(cond: bool, key: str, value: Any, allowed: str) -> None:
+def _one_of(choices: tuple[str, ...]) -> str:
+    return f"allowed values are {', '.join(choices)}"
+
+
+_NAME = "must be a non-empty name of letters, digits and _ . - (it names run folders and groups)"
+_NAME_RE = r"[A-Za-z0-9_.\-]+"
+_CLASS = "must name an importable class (checked when the run is built)"
+
+ALLOWED: dict[str, str] = {
+    # Top level.
+    "algo": _NAME,
+    "seed": f"must be an integer from 0 to {MAX_SEED} (2**62)",
+    "episodes": "must be a positive integer (its metrics must fit the disk: checked at start)",
+    "eval_episodes": "must be >= 0",
+    "num_envs": "must be a positive integer (its envs must fit in memory: checked at start)",
+    "steps_per_batch": "must be a positive integer",
+    "device": _one_of(DEVICES),
+    "resume": "must be null, or a checkpoint file or a run directory (checked at start)",
+    "progress": "must be null, true or false",
+    "overwrite": "must be true or false",
+    "num_threads": "must be a positive integer or null",
+    "log_interval_episodes": "must be a positive integer",
+    # env
+    "env.name": _one_of(ENV_NAMES),
+    "env.preset": _NAME,
+    "env.max_steps": "must be a positive integer",
+    "env.eval_max_steps": "must be a positive integer",
+    "env.out_of_bounds_terminates": "must be true or false",
+    "env.negative_acceleration": "must be true or false",
+    "env.catch_far_hovers": "must be true or false",
+    "env.goal_switching": "must be true or false",
+    # agent
+    "agent.qnet": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
+    "agent.actor": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
+    "agent.hidden_sizes": "must be a non-empty list of positive layer sizes",
+    "agent.param_bounds": _one_of(PARAM_BOUNDS),
+    # loss
+    "loss._target_": _CLASS,
+    "loss.gamma": "must be in [0, 1)",
+    "loss.loss_function": _one_of(LOSS_FUNCTIONS),
+    "loss.clamp_target": "must be true or false",
+    "loss.absorbing_failure": "must be true or false",
+    # optim
+    "optim.lr_qvalue": "must be a positive number",
+    "optim.lr_actor": "must be a positive number",
+    "optim.max_grad_norm": "must be a positive number, or 0 for no clipping",
+    "optim.tau": "must be in (0, 1]",
+    "optim.batch_size": "must be a positive integer",
+    "optim.updates_per_episode": "must be >= 0",
+    "optim.updates_from_length": "must be true or false",
+    "optim.updates_multiplier": "must be a positive integer (1: the paper's U)",
+    "optim.learning_starts": "must be >= 0",
+    "optim.lr_schedule": _one_of(LR_SCHEDULES),
+    "optim.lr_final_fraction": "must be in [0, 1]",
+    "optim.compile_update": "must be null, true or false",
+    "optim.matmul_precision": _one_of(MATMUL_PRECISIONS),
+    "optim.steps_per_call": "must be a positive integer",
+    # replay
+    "replay._target_": _CLASS,
+    "replay.capacity": "must be a positive integer, at least optim.batch_size (and fit in "
+    "memory: checked at start)",
+    "replay.strategy": _one_of(HINDSIGHT_STRATEGIES),
+    "replay.k": "must be >= 0",
+    "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
+    "replay.sample_loss_keys_only": "must be true or false",
+    # exploration
+    "exploration.eps_initial": "must be in [0, 1]",
+    "exploration.eps_final": "must be in [0, 1]",
+    "exploration.eps_decay_episodes": "must be >= 1",
+    "exploration.param_noise": _one_of(PARAM_NOISES),
+    "exploration.noise_sigma": "must be >= 0",
+    # eval
+    "eval.interval_episodes": "must be >= 0",
+    "eval.episodes": "must be a positive integer",
+    "eval.seed": f"must be an integer from 0 to {MAX_SEED} (2**62)",
+    "eval.num_envs": "must be a positive integer (its rollouts must fit in memory: checked at "
+    "start)",
+    "eval.networks": _one_of(EVAL_NETWORKS),
+    "eval.average_tau": "must be in (0, 1]",
+    # logger
+    "logger.backend": _one_of(LOGGER_BACKENDS),
+    "logger.mode": "must be null or one of " + ", ".join(WANDB_MODES),
+    "logger.project": _NAME,
+    "logger.group": "must be null or any text",
+    "logger.name": "must be null or any text",
+    # experiment
+    "experiment.name": _NAME,
+    "experiment.label": "may be any text",
+    "experiment.compare_to": "must be null or an experiment's name",
+    # checkpoint
+    "checkpoint.interval_episodes": "must be >= 0",
+    "checkpoint.keep_buffer": "must be true or false",
+}
+"""What each key of the schema allows: the single source of the range checks' messages and of
+``--help`` (a test walks the schema and requires an entry for every field). Where only the
+type constrains a key, Hydra checks it while composing; sizes are also checked against the
+machine when the run starts (hermpdqn.app.resources)."""
+
+
+def _check(cond: bool, key: str, value: Any, detail: str = "") -> None:
     if not cond:
-        raise ConfigError(f"invalid config value {key}={value!r}: {allowed}")
+        raise ConfigError(f"invalid config value {key}={value!r}: {ALLOWED[key]}{detail}")
 
 
 def _check_choice(key: str, value: Any, choices: tuple[str, ...]) -> None:
-    _check(value in choices, key, value, f"allowed values are {', '.join(choices)}")
+    _check(value in choices, key, value)
+
+
+def _check_name(key: str, value: Any) -> None:
+    import re
+
+    _check(isinstance(value, str) and re.fullmatch(_NAME_RE, value) is not None, key, value)
+
+
+def _check_seed(key: str, value: Any) -> None:
+    _check(
+        isinstance(value, int) and not isinstance(value, bool) and 0 <= value <= MAX_SEED,
+        key,
+        value,
+    )
 
 
 @dataclass
@@ -101,7 +214,6 @@ class AgentConfig:
             len(self.hidden_sizes) > 0 and all(h > 0 for h in self.hidden_sizes),
             "agent.hidden_sizes",
             self.hidden_sizes,
-            "must be a non-empty list of positive layer sizes",
         )
         _check_choice("agent.param_bounds", self.param_bounds, PARAM_BOUNDS)
 
@@ -124,7 +236,7 @@ class LossConfig:
     agent learns to leave (docs/failed_terminals.md)."""
 
     def __post_init__(self) -> None:
-        _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma, "must be in [0, 1)")
+        _check(0.0 <= self.gamma < 1.0, "loss.gamma", self.gamma)
         _check_choice("loss.loss_function", self.loss_function, LOSS_FUNCTIONS)
 
 
@@ -188,51 +300,23 @@ class OptimConfig:
     def __post_init__(self) -> None:
         for key in ("lr_qvalue", "lr_actor"):
             value = getattr(self, key)
-            _check(
-                value > 0 and math.isfinite(value),
-                f"optim.{key}",
-                value,
-                "must be a positive number",
-            )
-        _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau, "must be in (0, 1]")
+            _check(value > 0 and math.isfinite(value), f"optim.{key}", value)
+        _check(0.0 < self.tau <= 1.0, "optim.tau", self.tau)
         _check(
             self.max_grad_norm >= 0 and math.isfinite(self.max_grad_norm),
             "optim.max_grad_norm",
             self.max_grad_norm,
-            "must be a positive number, or 0 for no clipping",
         )
         _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("optim.matmul_precision", self.matmul_precision, MATMUL_PRECISIONS)
+        _check(self.steps_per_call >= 1, "optim.steps_per_call", self.steps_per_call)
         _check(
-            self.steps_per_call >= 1,
-            "optim.steps_per_call",
-            self.steps_per_call,
-            "must be a positive integer",
+            0.0 <= self.lr_final_fraction <= 1.0, "optim.lr_final_fraction", self.lr_final_fraction
         )
-        _check(
-            0.0 <= self.lr_final_fraction <= 1.0,
-            "optim.lr_final_fraction",
-            self.lr_final_fraction,
-            "must be in [0, 1]",
-        )
-        _check(
-            self.batch_size > 0, "optim.batch_size", self.batch_size, "must be a positive integer"
-        )
-        _check(
-            self.updates_per_episode >= 0,
-            "optim.updates_per_episode",
-            self.updates_per_episode,
-            "must be >= 0",
-        )
-        _check(
-            self.updates_multiplier >= 1,
-            "optim.updates_multiplier",
-            self.updates_multiplier,
-            "must be a positive integer (1: the paper's U)",
-        )
-        _check(
-            self.learning_starts >= 0, "optim.learning_starts", self.learning_starts, "must be >= 0"
-        )
+        _check(self.batch_size > 0, "optim.batch_size", self.batch_size)
+        _check(self.updates_per_episode >= 0, "optim.updates_per_episode", self.updates_per_episode)
+        _check(self.updates_multiplier >= 1, "optim.updates_multiplier", self.updates_multiplier)
+        _check(self.learning_starts >= 0, "optim.learning_starts", self.learning_starts)
 
 
 @dataclass
@@ -256,10 +340,10 @@ class ReplayConfig:
     loss without ``in_keys``."""
 
     def __post_init__(self) -> None:
-        _check(self.capacity > 0, "replay.capacity", self.capacity, "must be a positive integer")
+        _check(self.capacity > 0, "replay.capacity", self.capacity)
         _check_choice("replay.strategy", self.strategy, HINDSIGHT_STRATEGIES)
         _check_choice("replay.gsm_subgoal", self.gsm_subgoal, GSM_SUBGOALS)
-        _check(self.k >= 0, "replay.k", self.k, "must be >= 0")
+        _check(self.k >= 0, "replay.k", self.k)
 
 
 @dataclass
@@ -280,15 +364,12 @@ class ExplorationConfig:
     def __post_init__(self) -> None:
         for key in ("eps_initial", "eps_final"):
             value = getattr(self, key)
-            _check(0.0 <= value <= 1.0, f"exploration.{key}", value, "must be in [0, 1]")
+            _check(0.0 <= value <= 1.0, f"exploration.{key}", value)
         _check(
-            self.eps_decay_episodes >= 1,
-            "exploration.eps_decay_episodes",
-            self.eps_decay_episodes,
-            "must be >= 1",
+            self.eps_decay_episodes >= 1, "exploration.eps_decay_episodes", self.eps_decay_episodes
         )
         _check_choice("exploration.param_noise", self.param_noise, PARAM_NOISES)
-        _check(self.noise_sigma >= 0, "exploration.noise_sigma", self.noise_sigma, "must be >= 0")
+        _check(self.noise_sigma >= 0, "exploration.noise_sigma", self.noise_sigma)
 
 
 @dataclass
@@ -316,20 +397,11 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         _check_choice("eval.networks", self.networks, EVAL_NETWORKS)
-        _check(
-            0.0 < self.average_tau <= 1.0,
-            "eval.average_tau",
-            self.average_tau,
-            "must be in (0, 1]",
-        )
-        _check(
-            self.interval_episodes >= 0,
-            "eval.interval_episodes",
-            self.interval_episodes,
-            "must be >= 0",
-        )
-        _check(self.episodes > 0, "eval.episodes", self.episodes, "must be a positive integer")
-        _check(self.num_envs > 0, "eval.num_envs", self.num_envs, "must be a positive integer")
+        _check_seed("eval.seed", self.seed)
+        _check(0.0 < self.average_tau <= 1.0, "eval.average_tau", self.average_tau)
+        _check(self.interval_episodes >= 0, "eval.interval_episodes", self.interval_episodes)
+        _check(self.episodes > 0, "eval.episodes", self.episodes)
+        _check(self.num_envs > 0, "eval.num_envs", self.num_envs)
 
 
 @dataclass
@@ -354,6 +426,7 @@ class LoggerConfig:
         _check_choice("logger.backend", self.backend, LOGGER_BACKENDS)
         if self.mode is not None:
             _check_choice("logger.mode", self.mode, WANDB_MODES)
+        _check_name("logger.project", self.project)
 
 
 @dataclass
@@ -367,6 +440,11 @@ class ExperimentConfig:
     compare_to: str | None = None
     """The experiment it is measured against (null: none)."""
 
+    def __post_init__(self) -> None:
+        _check_name("experiment.name", self.name)
+        if self.compare_to is not None:
+            _check_name("experiment.compare_to", self.compare_to)
+
 
 @dataclass
 class CheckpointConfig:
@@ -378,12 +456,7 @@ class CheckpointConfig:
     """Include the replay buffer, so that a resumed run continues exactly."""
 
     def __post_init__(self) -> None:
-        _check(
-            self.interval_episodes >= 0,
-            "checkpoint.interval_episodes",
-            self.interval_episodes,
-            "must be >= 0",
-        )
+        _check(self.interval_episodes >= 0, "checkpoint.interval_episodes", self.interval_episodes)
 
 
 @dataclass
@@ -429,54 +502,24 @@ class TrainConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
 
     def __post_init__(self) -> None:
-        _check(
-            isinstance(self.seed, int)
-            and not isinstance(self.seed, bool)
-            and 0 <= self.seed <= MAX_SEED,
-            "seed",
-            self.seed,
-            f"must be an integer from 0 to {MAX_SEED} (2**62)",
-        )
-        _check(self.episodes > 0, "episodes", self.episodes, "must be a positive integer")
-        _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes, "must be >= 0")
-        _check(self.num_envs > 0, "num_envs", self.num_envs, "must be a positive integer")
-        _check(
-            self.steps_per_batch > 0,
-            "steps_per_batch",
-            self.steps_per_batch,
-            "must be a positive integer",
-        )
-        _check(
-            self.log_interval_episodes > 0,
-            "log_interval_episodes",
-            self.log_interval_episodes,
-            "must be a positive integer",
-        )
-        _check(
-            self.num_threads is None or self.num_threads > 0,
-            "num_threads",
-            self.num_threads,
-            "must be a positive integer or null",
-        )
+        _check_seed("seed", self.seed)
+        _check_name("algo", self.algo)
+        _check_name("env.preset", self.env.preset)
+        _check(self.episodes > 0, "episodes", self.episodes)
+        _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes)
+        _check(self.num_envs > 0, "num_envs", self.num_envs)
+        _check(self.steps_per_batch > 0, "steps_per_batch", self.steps_per_batch)
+        _check(self.log_interval_episodes > 0, "log_interval_episodes", self.log_interval_episodes)
+        _check(self.num_threads is None or self.num_threads > 0, "num_threads", self.num_threads)
         _check_choice("device", self.device, DEVICES)
         _check_choice("env.name", self.env.name, ENV_NAMES)
-        _check(
-            self.env.max_steps > 0,
-            "env.max_steps",
-            self.env.max_steps,
-            "must be a positive integer",
-        )
-        _check(
-            self.env.eval_max_steps > 0,
-            "env.eval_max_steps",
-            self.env.eval_max_steps,
-            "must be a positive integer",
-        )
+        _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps)
+        _check(self.env.eval_max_steps > 0, "env.eval_max_steps", self.env.eval_max_steps)
         _check(
             self.replay.capacity >= self.optim.batch_size,
             "replay.capacity",
             self.replay.capacity,
-            f"must be at least optim.batch_size={self.optim.batch_size}",
+            f"; optim.batch_size is {self.optim.batch_size}",
         )
 
 
@@ -558,6 +601,9 @@ def schema_help(schema: str = "train", width: int = 100) -> str:
                 walk(type(default), f"{prefix}{f.name}.")
                 continue
             text = docs.get(cls.__name__, {}).get(f.name, "")
+            allowed = ALLOWED.get(f"{prefix}{f.name}") if schema == "train" else None
+            if allowed:
+                text = f"{text} [{allowed}]".strip()
             head = f"{prefix}{f.name}={default!r}"
             lines.append(
                 textwrap.fill(

@@ -8,18 +8,58 @@ in hermpdqn needs editing. What each part receives is listed in its factory's do
 
 from __future__ import annotations
 
+import importlib
 import importlib.metadata
 from typing import Any
 
 import torch
-from hydra.utils import get_class
 from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
 from hermpdqn.app.agent import Agent
-from hermpdqn.app.config import TrainConfig
+from hermpdqn.app.config import ConfigError, TrainConfig
 from hermpdqn.envs import DirectNavigationEnv
+
+CLASS_KEYS = ("agent.qnet._target_", "agent.actor._target_", "loss._target_", "replay._target_")
+"""The keys through which research code names its own classes."""
+
+
+def locate_class(path: str) -> type:
+    """The class at the dotted ``path`` (module, then attributes). Unlike ``hydra.utils.get_class``
+    it logs nothing: a bad path is reported once, by :func:`check_classes`."""
+    parts = path.split(".")
+    for cut in range(len(parts) - 1, 0, -1):
+        module_name = ".".join(parts[:cut])
+        try:
+            obj: Any = importlib.import_module(module_name)
+        except ModuleNotFoundError as err:
+            if err.name is not None and not module_name.startswith(err.name):
+                raise  # the module exists but an import inside it fails: report that
+            continue
+        for attr in parts[cut:]:
+            obj = getattr(obj, attr)
+        if not isinstance(obj, type):
+            raise TypeError(f"{path} is a {type(obj).__name__}, not a class")
+        return obj
+    raise ModuleNotFoundError(f"no module named {parts[0]!r}")
+
+
+def check_classes(cfg: TrainConfig) -> None:
+    """Import every class the config names, before anything is built; a path that does not
+    import is one :class:`ConfigError` line naming the key and the import's own error."""
+    for key in CLASS_KEYS:
+        node: Any = cfg
+        for part in key.split(".")[:-1]:
+            node = getattr(node, part) if not isinstance(node, dict) else node[part]
+        path = node["_target_"] if isinstance(node, dict) else node._target_
+        try:
+            locate_class(str(path))
+        except Exception as err:  # anything the user's module raises on import
+            raise ConfigError(
+                f"invalid config value {key}={path!r}: must name an importable class "
+                f"({type(err).__name__}: {str(err).splitlines()[0] if str(err) else ''})"
+            ) from None
 
 
 def make_env(cfg: TrainConfig, *, num_envs: int, training: bool) -> EnvBase:
@@ -58,7 +98,7 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     ``sample_minibatches(batch_size, n)``, the trainer draws an episode's n minibatches with one
     call of it.
     """
-    cls = get_class(cfg.replay._target_)
+    cls = locate_class(cfg.replay._target_)
     goal_switching = bool(getattr(env, "goal_switching", False))
     # The GSM-only arguments go only to GSM runs, so a user's buffer for the direct task need
     # not know them.

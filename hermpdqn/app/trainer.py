@@ -521,6 +521,7 @@ def _run_training(
         raise ConfigError(
             "invalid config value device='cuda': no CUDA device is available here; use device=cpu"
         )
+    factory.check_classes(schema)
     check_run_fits(schema, run_dir)  # sizes against this machine's memory and disk
     if schema.logger.backend == "wandb" and resolve_wandb_mode(schema.logger.mode) == "online":
         check_wandb_online()  # before anything is built: one line, no long wait
