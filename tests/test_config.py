@@ -76,7 +76,10 @@ def test_original_presets_flip_the_disagreements() -> None:
         ("optim.lr_qvalue=-1", "optim.lr_qvalue=-1.0: must be a positive number"),
         ("optim.lr_actor=0", "optim.lr_actor=0.0"),
         ("optim.batch_size=0", "optim.batch_size=0: must be a positive integer"),
-        ("replay.capacity=100", "replay.capacity=100: must be at least optim.batch_size=128"),
+        (
+            "replay.capacity=100",
+            "at least optim.batch_size (and fit in memory: checked at start); optim.batch_size is 128",
+        ),
         ("exploration.eps_initial=1.5", "exploration.eps_initial=1.5: must be in [0, 1]"),
         ("exploration.eps_final=-0.1", "exploration.eps_final=-0.1"),
         (
