@@ -178,3 +178,22 @@ def check_run_fits(
             f"{str(Path(run_dir))!r} has {format_bytes(disk)} free; {fix}"
         )
     return needs
+
+
+def rss_bytes() -> int:
+    """This process's resident memory now (Linux ``/proc/self/statm``; 0 where unreadable)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return 0
+    return pages * os.sysconf("SC_PAGE_SIZE")
+
+
+def peak_rss_bytes() -> int:
+    """The largest resident memory this process has had over its life (``ru_maxrss``): in a
+    sweep's worker process, over every job it has run so far."""
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB on Linux

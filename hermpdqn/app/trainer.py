@@ -45,7 +45,7 @@ from hermpdqn.app.config import ConfigError, TrainConfig, validate
 from hermpdqn.app.evaluation import evaluate_policy
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
-from hermpdqn.app.resources import check_run_fits
+from hermpdqn.app.resources import check_run_fits, peak_rss_bytes, rss_bytes
 from hermpdqn.app.run_dir import (
     RESUME_OVERRIDABLE,
     RunDirLock,
@@ -376,6 +376,7 @@ class Trainer:
                     )
                     record["perf/updates_per_s"] = (c.updates - updates_start) / max(t_update, 1e-9)
                     record["perf/update_time_fraction"] = t_update / max(elapsed, 1e-9)
+                    record["perf/rss_mib"] = rss_bytes() / 2**20
                     logger.log(record, step=c.episodes)
                     c.next_log = c.episodes + cfg.log_interval_episodes
                 if cfg.eval.interval_episodes and c.episodes >= c.next_eval:
@@ -477,14 +478,15 @@ def run_training(
     The run holds the run directory's lock from before anything is written to its end.
     """
     validate(cfg)  # every range check, before anything is built
+    rss_at_start = rss_bytes()
     run_dir = Path(run_dir)
     with RunDirLock(run_dir):
         remove_stale_temp_files(run_dir)
-        return _run_training(cfg, run_dir, sweep_dir, overrides or [])
+        return _run_training(cfg, run_dir, sweep_dir, overrides or [], rss_at_start)
 
 
 def _run_training(
-    cfg: DictConfig, run_dir: Path, sweep_dir: str | None, overrides: list[str]
+    cfg: DictConfig, run_dir: Path, sweep_dir: str | None, overrides: list[str], rss_at_start: int
 ) -> TrainResult:
     checkpoint: Path | None = None
     if cfg.resume:
@@ -601,6 +603,10 @@ def _run_training(
                 # The one-off compile of the update in this process (inside wall_update_s):
                 # ~5 s with a warm inductor cache, tens of seconds cold.
                 "wall_compile_s": _rounded(getattr(trainer.agent.updater, "compile_seconds", None)),
+                # Resident memory of this process when the run started (in a sweep's worker,
+                # what earlier jobs left) and at its peak (the process's whole life).
+                "rss_at_start_mib": round(rss_at_start / 2**20, 1),
+                "peak_rss_mib": round(peak_rss_bytes() / 2**20, 1),
                 "versions": factory.package_versions(),
             },
         )
