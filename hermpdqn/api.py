@@ -136,6 +136,7 @@ def evaluate_policy(
     seed: int | None = None,
     num_envs: int | None = None,
     trajectories: int = 0,
+    on_round: Any = None,
 ) -> dict[str, Any]:
     """The paper's protocol: ``episodes`` greedy episodes; success rate, mean reward, ...
 
@@ -143,6 +144,8 @@ def evaluate_policy(
     of the policy's own config (``policy.config`` from :func:`load_policy`). ``seed`` and
     ``num_envs`` default to that config's ``eval.seed`` / ``eval.num_envs`` (else 1 000 003 and
     100). ``trajectories``: also return the first episodes' flights (``"trajectories"``).
+    ``on_round``: called with the number of episodes scored after each round (a progress
+    display such as :class:`hermpdqn.app.progress.EvaluationProgress`).
     """
     from hermpdqn.app import factory
     from hermpdqn.app.evaluation import evaluate_policy as _evaluate
@@ -164,6 +167,7 @@ def evaluate_policy(
         seed=seed if seed is not None else (cfg.eval.seed if cfg is not None else 1_000_003),
         num_envs=num_envs or (cfg.eval.num_envs if cfg is not None else 100),
         return_trajectories=trajectories,
+        on_round=on_round,
     )
 
 

@@ -58,6 +58,9 @@ class EvaluateArgs:
     """online, target or average networks (default: the run's eval.networks). A training
     checkpoint holds online and target (and average where the run kept one); a policy file holds
     the one it was exported with."""
+    progress: bool | None = None
+    """Progress display: null (default) a bar on a terminal and a few plain lines elsewhere (after
+    the first round, then each tenth of the episodes); true: the bar; false: nothing."""
 
 
 def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
@@ -68,9 +71,20 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     policy = load_policy(path, device=args.device, networks=args.networks, max_steps=args.max_steps)
     cfg = policy.config
     n_plot = args.plot_episodes if args.plot else 0
-    result = evaluate_policy(
-        policy, episodes=args.episodes, seed=args.seed, num_envs=args.num_envs, trajectories=n_plot
-    )
+    from hermpdqn.app.progress import EvaluationProgress
+
+    progress = EvaluationProgress(args.episodes, label="evaluate", show=args.progress)
+    try:
+        result = evaluate_policy(
+            policy,
+            episodes=args.episodes,
+            seed=args.seed,
+            num_envs=args.num_envs,
+            trajectories=n_plot,
+            on_round=progress,
+        )
+    finally:
+        progress.close()
     result["networks"] = policy.networks
     episodes = result.pop("trajectories", [])
     if args.plot:

@@ -66,7 +66,10 @@ def test_a_signal_stops_hermpdqn_evaluate_in_one_line(tmp_path: Path) -> None:
     proc = start_cli(
         "hermpdqn.evaluate", f"checkpoint={run_dir / 'policy.pt'}", "episodes=1000000", cwd=tmp_path
     )
-    time.sleep(8.0)  # loading, then evaluating
+    assert proc.stderr is not None
+    for line in proc.stderr:  # the first progress line: the evaluation has begun
+        if "episodes, elapsed" in line:
+            break
     t0 = time.perf_counter()
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)

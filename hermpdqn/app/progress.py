@@ -113,7 +113,8 @@ class TrainingProgress:
 
 class EvaluationProgress:
     """Progress of an evaluation of ``total`` episodes: a bar on a terminal, otherwise a plain
-    line per round of episodes run side by side (``show`` as for :class:`TrainingProgress`)."""
+    line after the first round of episodes run side by side, then one per tenth of the episodes
+    and one at the end (``show`` as for :class:`TrainingProgress`)."""
 
     def __init__(
         self, total: int, *, label: str = "", show: bool | None = None, stream: TextIO | None = None
@@ -124,6 +125,7 @@ class EvaluationProgress:
         if show is None and not self.stream.isatty():
             self.mode = "lines"
         self.t0 = time.perf_counter()
+        self._next_line = 0
         self.bar: Any = None
         if self.mode == "bar":
             from tqdm import tqdm
@@ -135,7 +137,8 @@ class EvaluationProgress:
         if self.mode == "bar":
             self.bar.n = done
             self.bar.refresh()
-        elif self.mode == "lines":
+        elif self.mode == "lines" and (done >= self._next_line or done == self.total):
+            self._next_line = done + max(1, self.total // 10)
             self.stream.write(
                 f"[{self.label}] {done}/{self.total} episodes, "
                 f"elapsed {_clock(time.perf_counter() - self.t0)}\n"

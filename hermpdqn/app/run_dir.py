@@ -117,7 +117,8 @@ def check_fresh_run_dir(run_dir: str | os.PathLike[str], *, overwrite: bool) -> 
 
 def truncate_metrics(run_dir: str | os.PathLike[str], episode: int) -> int:
     """Keep the ``metrics.jsonl`` records up to ``episode`` (a resumed run's checkpoint), so the
-    records written after that checkpoint by the interrupted process are not logged twice.
+    records written after that checkpoint by the interrupted process are not logged twice (nor
+    the final evaluation's, which a resumed run writes again).
     Returns the number of records removed."""
     path = Path(run_dir) / "metrics.jsonl"
     if not path.is_file():
@@ -129,7 +130,10 @@ def truncate_metrics(run_dir: str | os.PathLike[str], episode: int) -> int:
         except json.JSONDecodeError:  # a line cut short by a kill
             removed += 1
             continue
-        if int(record.get("episode", 0)) <= episode:
+        # The final evaluation's record comes after the last checkpoint: a resumed run
+        # evaluates again and logs it again.
+        final = any(str(k).startswith("final/") for k in record)
+        if int(record.get("episode", 0)) <= episode and not final:
             kept.append(line)
         else:
             removed += 1

@@ -261,8 +261,8 @@ class Trainer:
             # The final evaluation (show_progress) stops at a signal too, between two rounds of
             # episodes; the checkpoint written before it lets a resumed run evaluate again. A
             # periodic evaluation is short and the training loop stops right after it.
-            if show_progress and self._pending_signal is not None:
-                raise TrainingInterrupted(self._pending_signal)
+            if show_progress:
+                self.stop_if_signalled()
 
         try:
             return evaluate_policy(
@@ -285,6 +285,13 @@ class Trainer:
     # ------------------------------------------------------------------ training
     def _signal(self, signum: int, frame: Any) -> None:
         self._pending_signal = signum
+
+    def stop_if_signalled(self) -> None:
+        """Raise :class:`TrainingInterrupted` if SIGINT or SIGTERM came since the handlers were
+        installed: called between the phases after training (export, evaluation, plots), so a
+        signal during any of them ends the run within that phase's time."""
+        if self._pending_signal is not None:
+            raise TrainingInterrupted(self._pending_signal)
 
     def _minibatches(self, num_updates: int) -> Iterable[TensorDictBase]:
         """The minibatches of one episode's ``num_updates`` gradient steps (Algorithm 1's U).
@@ -393,8 +400,7 @@ class Trainer:
                     self.save()
                 if c.episodes >= cfg.episodes:
                     break
-                if self._pending_signal is not None:
-                    raise TrainingInterrupted(self._pending_signal)
+                self.stop_if_signalled()
         finally:
             progress.close()
 
@@ -546,6 +552,11 @@ def _run_training(
         torch.get_num_threads(),
     )
     run_dir.mkdir(parents=True, exist_ok=True)
+    if payload is None:
+        # A checkpoint before the first record: from here on, however the process ends, the
+        # run directory resumes (re-running the command continues it) instead of holding
+        # records without a checkpoint, which a fresh run would refuse to append to.
+        trainer.save()
     identity = run_identity(schema, run_dir, sweep_dir)
     logger = RunLogger(
         run_dir,
@@ -567,11 +578,13 @@ def _run_training(
         trainer.train(logger)
         result.checkpoint = trainer.save()
         trainer.export_policy()
+        trainer.stop_if_signalled()
         if schema.eval_episodes > 0:
             t_eval = time.perf_counter()
             final = trainer.final_evaluation(schema.eval_episodes, trajectories=4)
             trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
             result.plots = _draw_run_plots(run_dir, final.pop("trajectories"), schema)
+            trainer.stop_if_signalled()
             logged = {f"final/{k}": v for k, v in final.items() if isinstance(v, int | float)}
             for networks, ev in final["by_networks"].items():
                 logged[f"final/success_rate_{networks}"] = ev["success_rate"]
