@@ -26,7 +26,14 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._results import check_section_tag, cpu_model, update_section  # noqa: E402
+from benchmarks._results import (  # noqa: E402
+    CHECKPOINTS,
+    check_section_tag,
+    cpu_model,
+    git_commit,
+    record_policies,
+    update_section,
+)
 from hermpdqn.app.sweep import summarize_sweep  # noqa: E402
 
 
@@ -103,6 +110,34 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
     return "\n".join(lines) + "\n"
 
 
+def keep_policies(
+    sweep: Path, section: str, dest: Path = CHECKPOINTS, commit: str | None = None
+) -> list[Path]:
+    """Copy the sweep's finished policies into ``dest`` as ``<experiment>-<algo>-<task>-seed<k>.pt``
+    and list them in its manifest (the policies behind a README results cell); ``commit``: the
+    code that trained them (default: this checkout's)."""
+    import shutil
+
+    out, entries = [], []
+    for job_file in sorted(sweep.glob("*/job.json")):
+        job = json.loads(job_file.read_text())
+        policy = job_file.parent / "policy.pt"
+        if job.get("status") != "completed" or not policy.is_file():
+            continue
+        name = f"{job['experiment']}-{job['algo']}-{job['task']}-seed{job['seed']}.pt"
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(policy, dest / name)
+        out.append(dest / name)
+        entries.append({
+            "file": name, "experiment": job["experiment"], "algo": job["algo"],
+            "task": job["task"], "seed": job["seed"], "commit": commit or git_commit(),
+            "success_rate": job["success_rate"], "section": section,
+        })  # fmt: skip
+    if entries:
+        record_policies(entries, dest)
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", required=True, choices=["direct", "relay"])
@@ -112,6 +147,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scratch", type=Path, default=ROOT / "benchmarks" / "runs" / "user_command")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the sweep")
     p.add_argument("--section-tag", help="suffix of the section name (a second CPU, say)")
+    p.add_argument(
+        "--keep-policies",
+        action="store_true",
+        help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)",
+    )
     args = p.parse_args(argv)
     try:
         check_section_tag(args.section_tag)
@@ -127,6 +167,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"_{args.section_tag}" if args.section_tag else ""
     )
     update_section(name, f"The user's command: {args.env}, {args.algo}, seeds {args.seeds}", body)
+    if args.keep_policies:
+        keep_policies(sweep, name)
     print(body)
     return 0
 

@@ -582,13 +582,20 @@ def test_aggregate_tables_results_checkpoints_figures(tmp_path: Path) -> None:
         ]
         is False
     )
-    # Checkpoints: finished runs of algo hermpdqn (the no-GSM ablation included), nothing else.
+    # Checkpoints: only the paper protocol's HER-MPDQN runs at the paper's budget (the README's
+    # experiment=paper column), listed in the manifest; not the ablation, not a reduced budget.
     cks = sorted(p.name for p in (out / "checkpoints").iterdir())
     assert cks == [
         "hermpdqn-direct-seed0.pt",
         "hermpdqn-direct-seed1.pt",
         "hermpdqn-direct-seed20.pt",
-        "hermpdqn-nogsm-relay-seed0.pt",
+        "manifest.json",
+    ]
+    manifest = json.loads((out / "checkpoints" / "manifest.json").read_text())
+    assert [(e["file"], e["seed"], e["success_rate"], e["experiment"]) for e in manifest] == [
+        ("hermpdqn-direct-seed0.pt", 0, 0.8, "paper"),
+        ("hermpdqn-direct-seed1.pt", 1, 0.9, "paper"),
+        ("hermpdqn-direct-seed20.pt", 20, 1.0, "paper"),
     ]
     assert (
         out / "checkpoints" / "hermpdqn-direct-seed1.pt"
@@ -732,7 +739,8 @@ def test_real_tiny_sweep_end_to_end(tmp_path: Path) -> None:
     run = runs / "hermpdqn-relay-seed0-ep3-ne2"
     ev = json.loads((run / "eval.json").read_text())
     assert ev["episodes"] == 20 and 0.0 <= ev["success_rate"] <= 1.0
-    assert (out / "checkpoints" / "hermpdqn-relay-seed0-ep3-ne2.pt").is_file()
+    # A reduced budget is not the paper protocol: its policy is not committed.
+    assert not (out / "checkpoints" / "hermpdqn-relay-seed0-ep3-ne2.pt").exists()
     # benchmarks/relay_failures.py replays that final evaluation exactly (it raises otherwise)
     # and classifies each of its episodes once.
     from benchmarks import relay_failures
