@@ -4,7 +4,7 @@ Measured in the same run, one thread, batch 128, both networks (Q + actor-parame
 target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
 - ours: ``PDQNUpdater.step`` on a replay-shaped TensorDict (default: the fused,
   hand-differentiated update of ``hermpdqn.objectives._fused``), and the same updater with
-  ``fast=False`` (autograd through ``PDQNLoss.forward`` + ``torch.optim.Adam``, the previous path);
+  ``hand_differentiated=False`` (autograd through ``PDQNLoss.forward`` + ``torch.optim.Adam``, the previous path);
 - baseline: a plain-PyTorch update in the style of the original code (separate nn.Modules,
   Q forward on the K-fold repeated input, Q step, then a fresh actor forward and actor step
   through the updated Q, default Adam, per-parameter Python soft-update loop);
@@ -209,7 +209,7 @@ def main() -> None:
             batch["next", "terminated"].squeeze(1).float(),
         )
         for kind in ("multipass", "singlepass"):
-            variants = {"fast": {}, "autograd": {"fast": False}}
+            variants = {"fast": {}, "autograd": {"hand_differentiated": False}}
             if args.compile and kind == "multipass":
                 variants["compiled"] = {"compile_step": True}
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
@@ -248,7 +248,7 @@ def main() -> None:
     lines = [
         "Batch 128, one thread; ms per gradient step (Q + actor-parameter net + soft updates), "
         "median of interleaved repeats; speed-up = original-style / ours (fused). "
-        "`autograd` is the same updater with `fast=False` (the path before the fused update).",
+        "`autograd` is the same updater with `hand_differentiated=False` (the path before the fused update).",
         "",
         "| task | Q-net | ours, fused (ms) | ours, autograd (ms) | original-style (ms) "
         "| speed-up vs original | fused vs autograd | goal |",

@@ -201,7 +201,7 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
                 tau=0.1,
                 actor_max_grad_norm=kw.get("clip", 1.0),
                 qvalue_max_grad_norm=kw.get("clip", 1.0),
-                fast=fast,
+                hand_differentiated=fast,
             )
         )
     return out[0], out[1]
@@ -224,7 +224,7 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
 )
 def test_fused_step_equals_autograd_step(kind, slots, kw):
     fast, ref = _updater_pair(kind, slots, **kw)
-    assert fast.is_fast and not ref.is_fast
+    assert fast.hand_differentiated and not ref.hand_differentiated
     for i in range(15):
         b = _batch(32, 5, len(slots), seed=i % 4)
         mf, mr = fast.step(b), ref.step(b)
@@ -273,7 +273,7 @@ def test_fused_step_updates_the_policy_weights_in_place():
     up = PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=1e-2)
     before = weight.detach().clone()
     up.step(_batch(16, 5, 3))
-    assert up.is_fast
+    assert up.hand_differentiated
     assert agent.actor.module.out.weight is weight  # same Parameter, new values
     assert not torch.equal(weight.detach(), before)
     assert torch.equal(up.loss.actor_network_params.get(("module", "out", "weight")), weight)
@@ -305,7 +305,9 @@ def test_loss_in_keys_are_all_a_batch_needs(fast: bool) -> None:
     for _ in range(2):
         torch.manual_seed(0)
         agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
-        ups.append(PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=1e-2, fast=fast))
+        ups.append(
+            PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=1e-2, hand_differentiated=fast)
+        )
     for i in range(3):
         b = _batch(16, 5, 3, seed=i)
         ma = ups[0].step(b)
@@ -354,7 +356,7 @@ def test_custom_networks_use_the_autograd_path():
     mine = MyActor(agent.actor.module.hidden[0].in_features, 2, (16, 8))
     actor = type(agent.actor)(mine, in_keys=agent.actor.in_keys, out_keys=agent.actor.out_keys)
     up = PDQNUpdater(PDQNLoss(actor, agent.qnet))
-    assert not up.is_fast
+    assert not up.hand_differentiated
     assert set(up.step(_batch(16, 5, 3)).keys()) >= {"loss_qvalue", "grad_norm_actor"}
 
 
@@ -412,8 +414,8 @@ def test_a_loss_that_overrides_forward_never_takes_the_fused_path() -> None:
             return super().forward(tensordict)
 
     actor, qnet = make_actor(6), make_qnet(6, ((0,), (1,)))
-    assert PDQNUpdater(PDQNLoss(actor, qnet)).is_fast
-    assert not PDQNUpdater(Custom(make_actor(6), make_qnet(6, ((0,), (1,))))).is_fast
+    assert PDQNUpdater(PDQNLoss(actor, qnet)).hand_differentiated
+    assert not PDQNUpdater(Custom(make_actor(6), make_qnet(6, ((0,), (1,))))).hand_differentiated
 
 
 def test_failure_value_bootstraps_failed_terminals_only() -> None:
@@ -436,10 +438,12 @@ def test_failure_value_bootstraps_failed_terminals_only() -> None:
     b["next", "reward"], b["next", "terminated"] = reward[:, None], terminated[:, None]
     fused, slow = (
         PDQNUpdater(failing),
-        PDQNUpdater(_loss(gamma=gamma, clamp_target=False, failure_value=-10.0), fast=False),
+        PDQNUpdater(
+            _loss(gamma=gamma, clamp_target=False, failure_value=-10.0), hand_differentiated=False
+        ),
     )
     slow.loss.load_state_dict(failing.state_dict())
-    assert fused.is_fast and not slow.is_fast
+    assert fused.hand_differentiated and not slow.hand_differentiated
     a, c = fused.step(b.clone()), slow.step(b.clone())
     torch.testing.assert_close(a["target_value"], c["target_value"])
     torch.testing.assert_close(a["loss_qvalue"], c["loss_qvalue"], rtol=1e-4, atol=1e-5)
@@ -498,7 +502,7 @@ def test_bfloat16_step_follows_the_float32_step_to_bfloat16_rounding(
     Adam turns the rounding of near-zero gradient entries into full-size steps, so trajectories
     part, as they do between compiled and eager float32 runs."""
     low, ref = _bf16_pair(kind, slots, monkeypatch)
-    assert low.is_fast and low._fused.matmul_precision == "bfloat16"
+    assert low.hand_differentiated and low._fused.matmul_precision == "bfloat16"
     b = _batch(32, 5, len(slots), seed=seed)
     ml, mr = low.step(b), ref.step(b)
     for key in sorted(mr.keys()):
@@ -562,7 +566,7 @@ def test_matmul_precision_is_checked():
     with pytest.raises(ValueError, match=r"matmul_precision must be one of .*'float16'"):
         PDQNUpdater(loss, matmul_precision="float16")
     with pytest.raises(ValueError, match="needs the fused update"):
-        PDQNUpdater(_loss(), fast=False, matmul_precision="bfloat16")
+        PDQNUpdater(_loss(), hand_differentiated=False, matmul_precision="bfloat16")
 
 
 @pytest.mark.slow

@@ -278,6 +278,37 @@ class PDQNLoss(LossModule):
         return TensorDict(out, batch_size=[])
 
 
+class ForeachSoftUpdate(SoftUpdate):
+    """torchrl's ``SoftUpdate`` of a loss's targets (target <- target + τ·(source - target)),
+    stepped with one foreach lerp over tensor lists gathered once.
+
+    It stays a ``SoftUpdate``, registered with the loss as torchrl expects of a loss with target
+    parameters; only :meth:`step` differs: ``SoftUpdate.step`` rebuilds detached TensorDicts of
+    both networks on every call, which costs more than the rest of a direct-task update.
+    """
+
+    def __init__(self, loss: LossModule, *, tau: float) -> None:
+        super().__init__(loss, tau=tau)
+        self.tau = float(tau)
+        self._foreach_sources: list[Tensor] = []
+        self._foreach_targets: list[Tensor] = []
+        for name in ("actor_network", "qvalue_network"):
+            src = getattr(loss, f"{name}_params")
+            tgt = getattr(loss, f"target_{name}_params")
+            for key, p in src.items(True, True):
+                if p.requires_grad:
+                    self._foreach_sources.append(p)
+                    self._foreach_targets.append(tgt.get(key))
+
+    @torch.no_grad()
+    def step(self) -> None:
+        torch._foreach_lerp_(
+            [t.data for t in self._foreach_targets],
+            [p.data for p in self._foreach_sources],
+            self.tau,
+        )
+
+
 class PDQNUpdater:
     """One gradient step of a sampled batch: both losses, two optimisers, soft target updates.
 
@@ -291,15 +322,15 @@ class PDQNUpdater:
         actor_lr, qvalue_lr: learning rates (direct 1e-3 / 1e-2; relay 1e-5 / 1e-3).
         actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds, ``None`` disables.
         tau: soft-update rate of both targets.
-        fused: fused Adam kernels (fewer ops per step; falls back to foreach if unsupported).
-        fast: for the built-in networks (:class:`~hermpdqn.modules.ActorParamNet` with
+        fused_adam: Adam's fused kernels (fewer ops per step) instead of its foreach ones.
+        hand_differentiated: for the built-in networks (:class:`~hermpdqn.modules.ActorParamNet` with
             :class:`~hermpdqn.modules.MultiPassQNet` / :class:`~hermpdqn.modules.SinglePassQNet`),
             run the hand-differentiated fused update of :mod:`hermpdqn.objectives._fused`: the
             same losses, gradients, clipping, Adam and soft updates as the autograd path (to float
             rounding), in a fraction of the ops. Any other network uses the autograd path. It
             moves the weights into flat buffers (in place: modules, ``state_dict`` and the
             policy keep seeing the same tensors) and leaves ``.grad`` unset.
-        compile_step: ``torch.compile`` the whole fused update step (fast path only; losses,
+        compile_step: ``torch.compile`` the whole fused update step (hand-differentiated path only; losses,
             gradients, clipping, Adam and soft updates as one graph; same results to float
             rounding; falls back to the eager step if compilation fails). Costs a first step
             of 10-60 s here and a recompile per new batch size; off by default here, on in the
@@ -308,7 +339,7 @@ class PDQNUpdater:
             online weights at this rate (:attr:`average`; read by evaluation only).
         matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
             matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
-            fast path only, a ValueError otherwise).
+            hand-differentiated path only, a ValueError otherwise).
         steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
             gradient steps per call of one compiled graph (default 1: one step per call).
     """
@@ -322,8 +353,8 @@ class PDQNUpdater:
         actor_max_grad_norm: float | None = 1.0,
         qvalue_max_grad_norm: float | None = 1.0,
         tau: float = 0.001,
-        fused: bool = True,
-        fast: bool = True,
+        fused_adam: bool = True,
+        hand_differentiated: bool = True,
         compile_step: bool = False,
         average_tau: float | None = None,
         matmul_precision: str = "float32",
@@ -334,35 +365,21 @@ class PDQNUpdater:
         check_matmul_precision(matmul_precision)
         check_steps_per_call(steps_per_call)
         self.loss = loss
-        self.soft_update = SoftUpdate(loss, tau=tau)
         self.actor_params = [
             p for p in loss.actor_network_params.values(True, True) if p.requires_grad
         ]
         self.qvalue_params = [
             p for p in loss.qvalue_network_params.values(True, True) if p.requires_grad
         ]
-        kw: dict[str, bool] = {"fused": True} if fused else {"foreach": True}
+        kw: dict[str, bool] = {"fused": True} if fused_adam else {"foreach": True}
         self.actor_optim = torch.optim.Adam(self.actor_params, lr=actor_lr, **kw)
         self.qvalue_optim = torch.optim.Adam(self.qvalue_params, lr=qvalue_lr, **kw)
         self.actor_max_grad_norm = actor_max_grad_norm
         self.qvalue_max_grad_norm = qvalue_max_grad_norm
-        # The soft update is SoftUpdate's rule (target <- target + τ·(source - target)), applied
-        # with one foreach lerp over cached tensor lists: SoftUpdate.step() rebuilds detached
-        # TensorDicts of both networks every call, which measured here cost more than the whole
-        # rest of a direct-task update. ``self.soft_update`` stays available (and registered
-        # with the loss) for code that calls it.
-        self._tau = float(tau)
-        self._targets: list[Tensor] = []
-        self._sources: list[Tensor] = []
-        for name in ("actor_network", "qvalue_network"):
-            src = getattr(loss, f"{name}_params")
-            tgt = getattr(loss, f"target_{name}_params")
-            for key, p in src.items(True, True):
-                if p.requires_grad:
-                    self._sources.append(p)
-                    self._targets.append(tgt.get(key))
+        # The autograd path's soft update (the fused step does its own, in its graph).
+        self.soft_update = ForeachSoftUpdate(loss, tau=tau)
         self._fused: FusedPDQNStep | None = None
-        if fast and self.fused_supported(loss):
+        if hand_differentiated and self.fused_supported(loss):
             self._fused = FusedPDQNStep(
                 loss,
                 self.actor_optim,
@@ -378,7 +395,7 @@ class PDQNUpdater:
             # The autograd path would need autocast, which lowers every product (the small ones
             # are slower in bfloat16 on CPU) and more than the products: not offered.
             raise ValueError(
-                f"matmul_precision={matmul_precision!r} needs the fused update (fast=True, the "
+                f"matmul_precision={matmul_precision!r} needs the fused update (hand_differentiated=True, the "
                 "built-in networks, PDQNLoss's own forward); this updater runs the autograd path"
             )
         self._compiled = bool(compile_step and self._fused is not None)
@@ -401,7 +418,7 @@ class PDQNUpdater:
         )
 
     @property
-    def is_fast(self) -> bool:
+    def hand_differentiated(self) -> bool:
         """Whether :meth:`step` runs the fused, hand-differentiated update."""
         return self._fused is not None
 
@@ -471,8 +488,5 @@ class PDQNUpdater:
             )
         self.qvalue_optim.step()
         self.actor_optim.step()
-        with torch.no_grad():
-            torch._foreach_lerp_(
-                [t.data for t in self._targets], [p.data for p in self._sources], self._tau
-            )
+        self.soft_update.step()
         return TensorDict(metrics, batch_size=[])
