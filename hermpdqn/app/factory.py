@@ -132,15 +132,15 @@ def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
         auto_register_policy_transforms=False,
         trust_policy=True,
         # Policy, env and storage on the env's device: with any of them left unset the collector
-        # re-casts the whole step TensorDict (.to) every step, a no-op costing ~10 % of a step.
+        # re-casts the whole step TensorDict (.to) every step, a no-op that costs time.
         env_device=env.device,
         policy_device=env.device,
         storing_device=env.device,
         # The replay buffer copies what it keeps (extend_trajectories stages copies), so the
-        # collector may hand out the same TensorDict each time instead of cloning it (~13 %).
+        # collector may hand out the same TensorDict each time instead of cloning it.
         return_same_td=True,
         # The buffer finds episode boundaries per env from the done flags (EpisodeStaging), so
-        # the collector's ("collector", "traj_ids") bookkeeping is not needed (~7 % of a step).
+        # the collector's ("collector", "traj_ids") bookkeeping is not needed.
         track_traj_ids=False,
     )
 

@@ -614,7 +614,7 @@ def _run_training(
                 "matmul_precision": trainer.agent.updater.matmul_precision,
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):
-                # ~5 s with a warm inductor cache, tens of seconds cold.
+                # short with a warm inductor cache, much longer cold.
                 "wall_compile_s": _rounded(getattr(trainer.agent.updater, "compile_seconds", None)),
                 # Resident memory of this process when the run started (in a sweep's worker,
                 # what earlier jobs left) and at its peak (the process's whole life).

@@ -117,8 +117,8 @@ def _split_rows(data: TensorDictBase, size: int) -> tuple[TensorDictBase, ...]:
     """``data`` [n * size] cut into n TensorDicts [size] of views, one ``split`` per leaf.
 
     Deliberately not ``data.reshape(n, size).unbind(0)`` or ``data.split(size)``: those build
-    the n TensorDicts through TensorDict's generic per-leaf machinery, which measured slower
-    than drawing the rows themselves (130 vs 110 µs per minibatch of 128, relay keys).
+    the n TensorDicts through TensorDict's generic per-leaf machinery, which is slower than
+    drawing the rows themselves.
     """
     keys = _leaf_keys(data)
     pieces = [data.get(k).split(size) for k in keys]
@@ -477,8 +477,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
 
         Equivalent to torchrl's round-robin ``extend`` of all ``total`` rows in capacity-sized
         pieces (the skipped rows would be overwritten by the kept ones); returns the slots of the
-        kept rows. Why not ``self.extend``: its TensorDict setitem costs ~0.5 ms per call (leaf
-        checks in Python), more than all the rest of a write. Once torchrl has created the lazy
+        kept rows. Why not ``self.extend``: its TensorDict setitem checks every leaf in Python on
+        every call, which costs more than all the rest of a write. Once torchrl has created the lazy
         storage, each stored leaf gets one ``index_select`` straight into its storage slice here,
         and the writer's and the storage's counters advance exactly as in torchrl's ``extend``
         (the reference test compares storage, cursor, write count and length after both).
@@ -571,8 +571,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         """``storage[index]`` as one ``index_select`` per leaf (see :meth:`_can_gather_rows`).
 
         Deliberately not torchrl's ``storage.get``: TensorDict's nested advanced indexing costs
-        ~2.7x more per sample here (measured 492 vs 179 µs for the 26 relay-task leaves, batch
-        128), and sampling runs once per gradient step. Only for the in-RAM LazyTensorStorage
+        several times more per sample (benchmarks/replay_throughput.py), and sampling runs once
+        per gradient step. Only for the in-RAM LazyTensorStorage
         (memory-mapped leaves go through torchrl); tested equal to ``storage[index]``.
         """
         root = self._storage._storage
@@ -605,8 +605,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         if self.relabeller.active:
             index = info["index"]
             sampler = self._sampler
-            # index_select rather than t[index]: advanced indexing measured 1.5-5x slower here
-            # (2.1 vs 1.1 µs for 128 int32 rows, 22.7 vs 4.8 µs for 1280 goal rows).
+            # index_select rather than t[index]: advanced indexing is slower for these small
+            # row gathers.
             offset, mask = self.relabeller.goal_offsets(
                 sampler.lo.index_select(0, index), sampler.hi.index_select(0, index), self._rng
             )
@@ -626,8 +626,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         ``num_batches * batch_size`` rows at once (uniform indices with replacement, each row
         relabelled independently) and cutting them into ``num_batches`` minibatches has exactly
         the distribution of ``num_batches`` calls of :meth:`sample`, for one call's overhead.
-        This is why it exists: ``sample`` costs ~0.2-0.4 ms per call here, most of it per-op
-        overhead of the ~30 row gathers and the relabelling, not the rows themselves. The random
+        This is why it exists: most of what a ``sample`` call costs is the per-op overhead of its
+        ~30 row gathers and the relabelling, not the rows themselves. The random
         streams differ from ``num_batches`` separate calls, so runs are not bit-identical to
         runs that sample one minibatch at a time.
 

@@ -81,10 +81,9 @@ are the stage-1 ``"desired_goal"``; the observation holds no supply position). U
 80 % of the stage-1 samples teach that flying through the goal with MOVE or TURN is worth 0
 (terminal), while the real goal's chain (3) values the catch at ``γ·V_stage2 < 0``: near the
 supply a greedy agent then prefers TURN over CATCH and circles the supply until time runs out.
-Measured on the relay task (HER-MPDQN, seed 0, 30 000 episodes, "reach"): greedy success peaked
-at 0.89 around episode 7 000 and fell to 0.2-0.6; 67 % of the final policy's greedy episodes
-timed out circling within ~0.1 of the supply, with 1.4 % of their actions a CATCH. Under
-"catch" hindsight and real goals agree on what reaching the stage-1 goal means: CATCH there.
+That is what the relay task's runs under "reach" do (docs/goal_switching_subgoals.md has the
+measurement). Under "catch" hindsight and real goals agree on what reaching the stage-1 goal
+means: CATCH there.
 
 Known approximation: a hindsight stage-1 success is terminal (value 0) while the real catch
 bootstraps into the stage-2 value; both rank CATCH at the goal above flying on. Under the
@@ -133,7 +132,7 @@ def _put(td: TensorDictBase, key: str, value: torch.Tensor) -> None:
 
     Deliberately private tensordict API (``_set_str(validated=True)``): every value written here
     is [B, ...] by construction (from the batch's own entries), and the ~8 validated sets per
-    sample cost about a third of the relabelling (measured with cProfile on the relay keys).
+    sample are a large part of the relabelling's cost (cProfile on the relay keys).
     """
     if type(td) is TensorDict:
         td._set_str(key, value, inplace=False, validated=True)

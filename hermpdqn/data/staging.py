@@ -15,8 +15,8 @@ no data movement in the ring: its rows are gathered straight into the storage, a
 ``start`` moves past it. ``L`` doubles when the oldest unfinished step would be overwritten.
 
 Why not a TensorDict here: TensorDict indexing and setitem loop over the leaves in Python with
-checks on every call (``td[i]`` ~0.4 ms, a 60-row setitem ~0.5 ms on this machine); flat
-lists of tensors in a fixed key order cost one C++ dispatch per call for the write.
+checks on every call; flat lists of tensors in a fixed key order cost one C++ dispatch per
+call for the write.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ class LeafReader:
     """Reads the tensors at fixed leaf keys out of each batch, in :attr:`keys` order.
 
     :attr:`keys` is the given keys grouped by parent. For a plain ``TensorDict`` this walks its
-    private ``_tensordict`` dicts with one ``itemgetter`` per parent: nested ``get`` costs ~2 µs
-    per key, this ~0.1 µs, and it runs once per collector batch. Anything else (another
+    private ``_tensordict`` dicts with one ``itemgetter`` per parent, far cheaper per key than
+    a nested ``get``, and it runs once per collector batch. Anything else (another
     TensorDict type, or a missing key) goes through the public ``get``; a missing key is named.
     """
 

@@ -96,7 +96,7 @@ def uav_kinematics(
     """
     # In-place ops on fresh temporaries: the step is bound by memory traffic, not arithmetic.
     new_heading = heading + turn
-    # θ mod 2π as θ − 2π·floor(θ / 2π), 3x faster here than torch.remainder. A true division
+    # θ mod 2π as θ − 2π·floor(θ / 2π), fewer kernel passes than torch.remainder. A true division
     # (not a multiply by 1/2π, which can round θ just below 2π up to a quotient of 1) keeps the
     # result in [0, 2π].
     new_heading.sub_(torch.floor(new_heading / TWO_PI).mul_(TWO_PI))
@@ -115,12 +115,12 @@ _FALSE_AFTER_RESET = frozenset({"done", "terminated", "truncated", "success"})
 
 
 def as_float(mask: torch.Tensor) -> torch.Tensor:
-    """A bool tensor as float32 0/1, through a uint8 view (``bool.to(float)`` is ~8x slower on CPU)."""
+    """A bool tensor as float32 0/1, through a uint8 view (``bool.to(float)`` is a slower kernel on CPU)."""
     return mask.view(torch.uint8).to(torch.float32)
 
 
 def any_true(mask: torch.Tensor) -> bool:
-    """``bool(mask.any())`` through a uint8 view (the bool ``any`` kernel is ~8x slower on CPU)."""
+    """``bool(mask.any())`` through a uint8 view (the bool ``any`` kernel is slower on CPU)."""
     return bool(mask.view(torch.uint8).max())
 
 
@@ -140,7 +140,7 @@ def _index_copy_rows(old: torch.Tensor, index: torch.Tensor, rows: torch.Tensor)
     """``old`` with rows ``index`` replaced by ``rows``, out of place, keeping ``old``'s layout.
 
     For the transposed ``[N, k]`` outputs of :func:`_columns` the copy is done on the
-    contiguous ``[k, N]`` block: ``index_copy`` along a strided dim is ~10x slower.
+    contiguous ``[k, N]`` block: ``index_copy`` along a strided dim is much slower.
     """
     if old.dim() == 2 and not old.is_contiguous() and old.t().is_contiguous():
         return old.t().index_copy(1, index, rows.t()).t()

@@ -103,9 +103,9 @@ class FusedPDQNStep:
             networks' forward and backward passes, online and target, take bfloat16 inputs and
             give bfloat16-rounded results (accumulated in float32), about 3 significant digits
             instead of 7. Weights, gradients, the losses, Adam and the soft updates stay float32.
-            Faster on CPUs with bfloat16 matrix units (AMX) or AVX-512 bfloat16 instructions
-            (AMD EPYC: a relay step 0.75x); it changes the numerics, so runs
-            are not comparable bit for bit with float32 ones.
+            Faster on CPUs with bfloat16 matrix units (AMX) or AVX-512 bfloat16 instructions,
+            several times slower on others (benchmarks/RESULTS.md, update_variants); it changes
+            the numerics, so runs are not comparable bit for bit with float32 ones.
     """
 
     def __init__(
@@ -265,11 +265,9 @@ class FusedPDQNStep:
 
         Where the layer has few inputs (the first layers: 14-17 features for 128-256 units) the
         float32 product is taken as ``(aᵀ·dz)ᵀ``: the same sums, but MKL's one-thread sgemm
-        computes a wide, short result faster than a tall, narrow one (AMD EPYC, two runs of
-        benchmarks/update_variants.py, section ``update_variants_amd-epyc``: [256 x 15] from
-        B = 128 rows 46.6-51.4 µs as ``dzᵀ·a``, 24.7-32.9 µs as ``(aᵀ·dz)ᵀ``; [128 x 14]
-        19.4-23.3 vs 12.9-18.8 µs; [256 x 17] about even). Inside the compiled graph the
-        transposed copy into ``out`` is one small fused loop.
+        computes a wide, short result faster than a tall, narrow one (benchmarks/RESULTS.md,
+        section ``update_variants_amd-epyc``, from benchmarks/update_variants.py). Inside the
+        compiled graph the transposed copy into ``out`` is one small fused loop.
         """
         if not self._low_precision(dz.t(), a) and 4 * a.shape[1] <= dz.shape[1]:
             return out.copy_(torch.mm(a.t(), dz).t())
@@ -280,8 +278,8 @@ class FusedPDQNStep:
         whose parameter columns ``W_p`` [H, P] are a narrow, strided slice of its weight.
 
         The product runs with ``W_p`` copied column-major (``P·H`` numbers): MKL's sgemm takes
-        a [256, 256] @ [256, 2] product in 21-35 µs so, in 81-95 µs with the row-major slice (AMD
-        EPYC, one thread; section ``update_variants_amd-epyc``).
+        such a narrow product several times faster than with the row-major slice
+        (benchmarks/RESULTS.md, section ``update_variants_amd-epyc``).
         """
         if self._low_precision(dz, w_params):
             return self._mm(dz, w_params)
@@ -514,10 +512,9 @@ class FusedPDQNStep:
         kwargs.setdefault("fullgraph", True)
         if self.flat.device.type == "cpu" and "mode" not in kwargs and "backend" not in kwargs:
             # Inductor's C++ wrapper calls the graph's ~100 small kernels from C++ instead of
-            # Python: 6-11 % faster per step here (relay 3.47-3.57 vs 3.80-3.91 ms, direct 1.32
-            # vs 1.41 ms, 2-core CPU under load), and a cached graph loads in ~1 s instead of
-            # ~6 s. Its first, uncached compile is slower (35-55 s vs 13-50 s). Inductor's
-            # option only: another backend (e.g. the tests' counting one) gets none.
+            # Python: less overhead per step, and a cached graph loads faster; its first,
+            # uncached compile is slower. Inductor's option only: another backend (e.g. the
+            # tests' counting one) gets none.
             kwargs.setdefault("options", {"cpp_wrapper": True})
         self._graphs_run = set()
         groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])

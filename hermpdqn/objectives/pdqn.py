@@ -332,9 +332,10 @@ class PDQNUpdater:
             policy keep seeing the same tensors) and leaves ``.grad`` unset.
         compile_step: ``torch.compile`` the whole fused update step (hand-differentiated path only; losses,
             gradients, clipping, Adam and soft updates as one graph; same results to float
-            rounding; falls back to the eager step if compilation fails). Costs a first step
-            of 10-60 s here and a recompile per new batch size; off by default here, on in the
-            training app for long runs (``optim.compile_update``; see benchmarks/RESULTS.md).
+            rounding; falls back to the eager step if compilation fails). Costs a long first step
+            (the compilation) and a recompile per new batch size; off by default here, on in
+            the training app for long runs (``optim.compile_update``; benchmarks/RESULTS.md,
+            run_speed).
         average_tau: also keep a :class:`~hermpdqn.objectives.averaging.PolyakAverage` of the
             online weights at this rate (:attr:`average`; read by evaluation only).
         matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
