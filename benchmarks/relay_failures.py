@@ -1,19 +1,26 @@
-"""How the trained relay agents fail: before or after the catch, and where the supply was.
+"""How trained agents fail, on both tasks: how episodes end, where the goal lay, what the
+networks expected, and how the training went.
 
-For each finished HER-MPDQN relay run (default: the 8-env runs of the paper's seeds), the final
+For each finished HER-MPDQN run (default: the 8-env relay runs of the paper's seeds; ``--runs``:
+any run folders or sweep folders, direct or relay), the final
 evaluation is replayed exactly (same networks, same evaluation seed, same rounds of
 ``eval.num_envs`` episodes, first episode of each environment; its success rate is checked
 against the run's ``eval.json``), and every episode is classified by how it ended (success,
-left the arena, time-out) and whether the UAV was carrying the supply then. For each class it
-reports the mean distance of the supply from the arena's centre in the max-norm (the arena is
-[-1, 1]^2 and supplies are drawn from [-0.9, 0.9]^2, so 0.9 is the edge of where they can be).
+left the arena, time-out) and, on the relay task, whether the UAV was carrying the supply then.
+For each class it reports the mean distance from the arena's centre, in the max-norm, of the
+first goal (the relay task's supply, the direct task's target; the arena is [-1, 1]^2 and they
+are drawn from [-0.9, 0.9]^2), and the value diagnostic: the acting networks' greedy value at the
+episode's first step, max_k Q(s0, k, x_k(s0)) (PDQNLoss.action_values), beside the episode's
+discounted return. Per run it adds the gradient norms and TD error of the last tenth of training
+(metrics.jsonl) and, with ``--runs``, a figure of every run's periodic evaluations.
 
 Why: with the paper text's dynamics leaving the arena ends an episode, and the relay agents'
 failures (5-10 % of the evaluation episodes) are what keeps them from 0.95; with the original
 code's dynamics (no boundary) the same agent reaches 0.978.
 
 Run: ``python benchmarks/relay_failures.py [--runs-dir benchmarks/runs] [--label hermpdqn]
-[--num-envs 8]``; writes its RESULTS.md section (``relay_failures``). About 10 s per run.
+[--num-envs 8]`` (section ``relay_failures``), or ``python benchmarks/relay_failures.py --runs
+SWEEP_DIR --section-tag NAME`` (section ``seed_failures_<task>_<NAME>``).
 """
 
 from __future__ import annotations
@@ -44,15 +51,18 @@ OUTCOMES = ("success", "left the arena", "time-out")
 
 @torch.no_grad()
 def classify_run(run_dir: Path) -> dict[str, Any]:
-    """Replay ``run_dir``'s final evaluation; per episode: outcome, carrying at the end, supply."""
+    """Replay ``run_dir``'s final evaluation; per episode: outcome, carrying at the end, the first
+    goal's distance from the centre, the greedy value at the first step and the return."""
     state = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     cfg = validate(OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"]))
     agent = Agent.from_config(cfg, factory.make_env(cfg, num_envs=1, training=True))
     agent.load_state_dict(state["agent"])
     networks = cfg.eval.networks
     policy = agent.greedy_policy(networks)
+    relay = cfg.env.name == "relay"
+    goal_key = keys.STATE_SUPPLY if relay else keys.STATE_TARGET
     episodes = cfg.eval_episodes
-    outcome, carrying, supply_edge = [], [], []
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in PER_EPISODE}
     for r in evaluation_rollouts(  # the final evaluation's own rounds, replayed
         policy,
         lambda n: factory.make_env(cfg, num_envs=n, training=False),
@@ -66,30 +76,73 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
         rows = torch.arange(done.shape[0])
         won = (r["next", keys.SUCCESS].squeeze(-1) & before).any(-1)
         term = r["next", keys.TERMINATED].squeeze(-1)[rows, last] & done[rows, last]
-        outcome.append(torch.where(won, 0, torch.where(term, 1, 2)))
-        carrying.append(r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last])
-        supply_edge.append(r[keys.STATE_SUPPLY][:, 0].abs().amax(-1))
-    outcome_t = torch.cat(outcome)[:episodes]
-    carrying_t = torch.cat(carrying)[:episodes]
-    edge_t = torch.cat(supply_edge)[:episodes]
+        parts["outcome"].append(torch.where(won, 0, torch.where(term, 1, 2)))
+        parts["carrying"].append(
+            r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last]
+            if relay
+            else torch.zeros_like(won)
+        )
+        parts["goal_edge"].append(r[goal_key][:, 0].abs().amax(-1))
+        discount = cfg.loss.gamma ** torch.arange(done.shape[1], dtype=torch.float64)
+        reward = r["next", keys.REWARD].squeeze(-1).double() * before
+        ret = (reward * discount).sum(-1)
+        if cfg.loss.absorbing_failure:  # as training values it: a failure is worth -1/(1-γ) after
+            failed = ~won & term
+            steps = before.sum(-1).double()
+            ret = ret + torch.where(failed, cfg.loss.gamma**steps * (-1 / (1 - cfg.loss.gamma)), 0)
+        parts["return"].append(ret)
+        if networks == "average":  # no loss networks to read: the average is kept apart
+            parts["value"].append(torch.full((done.shape[0],), float("nan")))
+        else:
+            q0 = agent.loss.action_values(r[:, 0], target=networks == "target")
+            parts["value"].append(q0.amax(-1).double())
+    out: dict[str, Any] = {k: torch.cat(v)[:episodes] for k, v in parts.items()}
     stored = json.loads((run_dir / "eval.json").read_text())
     score = stored["by_networks"][networks]["success_rate"] if "by_networks" in stored else None
-    success = float((outcome_t == 0).double().mean())
+    success = float((out["outcome"] == 0).double().mean())
     if score is not None and abs(success - score) > 1e-9:
         raise RuntimeError(f"{run_dir.name}: replayed success {success} != eval.json {score}")
-    return {"outcome": outcome_t, "carrying": carrying_t, "supply_edge": edge_t, "success": success}
+    out.update(
+        success=success, task=cfg.env.name, seed=cfg.seed, training=training_summary(run_dir)
+    )
+    out["supply_edge"] = out["goal_edge"]  # the relay task's first goal: its supply
+    return out
+
+
+PER_EPISODE = ("outcome", "carrying", "goal_edge", "value", "return")
+
+
+def training_summary(run_dir: Path) -> dict[str, Any]:
+    """From metrics.jsonl: the periodic evaluations (episode, success) and the mean gradient
+    norms and TD error over the last tenth of the training records."""
+    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in recs if "losses/td_error" in r]
+    tail = train[-max(1, len(train) // 10) :]
+
+    def mean(key: str) -> float:
+        values = [r[key] for r in tail if key in r]
+        return sum(values) / len(values) if values else float("nan")
+
+    return {
+        "evals": [(r["episode"], r["eval/success_rate"]) for r in recs if "eval/success_rate" in r],
+        "grad_norm_qvalue": mean("losses/grad_norm_qvalue"),
+        "grad_norm_actor": mean("losses/grad_norm_actor"),
+        "td_error": mean("losses/td_error"),
+    }
 
 
 def table(results: dict[str, dict[str, Any]]) -> list[str]:
-    """One row per (outcome, carrying) class over all runs' episodes, plus per-run failure rates."""
-    outcome = torch.cat([r["outcome"] for r in results.values()])
-    carrying = torch.cat([r["carrying"] for r in results.values()])
-    edge = torch.cat([r["supply_edge"] for r in results.values()])
+    """One row per (outcome, carrying) class over all runs' episodes, plus per-run rows."""
+    cat = {k: torch.cat([r[k] for r in results.values()]) for k in PER_EPISODE}
+    outcome, carrying, edge = cat["outcome"], cat["carrying"], cat["goal_edge"]
+    relay = any(r["task"] == "relay" for r in results.values())
+    goal = "supply" if relay else "target"
     n = outcome.numel()
     lines = [
-        "| how the episode ended | carrying the supply then | episodes | share | supply's "
-        "distance from the centre (max-norm), mean | share with the supply beyond 0.8 |",
-        "|---|---|---|---|---|---|",
+        f"| how the episode ended | carrying the supply then | episodes | share | {goal}'s "
+        f"distance from the centre (max-norm), mean | share with the {goal} beyond 0.8 | greedy "
+        "value at the first step, mean | discounted return, mean |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for k, name in enumerate(OUTCOMES):
         for carry in (False, True):
@@ -98,14 +151,16 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
             if m == 0:
                 continue
             lines.append(
-                f"| {name} | {'yes' if carry else 'no'} | {m} | {m / n:.1%} | "
-                f"{float(edge[sel].mean()):.3f} | {float((edge[sel] > 0.8).double().mean()):.1%} |"
+                f"| {name} | {('yes' if carry else 'no') if relay else '—'} | {m} | {m / n:.1%} "
+                f"| {float(edge[sel].mean()):.3f} | {float((edge[sel] > 0.8).double().mean()):.1%} "
+                f"| {float(cat['value'][sel].mean()):.2f} | {float(cat['return'][sel].mean()):.2f} |"
             )
     lines.append(
         f"| all episodes | | {n} | 100 % | {float(edge.mean()):.3f} | "
-        f"{float((edge > 0.8).double().mean()):.1%} |"
+        f"{float((edge > 0.8).double().mean()):.1%} | {float(cat['value'].mean()):.2f} "
+        f"| {float(cat['return'].mean()):.2f} |"
     )
-    lines += ["", "| supply's distance from the centre (max-norm) | episodes | success rate |"]
+    lines += ["", f"| {goal}'s distance from the centre (max-norm) | episodes | success rate |"]
     lines.append("|---|---|---|")
     for name, sel in (("at most 0.8", edge <= 0.8), ("beyond 0.8 (up to 0.9)", edge > 0.8)):
         m = int(sel.sum())
@@ -113,16 +168,58 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         lines.append(f"| {name} | {m} | {rate:.3f} |")
     lines += [
         "",
-        "| run | success | left the arena before the catch | left after | time-out |",
-        "|---|---|---|---|---|",
+        "| run | success | left the arena before the catch | left after | time-out | value − "
+        "return, mean | grad norm Q / actor (last tenth) | TD error (last tenth) | best "
+        "periodic eval (episode) |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
-    for name, r in results.items():
-        o, c = r["outcome"], r["carrying"]
+    for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
+        o, c, t = r["outcome"], r["carrying"], r["training"]
+        bias = float((r["value"] - r["return"]).mean())
+        best = max(t["evals"], key=lambda e: e[1]) if t["evals"] else (None, float("nan"))
         lines.append(
             f"| {name} | {r['success']:.3f} | {float(((o == 1) & ~c).double().mean()):.3f} | "
-            f"{float(((o == 1) & c).double().mean()):.3f} | {float((o == 2).double().mean()):.3f} |"
+            f"{float(((o == 1) & c).double().mean()):.3f} | {float((o == 2).double().mean()):.3f} "
+            f"| {bias:+.2f} | {t['grad_norm_qvalue']:.2f} / {t['grad_norm_actor']:.3f} "
+            f"| {t['td_error']:.3f} | {best[1]:.2f} ({best[0]}) |"
         )
     return lines
+
+
+def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
+    """Every run's periodic evaluations against training episodes, the worst run in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    worst = min(results, key=lambda k: results[k]["success"])
+    for name, r in sorted(results.items()):
+        ev = r["training"]["evals"]
+        if not ev:
+            continue
+        xs, ys = zip(*ev, strict=True)
+        ax.plot(xs, ys, color="tab:red" if name == worst else "0.6", lw=1.5 if name == worst else 1,
+                label=f"seed {r['seed']} (final {r['success']:.3f})")  # fmt: skip
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("periodic greedy success rate")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7, loc="lower right")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _run_dirs(paths: list[Path]) -> list[Path]:
+    out = []
+    for p in paths:
+        out += (
+            [p] if (p / "eval.json").is_file() else sorted(d.parent for d in p.glob("*/eval.json"))
+        )
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -132,13 +229,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--env", default="relay")
     parser.add_argument("--num-envs", type=int, default=8)
     parser.add_argument("--seeds", type=int, nargs="+", default=list(PAPER_SEEDS))
+    parser.add_argument("--runs", type=Path, nargs="+", help="run or sweep folders instead")
+    parser.add_argument("--section-tag", default="", help="with --runs: the section's suffix")
     parser.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     register_configs()
+    if args.runs:
+        run_dirs = _run_dirs(args.runs)
+    else:
+        run_dirs = [
+            args.runs_dir / f"{args.label}-{args.env}-seed{seed}-ne{args.num_envs}"
+            for seed in args.seeds
+        ]
     results = {}
-    for seed in args.seeds:
-        run_dir = args.runs_dir / f"{args.label}-{args.env}-seed{seed}-ne{args.num_envs}"
+    for run_dir in run_dirs:
         if not (run_dir / "eval.json").is_file():
             print(f"skipped {run_dir.name}: not finished", flush=True)
             continue
@@ -147,20 +252,38 @@ def main(argv: list[str] | None = None) -> int:
     if not results:
         print("no finished runs", file=sys.stderr)
         return 1
+    tasks = sorted({r["task"] for r in results.values()})
+    what = (
+        f"the {len(results)} finished runs of {', '.join(str(p) for p in args.runs)}"
+        if args.runs
+        else f"`{args.label}` on `{args.env}`, the {len(results)} finished runs with "
+        f"`num_envs={args.num_envs}`"
+    )
     body = [
-        f"`{args.label}` on `{args.env}`, the {len(results)} finished runs with "
-        f"`num_envs={args.num_envs}`: each run's final evaluation replayed exactly (its networks "
-        "of `eval.networks`, the evaluation seed, 1000 episodes; the replayed success rate is "
-        "checked against eval.json), every episode classified by how it ended and whether the "
-        "UAV carried the supply then. Supplies are drawn from [-0.9, 0.9]^2 in the [-1, 1]^2 "
-        "arena.",
+        f"{what}: each run's final evaluation replayed exactly (its networks of `eval.networks`, "
+        "the evaluation seed, 1000 episodes; the replayed success rate is checked against "
+        "eval.json), every episode classified by how it ended and, on the relay task, whether "
+        "the UAV carried the supply then. Goals are drawn from [-0.9, 0.9]^2 in the [-1, 1]^2 "
+        "arena. Value: max_k Q(s0, k, x_k(s0)) of the acting networks; return: the episode's "
+        "discounted sum of rewards, plus, for an episode that left the arena, the value training "
+        "gives that (-1/(1-γ) from there on, `loss.absorbing_failure`); a time-out's return "
+        "stops at the horizon. Both ≤ 0.",
         "",
         *table(results),
     ]
+    if args.runs:
+        name = f"seed_failures_{'_'.join(tasks)}" + (
+            f"_{args.section_tag}" if args.section_tag else ""
+        )
+        fig = plot_curves(results, ROOT / "benchmarks" / "figures" / f"{name}.png")
+        body += ["", f"Periodic evaluations of every run: `{fig.relative_to(ROOT)}`."]
+        section = (name, f"How the runs fail, per seed ({', '.join(tasks)})")
+    else:
+        section = section_name(args.label, args.num_envs)
     text = "\n".join(body)
     print(text)
     if not args.no_write:
-        update_section(*section_name(args.label, args.num_envs), text)
+        update_section(*section, text)
     return 0
 
 

@@ -742,3 +742,25 @@ def test_step_many_keeps_a_subclass_own_step_and_checks_steps_per_call():
     for bad in (0, 2.0, False):
         with pytest.raises(ValueError, match="steps_per_call must be a positive int"):
             PDQNUpdater(_loss(), steps_per_call=bad)
+
+
+def test_action_values_are_what_the_greedy_policy_maximises() -> None:
+    """PDQNLoss.action_values: the greedy policy's discrete action is its argmax, from the online
+    networks; target=True reads the target networks (equal to the online ones at the start)."""
+    from hermpdqn.api import compose_config
+    from hermpdqn.app import factory
+    from hermpdqn.app.agent import Agent
+    from hermpdqn.app.config import validate
+
+    cfg = validate(compose_config(env="relay", algo="hermpdqn", overrides=["logger=none"]))
+    env = factory.make_env(cfg, num_envs=32, training=False)
+    agent = Agent.from_config(cfg, env)
+    td = env.reset()
+    q = agent.loss.action_values(td)
+    assert q.shape == (32, env.num_actions)
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    with set_exploration_type(ExplorationType.DETERMINISTIC):
+        acted = agent.greedy_policy("online")(td.clone())
+    torch.testing.assert_close(acted.get(keys.ACTION_TYPE), q.argmax(-1))
+    torch.testing.assert_close(agent.loss.action_values(td, target=True), q)

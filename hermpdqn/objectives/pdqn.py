@@ -262,6 +262,18 @@ class PDQNLoss(LossModule):
             "td_error": (target - pred.detach()).abs().mean(),
         }
 
+    @torch.no_grad()
+    def action_values(self, tensordict: TensorDictBase, *, target: bool = False) -> Tensor:
+        """Q(s, k, x_k(s)) [*, K] of every discrete action k with the actor's parameters: what
+        the greedy policy maximises (eq. 12), from the online networks or their targets.
+        A value diagnostic: its maximum at an episode's first step estimates the episode's
+        discounted return."""
+        prefix = "target_" if target else ""
+        actor = getattr(self, f"{prefix}actor_network_params")
+        qvalue = getattr(self, f"{prefix}qvalue_network_params")
+        features = self._features(tensordict)
+        return self._qvalues(qvalue, features, self._actor(actor, features))
+
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         """Reads a replay batch [B] (with ``"next"``), returns the losses and diagnostics."""
         k = self.tensor_keys
