@@ -83,6 +83,9 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
             else torch.zeros_like(won)
         )
         parts["goal_edge"].append(r[goal_key][:, 0].abs().amax(-1))
+        gap = (r[keys.STATE_POSITION] - r[goal_key]).norm(dim=-1)  # [N, T] UAV to first goal
+        parts["start_distance"].append(gap[:, 0])
+        parts["closest"].append(torch.where(before, gap, torch.inf).amin(-1))
         discount = cfg.loss.gamma ** torch.arange(done.shape[1], dtype=torch.float64)
         reward = r["next", keys.REWARD].squeeze(-1).double() * before
         ret = (reward * discount).sum(-1)
@@ -109,7 +112,7 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     return out
 
 
-PER_EPISODE = ("outcome", "carrying", "goal_edge", "value", "return")
+PER_EPISODE = ("outcome", "carrying", "goal_edge", "start_distance", "closest", "value", "return")
 
 
 def training_summary(run_dir: Path) -> dict[str, Any]:
@@ -140,9 +143,10 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
     n = outcome.numel()
     lines = [
         f"| how the episode ended | carrying the supply then | episodes | share | {goal}'s "
-        f"distance from the centre (max-norm), mean | share with the {goal} beyond 0.8 | greedy "
-        "value at the first step, mean | discounted return, mean |",
-        "|---|---|---|---|---|---|---|---|",
+        f"distance from the centre (max-norm), mean | share with the {goal} beyond 0.8 | UAV's "
+        f"distance to the {goal} at the start, mean | closest approach, median | greedy value "
+        "at the first step, mean | discounted return, mean |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for k, name in enumerate(OUTCOMES):
         for carry in (False, True):
@@ -153,11 +157,14 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
             lines.append(
                 f"| {name} | {('yes' if carry else 'no') if relay else '—'} | {m} | {m / n:.1%} "
                 f"| {float(edge[sel].mean()):.3f} | {float((edge[sel] > 0.8).double().mean()):.1%} "
+                f"| {float(cat['start_distance'][sel].mean()):.3f} "
+                f"| {float(cat['closest'][sel].median()):.3f} "
                 f"| {float(cat['value'][sel].mean()):.2f} | {float(cat['return'][sel].mean()):.2f} |"
             )
     lines.append(
         f"| all episodes | | {n} | 100 % | {float(edge.mean()):.3f} | "
-        f"{float((edge > 0.8).double().mean()):.1%} | {float(cat['value'].mean()):.2f} "
+        f"{float((edge > 0.8).double().mean()):.1%} | {float(cat['start_distance'].mean()):.3f} "
+        f"| {float(cat['closest'].median()):.3f} | {float(cat['value'].mean()):.2f} "
         f"| {float(cat['return'].mean()):.2f} |"
     )
     lines += ["", f"| {goal}'s distance from the centre (max-norm) | episodes | success rate |"]
@@ -168,10 +175,10 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         lines.append(f"| {name} | {m} | {rate:.3f} |")
     lines += [
         "",
-        "| run | success | left the arena before the catch | left after | time-out | value − "
-        "return, mean | grad norm Q / actor (last tenth) | TD error (last tenth) | best "
-        "periodic eval (episode) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| run | success | left the arena before the catch | left after | time-out | start "
+        "distance: successes / time-outs | value − return, mean | grad norm Q / actor (last "
+        "tenth) | TD error (last tenth) | best periodic eval (episode) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
         o, c, t = r["outcome"], r["carrying"], r["training"]
@@ -180,10 +187,15 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         lines.append(
             f"| {name} | {r['success']:.3f} | {float(((o == 1) & ~c).double().mean()):.3f} | "
             f"{float(((o == 1) & c).double().mean()):.3f} | {float((o == 2).double().mean()):.3f} "
+            f"| {_mean(r['start_distance'][o == 0])} / {_mean(r['start_distance'][o == 2])} "
             f"| {bias:+.2f} | {t['grad_norm_qvalue']:.2f} / {t['grad_norm_actor']:.3f} "
             f"| {t['td_error']:.3f} | {best[1]:.2f} ({best[0]}) |"
         )
     return lines
+
+
+def _mean(x: torch.Tensor) -> str:
+    return f"{float(x.mean()):.2f}" if x.numel() else "—"
 
 
 def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
