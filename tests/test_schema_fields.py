@@ -46,7 +46,7 @@ BAD: dict[str, list[typing.Any]] = {
     "optim.lr_final_fraction": [1.5],
     "optim.matmul_precision": ["float16"],
     "optim.steps_per_call": [0],
-    "replay.capacity": [0, 100],
+    "replay.capacity": [0, 16],  # below any batch size the tests use
     "replay.strategy": ["past"],
     "replay.k": [-1],
     "replay.gsm_subgoal": ["touch"],
