@@ -51,7 +51,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))  # `python benchmarks/aggregate.py` finds the benchmarks package
 
 from benchmarks import _results  # noqa: E402
-from benchmarks.reproduce import (  # noqa: E402
+from benchmarks.plan import (  # noqa: E402
     ALGO_VARIANTS,
     ENV_TASK,
     INTERRUPTED_EXITS,

@@ -161,7 +161,7 @@ def _register() -> None:
     register_configs()
     ConfigStore.instance().store(name="evaluate_schema", node=EvaluateArgs)
     if not _OC.has_resolver("hermpdqn_evaluate_help"):
-        _OC.register_new_resolver("hermpdqn_evaluate_help", lambda: schema_help("evaluate"))
+        _OC.register_new_resolver("hermpdqn_evaluate_help", lambda: schema_help(EvaluateArgs))
 
 
 _exit_code = 0

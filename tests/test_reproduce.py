@@ -673,8 +673,9 @@ def test_aggregate_reads_back_runs_whose_directories_are_gone(tmp_path: Path) ->
     eps, vals = r.curve("train/success_rate_10")
     assert eps.tolist() == [m["episode"] for m in metrics]
     assert vals.tolist() == [m["train/success_rate_10"] for m in metrics]
-    assert r.policy_path == out / "checkpoints" / "hermpdqn-direct-seed1-ne32.pt"
-    assert r.policy_path.read_bytes() == b"policy of hermpdqn-direct-seed1-ne32"
+    # Only the paper protocol's policies (8 UAVs side by side) are committed: not this one's.
+    assert written["checkpoints"] == [] and r.archived_policy is None
+    assert not r.policy_path.is_file()
 
 
 def test_aggregate_keeps_a_figure_whose_runs_have_no_stored_curves(tmp_path: Path) -> None:

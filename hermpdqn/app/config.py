@@ -573,19 +573,16 @@ def field_docs(module: str) -> dict[str, dict[str, str]]:
     return docs
 
 
-def schema_help(schema: str = "train", width: int = 100) -> str:
-    """Every key of the training config (``schema="evaluate"``: of ``hermpdqn.evaluate``'s) with
-    its default and one-line description, for ``--help``."""
+def schema_help(root: type | None = None, width: int = 100) -> str:
+    """Every key of a schema dataclass (default: the training config, with each key's rule from
+    :data:`ALLOWED`) with its default and one-line description, for ``--help``. The evaluate app
+    passes its own schema, so that this module need not import it."""
     import dataclasses
     import textwrap
 
-    if schema == "evaluate":
-        from hermpdqn import evaluate
-
-        root: type = evaluate.EvaluateArgs
-        docs = field_docs("hermpdqn.evaluate")
-    else:
-        root, docs = TrainConfig, field_docs(__name__)
+    schema = "train" if root is None else "other"
+    root = TrainConfig if root is None else root
+    docs = field_docs(root.__module__)
     lines: list[str] = []
 
     def walk(cls: type, prefix: str) -> None:
@@ -625,7 +622,7 @@ def register_configs() -> None:
     if not OmegaConf.has_resolver("hermpdqn_cores"):
         OmegaConf.register_new_resolver("hermpdqn_cores", available_cores)
     if not OmegaConf.has_resolver("hermpdqn_help"):
-        OmegaConf.register_new_resolver("hermpdqn_help", schema_help)
+        OmegaConf.register_new_resolver("hermpdqn_help", lambda: schema_help())
     if not OmegaConf.has_resolver("hermpdqn_swept"):
         OmegaConf.register_new_resolver("hermpdqn_swept", swept_suffix)
 
