@@ -178,7 +178,11 @@ def section_body(report: dict[str, Any]) -> str:
                 f"| {est['replay_mib']:.0f} + {est['staging_and_batches_mib']:.0f} + "
                 f"{est['eval_rollouts_mib']:.0f} = {total:.0f} |"
             )
-        first_jobs = [r for r in report["training"] if r["at_start_mib"] < 2 * report["floor_mib"]]
+        # A worker's first job starts from the import floor; a later one from what the worker
+        # kept of the jobs before it.
+        first_jobs = [
+            r for r in report["training"] if r["at_start_mib"] <= 1.1 * report["floor_mib"]
+        ]
         if first_jobs:
             worst = max(r["peak_mib"] for r in first_jobs)
             lines += [
