@@ -19,6 +19,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+if __name__ == "__main__":  # before the imports below, which take a moment
+    from hermpdqn.app.signals import exit_on_signal_until_started
+
+    exit_on_signal_until_started()
+
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 

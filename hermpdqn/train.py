@@ -21,6 +21,11 @@ import sys
 import time
 from pathlib import Path
 
+if __name__ == "__main__":  # before the imports below, which take a moment
+    from hermpdqn.app.signals import exit_on_signal_until_started
+
+    exit_on_signal_until_started()
+
 import hydra
 from omegaconf import DictConfig
 
