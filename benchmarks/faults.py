@@ -233,11 +233,7 @@ def bad_input_cases(scratch: Path) -> list[dict]:
     cases: list[tuple[str, list[str]]] = []
     for key, values in BAD.items():
         for v in values:
-            text = json.dumps(v) if isinstance(v, list) else repr(v) if isinstance(v, str) else v
-            if isinstance(v, float) and v != v:
-                text = "nan"
-            elif v in (float("inf"),):
-                text = "inf"
+            text = _override_text(v)
             # algo / env / experiment are also config groups: set the value, not the group.
             cases.append((f"{key}={v!r}", [f"++{key}={text}"]))
     text_file = scratch / "notes.txt"
@@ -271,6 +267,15 @@ def bad_input_cases(scratch: Path) -> list[dict]:
         out.append({"input": label, "exit_code": proc.returncode, "clear": clear,
                     "message": lines[-1] if lines else ""})  # fmt: skip
     return out
+
+
+def _override_text(value: Any) -> str:
+    """A bad value as the command line spells it: lists as JSON, strings quoted, nan and inf."""
+    if isinstance(value, list):
+        return json.dumps(value)
+    if isinstance(value, str):
+        return repr(value)
+    return "nan" if value != value else str(value)
 
 
 def _hydra_one_error(lines: list[str]) -> bool:
