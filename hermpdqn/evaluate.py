@@ -28,6 +28,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from hermpdqn.app.checkpoint import CheckpointError, resolve_checkpoint
+from hermpdqn.app.evaluation import describe_evaluation
 from hermpdqn.plotting import plot_episode_grid
 
 log = logging.getLogger(__name__)
@@ -140,10 +141,7 @@ def run(args: EvaluateArgs) -> int:
     result = out["result"]
     print(
         f"greedy evaluation ({result['networks']} networks) over {result['episodes']} episodes: "
-        "success rate "
-        f"{result['success_rate']:.3f} (failed terminal {result['failure_rate']:.3f}, timeout "
-        f"{result['timeout_rate']:.3f}), mean reward {result['mean_reward']:.2f}, "
-        f"mean length {result['mean_length']:.1f}"
+        + describe_evaluation(result)
     )
     if args.output:
         dest = Path(args.output)

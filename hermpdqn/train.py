@@ -163,6 +163,7 @@ def _train(
     user can fix are one line on stderr."""
     from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
     from hermpdqn.app.config import ConfigError
+    from hermpdqn.app.evaluation import describe_evaluation
     from hermpdqn.app.metrics import WandbUnavailable
     from hermpdqn.app.run_dir import RunDirError
     from hermpdqn.app.trainer import run_training
@@ -196,11 +197,9 @@ def _train(
     final = result.final_eval
     if final is not None:
         print(
-            f"[{cfg.algo} {cfg.env.name} seed {cfg.seed}] final greedy evaluation "
-            f"({final['networks']} networks) over {final['episodes']} episodes: success rate "
-            f"{final['success_rate']:.3f} "
-            f"(failed terminal {final['failure_rate']:.3f}, timeout {final['timeout_rate']:.3f}), "
-            f"mean reward {final['mean_reward']:.2f}, mean length {final['mean_length']:.1f}"
+            f"[{cfg.algo} {cfg.env.preset} seed {cfg.seed}] final greedy evaluation "
+            f"({final['networks']} networks) over {final['episodes']} episodes: "
+            + describe_evaluation(final)
         )
     print(f"run directory: {result.run_dir}")
     for plot in result.plots:

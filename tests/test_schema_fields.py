@@ -30,6 +30,8 @@ BAD: dict[str, list[typing.Any]] = {
     "env.preset": ["a b"],
     "env.max_steps": [0],
     "env.eval_max_steps": [0],
+    "env.pairs": [0, 5],
+    "env.obstacles": [-1, 9],
     "agent.hidden_sizes": [[], [64, 0]],
     "agent.param_bounds": ["clip"],
     "loss.gamma": [1.0, -0.1],

@@ -25,7 +25,7 @@ from omegaconf import DictConfig, OmegaConf
 from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
 from hermpdqn.objectives.precision import MATMUL_PRECISIONS
 
-ENV_NAMES = ("direct", "relay")
+ENV_NAMES = ("direct", "relay", "relay_multi")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
 GSM_SUBGOALS = ("catch", "reach")
 PARAM_BOUNDS = ("invert_gradients", "tanh")
@@ -79,6 +79,8 @@ ALLOWED: dict[str, str] = {
     "env.negative_acceleration": "must be true or false",
     "env.catch_far_hovers": "must be true or false",
     "env.goal_switching": "must be true or false",
+    "env.pairs": "must be an integer in 1..4 (supply-target pairs of relay_multi)",
+    "env.obstacles": "must be an integer in 0..8 (no-fly zones)",
     # agent
     "agent.qnet": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
     "agent.actor": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
@@ -175,9 +177,9 @@ class EnvConfig:
     """The navigation task (paper §3 and §5) and the options where paper and code disagree."""
 
     name: str = "direct"
-    """Which task: direct or relay."""
+    """Which task: direct, relay or relay_multi (K supply-target pairs in order)."""
     preset: str = "direct"
-    """Name of the conf/env preset (direct, relay, direct_original, relay_original); names runs."""
+    """Name of the conf/env preset (direct, relay, relay_multi, direct_obstacles, relay_obstacles, direct_original, relay_original); names runs."""
     max_steps: int = 100
     """Training horizon in steps (paper: 100)."""
     eval_max_steps: int = 100
@@ -190,6 +192,10 @@ class EnvConfig:
     """Relay: a CATCH far from the supply hovers (original code) instead of advancing one step (paper)."""
     goal_switching: bool = True
     """Relay: the goal-switching mechanism (paper §4.2); set per algorithm by conf/algo."""
+    pairs: int = 2
+    """relay_multi: K, the supply-target pairs done in order (1..4); the presets' horizon is 100·K."""
+    obstacles: int = 0
+    """M circular no-fly zones drawn per episode; entering one ends it as a failure (0: the paper's tasks)."""
 
 
 @dataclass
@@ -515,6 +521,8 @@ class TrainConfig:
         _check_choice("env.name", self.env.name, ENV_NAMES)
         _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps)
         _check(self.env.eval_max_steps > 0, "env.eval_max_steps", self.env.eval_max_steps)
+        _check(1 <= self.env.pairs <= 4, "env.pairs", self.env.pairs)
+        _check(0 <= self.env.obstacles <= 8, "env.obstacles", self.env.obstacles)
         _check(
             self.replay.capacity >= self.optim.batch_size,
             "replay.capacity",
@@ -625,6 +633,9 @@ def register_configs() -> None:
         OmegaConf.register_new_resolver("hermpdqn_help", lambda: schema_help())
     if not OmegaConf.has_resolver("hermpdqn_swept"):
         OmegaConf.register_new_resolver("hermpdqn_swept", swept_suffix)
+    if not OmegaConf.has_resolver("hermpdqn_horizon"):
+        # relay_multi's horizon follows env.pairs: 100 steps per pair
+        OmegaConf.register_new_resolver("hermpdqn_horizon", lambda pairs: 100 * int(pairs))
 
 
 def validate(cfg: DictConfig) -> TrainConfig:

@@ -23,6 +23,7 @@ from hermpdqn.plotting import Episode, episode_from_rollout
 EVAL_KEYS = (
     "success_rate",
     "failure_rate",
+    "collision_rate",
     "timeout_rate",
     "mean_reward",
     "mean_length",
@@ -90,15 +91,18 @@ def evaluate_policy(
             episodes scored so far (a progress display).
 
     Returns:
-        ``{"success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length",
-        "episodes"}`` and, if asked,
+        ``{"success_rate", "failure_rate", "collision_rate", "timeout_rate", "mean_reward",
+        "mean_length", "episodes"}`` and, if asked,
         ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
     # Running counts and sums, not per-episode lists: memory stays that of one round of
     # ``num_envs`` episodes however many episodes are scored. Rewards, lengths and the counts
     # are whole numbers, so their float64 sums are exact and the means equal those of the
     # per-episode values.
-    totals = dict.fromkeys(("success", "failure", "timeout", "reward", "length"), 0.0)
+    totals = dict.fromkeys(
+        ("success", "failure", "collision", "timeout", "reward", "length", "pairs"), 0.0
+    )
+    staged = False
     scored = 0
     trajectories: list[Episode] = []
     for rollout in evaluation_rollouts(
@@ -117,6 +121,17 @@ def evaluate_policy(
         totals["success"] += float(won.double().sum())
         totals["failure"] += float(((first_done & terminated).any(-1) & ~won).double().sum())
         totals["timeout"] += float(((first_done & ~terminated).any(-1) & ~won).double().sum())
+        nxt_state = rollout["next", "state"]
+        if "collided" in nxt_state:
+            collided = nxt_state["collided"].squeeze(-1)[:take]
+            totals["collision"] += float((first_done & collided).any(-1).double().sum())
+        if "stage" in nxt_state:
+            # the stage at each episode's last step: pairs delivered = (stage + 1) // 2, and
+            # the last pair counts once delivered (its stage stays 2K - 1)
+            staged = True
+            stage = nxt_state["stage"].squeeze(-1)[:take]
+            last = (stage * first_done).sum(-1)
+            totals["pairs"] += float((last // 2 + won.long()).double().sum())
         totals["reward"] += float((reward * before).double().sum())
         totals["length"] += float(before.double().sum())
         scored += take
@@ -127,14 +142,31 @@ def evaluate_policy(
     result: dict[str, Any] = {
         "success_rate": totals["success"] / scored,
         "failure_rate": totals["failure"] / scored,
+        "collision_rate": totals["collision"] / scored,
         "timeout_rate": totals["timeout"] / scored,
         "mean_reward": totals["reward"] / scored,
         "mean_length": totals["length"] / scored,
         "episodes": int(episodes),
     }
+    if staged:
+        result["mean_pairs_delivered"] = totals["pairs"] / scored
     if return_trajectories:
         result["trajectories"] = trajectories
     return result
+
+
+def describe_evaluation(result: dict[str, Any]) -> str:
+    """One line of an evaluation's outcome, for the CLIs (``train`` and ``evaluate``)."""
+    ends = f"failed terminal {result['failure_rate']:.3f}"
+    if result.get("collision_rate"):
+        ends += f", of which no-fly zones {result['collision_rate']:.3f}"
+    ends += f", timeout {result['timeout_rate']:.3f}"
+    if "mean_pairs_delivered" in result:
+        ends += f", pairs delivered {result['mean_pairs_delivered']:.2f}"
+    return (
+        f"success rate {result['success_rate']:.3f} ({ends}), mean reward "
+        f"{result['mean_reward']:.2f}, mean length {result['mean_length']:.1f}"
+    )
 
 
 def _trajectories(rollout: TensorDictBase, n: int) -> list[Episode]:

@@ -72,14 +72,16 @@ def make_env(cfg: TrainConfig, *, num_envs: int, training: bool) -> EnvBase:
         "max_steps": cfg.env.max_steps if training else cfg.env.eval_max_steps,
         # The step-fraction feature keeps the training scale in a longer evaluation horizon.
         "time_scale": cfg.env.max_steps,
+        "obstacles": cfg.env.obstacles,
     }
     if cfg.env.name == "direct":
         return DirectNavigationEnv(**common)
-    from hermpdqn.envs import RelayNavigationEnv
+    from hermpdqn.envs import MultiRelayNavigationEnv, RelayNavigationEnv
 
-    return RelayNavigationEnv(
-        **common, goal_switching=cfg.env.goal_switching, catch_far_hovers=cfg.env.catch_far_hovers
-    )
+    relay = {"goal_switching": cfg.env.goal_switching, "catch_far_hovers": cfg.env.catch_far_hovers}
+    if cfg.env.name == "relay_multi":
+        return MultiRelayNavigationEnv(**common, **relay, pairs=cfg.env.pairs)
+    return RelayNavigationEnv(**common, **relay)
 
 
 def make_agent(cfg: TrainConfig, env: EnvBase) -> Agent:
@@ -92,7 +94,8 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
 
     It receives ``capacity, strategy, k, batch_size, seed`` from the config and
     ``compute_reward, successes_terminate, goal_switching`` from the environment (with goal
-    switching also ``gsm_subgoal`` from the config and the env's ``catch_radius``), and must offer
+    switching also ``gsm_subgoal`` from the config and the env's ``catch_radius`` and
+    ``stage_key``), and must offer
     ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
     ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`; where it also offers
     ``sample_minibatches(batch_size, n)``, the trainer draws an episode's n minibatches with one
@@ -103,7 +106,11 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     # The GSM-only arguments go only to GSM runs, so a user's buffer for the direct task need
     # not know them.
     gsm = (
-        {"gsm_subgoal": cfg.replay.gsm_subgoal, "catch_radius": float(env.catch_radius)}
+        {
+            "gsm_subgoal": cfg.replay.gsm_subgoal,
+            "catch_radius": float(env.catch_radius),
+            "stage_key": tuple(env.stage_key),
+        }
         if goal_switching
         else {}
     )

@@ -59,7 +59,15 @@ from hermpdqn.data.protocol import check_replay_buffer
 
 log = logging.getLogger(__name__)
 # The periodic evaluation's keys logged as eval/<key> (for eval.networks).
-_EVAL_LOGGED = ("success_rate", "failure_rate", "timeout_rate", "mean_reward", "mean_length")
+_EVAL_LOGGED = (
+    "success_rate",
+    "failure_rate",
+    "collision_rate",
+    "timeout_rate",
+    "mean_reward",
+    "mean_length",
+    "mean_pairs_delivered",
+)
 
 
 class TrainingInterrupted(Exception):
@@ -413,7 +421,7 @@ class Trainer:
             ev = self.evaluate(self.cfg.eval.episodes, networks=networks)
             record[f"eval/success_rate_{networks}"] = ev["success_rate"]
             if networks == chosen:
-                record.update({f"eval/{k}": ev[k] for k in _EVAL_LOGGED})
+                record.update({f"eval/{k}": ev[k] for k in _EVAL_LOGGED if k in ev})
         return record
 
     def final_evaluation(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:

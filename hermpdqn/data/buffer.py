@@ -38,9 +38,9 @@ from torchrl.data.replay_buffers.storages import Storage
 from hermpdqn import keys
 from hermpdqn.data.hindsight import (
     DEFAULT_CATCH_RADIUS,
+    DEFAULT_STAGE_KEY,
     GOAL_INDEX,
     NEXT_ACHIEVED_GOAL,
-    NEXT_CARRYING,
     NEXT_DONE,
     NEXT_REWARD,
     NEXT_SUCCESS,
@@ -238,11 +238,13 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         strategy: ``"future"`` (default), ``"final"``, ``"episode"`` or ``"none"``.
         k: hindsight goals per real transition; relabel probability ``k / (1 + k)``.
         successes_terminate: the env's ``successes_terminate``.
-        goal_switching: relabel by GSM stage (relay task; needs ``("state", "carrying")``).
+        goal_switching: relabel by GSM stage (relay tasks; needs the entry at ``stage_key``).
         terminal_on_relabelled_success: ``False`` reproduces the original code's flags.
         gsm_subgoal: with goal switching, what reaching a hindsight stage-1 goal means:
             ``"catch"`` (default, a CATCH within ``catch_radius``) or ``"reach"`` (original code).
         catch_radius: the relay env's ``catch_radius`` (0.09).
+        stage_key: with goal switching, the env's ``stage_key`` (``("state", "carrying")`` for
+            the relay task, ``("state", "stage")`` for the multi-stage relay task).
         batch_size: default sample size.
         seed: seed of the buffer's own ``torch.Generator`` (indices and goals); ``None`` draws
             it from torch's global generator.
@@ -265,6 +267,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         terminal_on_relabelled_success: bool = True,
         gsm_subgoal: GsmSubgoal = "catch",
         catch_radius: float = DEFAULT_CATCH_RADIUS,
+        stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         batch_size: int = 128,
         seed: int | None = None,
         storage: Literal["tensor", "memmap"] = "tensor",
@@ -290,6 +293,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             terminal_on_relabelled_success=terminal_on_relabelled_success,
             gsm_subgoal=gsm_subgoal,
             catch_radius=catch_radius,
+            stage_key=stage_key,
         )
         if storage == "tensor":
             store: Storage = LazyTensorStorage(capacity)
@@ -407,7 +411,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             need += [keys.DESIRED_GOAL, NEXT_ACHIEVED_GOAL, ("next", keys.DESIRED_GOAL)]
             need += [("next", keys.TERMINATED), ("next", keys.TRUNCATED), NEXT_SUCCESS]
         if self.relabeller.goal_switching:
-            need += [keys.STATE_CARRYING, NEXT_CARRYING]
+            stage_key = self.relabeller.stage_key
+            need += [stage_key, ("next", *stage_key)]
         have = set(td.keys(include_nested=True, leaves_only=True))
         missing = [key for key in need if key not in have]
         if missing:
@@ -437,7 +442,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         length = torch.repeat_interleave(lengths, lengths, output_size=total)
         ring = dict(zip(staging.keys, staging.flat_ring, strict=True))
         if self.relabeller.goal_switching:
-            stage = ring[flat_key(keys.STATE_CARRYING)][rows].reshape(-1)
+            stage = ring[flat_key(self.relabeller.stage_key)][rows].reshape(-1)
             lo, hi = segment_offsets(episode, stage)
         else:
             lo, hi = step, length - 1 - step

@@ -33,24 +33,31 @@ successes_terminate)``: success termination depends on the goal, out-of-bounds t
 not. ``terminal_on_relabelled_success=False`` reproduces the original code instead: every
 transition keeps the environment's terminal flag (a relabelled success is not terminal).
 
-Goal switching (GSM, relay task)
---------------------------------
-The stage of a transition is ``("state", "carrying")`` at ``t``. The environment writes the
-goals by stage: before the catch achieved = UAV position, desired = supply; from the step where
-the UAV carries the supply on, achieved = supply, desired = target. The *catch transition* is
-the one with ``carrying[t] = False`` and ``carrying[t+1] = True``: its ``"desired_goal"`` is the
-supply, its ``("next", "desired_goal")`` the target and its ``("next", "achieved_goal")`` the
-supply position, as the environment wrote them.
+Goal switching (GSM, relay tasks)
+---------------------------------
+The stage of a transition is the integer read at ``stage_key`` at ``t`` (the relay task's
+``("state", "carrying")``, 0 or 1; the multi-stage relay task's ``("state", "stage")``,
+``2·pair + carrying``). Even stages fetch a supply, odd stages carry one to its target; a relay
+task with K pairs has 2K stages and the relay task is K = 1. The environment writes the goals by
+stage: while fetching, achieved = UAV position and desired = the supply; while carrying,
+achieved = the supply (= UAV position) and desired = its target. A *stage change* is a
+transition whose stage at ``t + 1`` differs from the one at ``t``: the catch (even to odd) and,
+with several pairs, a delivery that is not the last (odd to the next even stage). Its
+``"desired_goal"`` is the stage's goal and its ``("next", "desired_goal")`` the next stage's,
+as the environment wrote them.
 
-Candidate goals never cross the stage boundary: a pre-catch transition is relabelled only with
-next achieved goals of pre-catch steps ``j >= t`` (the catch step included: UAV positions reached
-before or at the catch), a post-catch one only with supply positions reached while carrying.
+Candidate goals never cross a stage boundary: a fetching transition is relabelled only with
+next achieved goals of steps ``j >= t`` of its own stage (the catch step included: UAV
+positions reached before or at the catch), a carrying one only with supply positions reached
+while carrying that supply.
 
 Learning signal, per kind of transition (``r``: reward, ``term``: bootstrap cut):
 
-1. **Carrying at t** (stage 2), real goal = target or a hindsight supply position:
-   ``r = compute_reward(next achieved, goal)``, terminal on success. With the real goal this is
-   exactly the task's reward and termination.
+1. **Carrying at t** (an odd stage), real goal = target or a hindsight supply position:
+   ``r = compute_reward(next achieved, goal)``, terminal on success, except a real-goal
+   delivery that changes the stage (not the last pair's): ``r = 0`` and not terminal, so it
+   bootstraps into the next pair's fetching value, as the catch does (3). With the real goal
+   this is exactly the task's termination.
 2. **Pre-catch, hindsight goal** g' (a UAV position reached before/at the catch): with
    ``gsm_subgoal="catch"`` (default) g' is read as "a supply lying at g'": the sub-goal is
    reached only by a CATCH performed within ``catch_radius`` of g' (judged at the UAV's
@@ -58,8 +65,8 @@ Learning signal, per kind of transition (``r``: reward, ``term``: bootstrap cut)
    ``r = 0`` and terminal then, else ``r = -1``. ``("next", "desired_goal") = g'``. With
    ``gsm_subgoal="reach"`` (the original code's reading) any action that ends within the goal
    radius of g' succeeds: ``r = compute_reward(next achieved, g')``.
-3. **Pre-catch, real goal** (the supply): the stage-1 goal is *acquiring* the supply, which
-   happens only on the catch transition. Non-catch steps get ``r = -1`` and are not terminal
+3. **Pre-catch (an even stage), real goal** (the supply): the goal is *acquiring* the supply,
+   which happens only on the catch transition. Non-catch steps get ``r = -1`` and are not terminal
    (except out of bounds), so they bootstrap from the next pre-catch state with the same goal.
    The catch transition gets ``r = 0`` (the goal it is trained on, the supply, is acquired; the
    env writes it as the next achieved goal) and is **not** terminal: it bootstraps from the next
@@ -121,6 +128,8 @@ NEXT_TRUNCATED = ("next", keys.TRUNCATED)
 NEXT_DONE = ("next", keys.DONE)
 NEXT_SUCCESS = ("next", keys.SUCCESS)
 NEXT_CARRYING = ("next", *keys.STATE_CARRYING)
+DEFAULT_STAGE_KEY: tuple[str, str] = tuple(keys.STATE_CARRYING)  # type: ignore[assignment]
+"""Where the relay task keeps its goal-switching stage (``RelayNavigationEnv.stage_key``)."""
 
 # Diagnostics written into every relabelled sample (cheap, and what the tests check).
 RELABELLED: tuple[str, str] = ("hindsight", "relabelled")
@@ -189,6 +198,9 @@ class HindsightRelabeller:
             step within the goal radius, the original code); see the module docstring.
         catch_radius: distance within which a CATCH attaches the supply (relay: 0.09).
         catch_action: index of the CATCH action (``keys.CATCH``).
+        stage_key: with goal switching, where a transition's stage lies (the env's
+            ``stage_key``: ``("state", "carrying")`` for the relay task, ``("state", "stage")``
+            for the multi-stage relay task); even stages fetch, odd stages carry.
     """
 
     def __init__(
@@ -203,6 +215,7 @@ class HindsightRelabeller:
         gsm_subgoal: GsmSubgoal = "catch",
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         catch_action: int = keys.CATCH,
+        stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
@@ -223,6 +236,9 @@ class HindsightRelabeller:
         self.gsm_subgoal: GsmSubgoal = gsm_subgoal
         self.catch_radius = float(catch_radius)
         self.catch_action = int(catch_action)
+        self.stage_key: tuple[str, ...] = (
+            (stage_key,) if isinstance(stage_key, str) else tuple(stage_key)
+        )
 
     @property
     def active(self) -> bool:
@@ -249,7 +265,7 @@ class HindsightRelabeller:
         if self.terminal_on_relabelled_success:
             out.append((nxt, keys.SUCCESS))
         if self.goal_switching:
-            out += [tuple(keys.STATE_CARRYING), (nxt, *keys.STATE_CARRYING)]
+            out += [self.stage_key, (nxt, *self.stage_key)]
             if self.gsm_subgoal == "catch":
                 out += [(keys.ACHIEVED_GOAL,), tuple(keys.ACTION_TYPE)]
         return out
@@ -293,9 +309,15 @@ class HindsightRelabeller:
         reward = self.compute_reward(nxt.get(keys.ACHIEVED_GOAL), goal).to(torch.float32)
         reached = reward == 0
         if self.goal_switching:
-            state, carrying = keys.STATE_CARRYING
-            pre_catch = ~batch.get(state).get(carrying)
-            catch = nxt.get(state).get(carrying)
+            stage, next_stage = batch.get(self.stage_key), nxt.get(self.stage_key)
+            # even stages fetch a supply; a stage change is the catch or a delivery that
+            # moves on to the next pair (bool stages: the relay task's carrying flag)
+            pre_catch = (stage.long() % 2) == 0
+            changes = next_stage != stage
+            catch = changes & pre_catch
+            # A real-goal delivery that changes the stage is not terminal (case 1); hindsight
+            # successes and the last delivery are.
+            reached = reached & (m | ~changes)
             if self.gsm_subgoal == "catch":
                 # Stage-1 hindsight goal (case 2): reached by a CATCH within catch_radius of it,
                 # judged where the UAV performs the CATCH (its position before the move).
@@ -335,5 +357,6 @@ class HindsightRelabeller:
             f"{type(self).__name__}(strategy={self.strategy!r}, k={self.k}, "
             f"successes_terminate={self.successes_terminate}, goal_switching={self.goal_switching}, "
             f"terminal_on_relabelled_success={self.terminal_on_relabelled_success}, "
-            f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius})"
+            f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius}, "
+            f"stage_key={self.stage_key!r})"
         )

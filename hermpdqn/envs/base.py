@@ -32,10 +32,13 @@ __all__ = [
     "ACCEL_SCALE",
     "ARENA_HALF_WIDTH",
     "DT",
+    "MAX_OBSTACLES",
+    "OBSTACLE_RADIUS_RANGE",
     "TARGET_HALF_WIDTH",
     "TURN_SCALE",
     "NavigationEnvBase",
     "reached_xy",
+    "segment_hits_circle",
     "uav_kinematics",
 ]
 
@@ -50,6 +53,13 @@ ARENA_HALF_WIDTH: float = 1.0
 TARGET_HALF_WIDTH: float = 0.9
 """Target centres (and relay supplies) are drawn from U([-0.9, 0.9]²)."""
 TWO_PI: float = 2.0 * math.pi
+OBSTACLE_RADIUS_RANGE: tuple[float, float] = (0.05, 0.15)
+"""Radii of the circular no-fly zones are drawn from U[0.05, 0.15] (our choice: the paper only
+names obstacles as future work)."""
+START_CLEARANCE: float = 0.05
+"""An obstacle's edge stays at least this far from the UAV's start."""
+MAX_OBSTACLES: int = 8
+"""Most no-fly zones an env may hold (the observation grows by 3 features per zone)."""
 
 
 def reached_xy(
@@ -111,6 +121,33 @@ def uav_kinematics(
     return new_x, new_y, new_speed, new_heading, cos_h, sin_h
 
 
+def segment_hits_circle(
+    x0: torch.Tensor,
+    y0: torch.Tensor,
+    x1: torch.Tensor,
+    y1: torch.Tensor,
+    cx: torch.Tensor,
+    cy: torch.Tensor,
+    radius: torch.Tensor,
+) -> torch.Tensor:
+    """Whether the straight step from ``(x0, y0)`` to ``(x1, y1)`` enters the open disc of
+    ``radius`` around ``(cx, cy)``, elementwise (broadcasting), bool.
+
+    The closest point of the segment to the centre is ``p0 + u·(p1 − p0)`` with ``u`` the
+    projection clamped to [0, 1]; the step enters the disc when that point lies strictly inside
+    it. A whole step is tested, not only its end, so a fast UAV cannot pass through a zone
+    between two steps.
+    """
+    dx, dy = x1 - x0, y1 - y0
+    ex, ey = cx - x0, cy - y0
+    length2 = dx * dx + dy * dy
+    # a hovering step (zero length) is tested at its position: u = 0
+    u = torch.where(length2 > 0, (ex * dx + ey * dy) / length2.clamp_min(1e-30), 0.0)
+    u = u.clamp(0.0, 1.0)
+    gx, gy = ex - u * dx, ey - u * dy
+    return gx * gx + gy * gy < radius * radius
+
+
 _FALSE_AFTER_RESET = frozenset({"done", "terminated", "truncated", "success"})
 
 
@@ -170,6 +207,16 @@ class NavigationEnvBase(EnvBase):
 
     ``step_and_maybe_reset`` resets only the finished envs (see :meth:`maybe_reset`); the
     returned ``("next", ...)`` entries keep the final state of a finished episode.
+
+    Obstacles (``obstacles=M``, the paper's §6 future work): M static circular no-fly zones,
+    drawn per episode (centres ~ U([-0.9, 0.9]²), radii ~ U[0.05, 0.15], re-drawn while a zone
+    comes within ``START_CLEARANCE`` of the start, the goal radius of the target, or the catch
+    radius of a supply). A step that enters a zone (:func:`segment_hits_circle` over the whole
+    step) ends the episode as a failure: terminated, not a success, whatever goal the step
+    is scored on, so the flag is goal-independent and hindsight relabelling stays valid. The
+    observation gains ``(cx − x, cy − y, r)`` per zone, nearest centre first (3·M features);
+    ``("state", "obstacles")`` holds ``[M, 3]`` (cx, cy, r) and ``("state", "collided")`` says
+    whether the step ended in a zone.
     """
 
     # Interface of docs/interfaces.md; subclasses fill in the task-specific values.
@@ -183,7 +230,7 @@ class NavigationEnvBase(EnvBase):
     max_steps: int = 100
     # State entries that outputs reference directly (views), hence replaced on reset, not
     # written in place; see _reset_state and _state_views.
-    _shared_state: ClassVar[frozenset[str]] = frozenset({"v", "h", "target"})
+    _shared_state: ClassVar[frozenset[str]] = frozenset({"v", "h", "target", "obstacles"})
 
     def __init__(
         self,
@@ -194,14 +241,25 @@ class NavigationEnvBase(EnvBase):
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
         time_scale: int | None = None,
+        obstacles: int = 0,
         seed: int | None = None,
     ) -> None:
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
         if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 1:
             raise ValueError(f"max_steps must be a positive int, got {max_steps!r}")
+        if (
+            isinstance(obstacles, bool)
+            or not isinstance(obstacles, int)
+            or not 0 <= obstacles <= MAX_OBSTACLES
+        ):
+            raise ValueError(
+                f"obstacles must be an int in 0..{MAX_OBSTACLES} (no-fly zones), got {obstacles!r}"
+            )
         super().__init__(device=torch.device(device), batch_size=torch.Size([num_envs]))
         self.num_envs = num_envs
+        self.obstacles = obstacles
+        self.obs_dim = self._observation_size()
         self.negative_acceleration = bool(negative_acceleration)
         self.out_of_bounds_terminates = bool(out_of_bounds_terminates)
         self.max_steps = max_steps
@@ -227,10 +285,15 @@ class NavigationEnvBase(EnvBase):
             # built with seed=s equals set_seed(s) followed by reset()
             self._set_seed(seed)
 
+    def _observation_size(self) -> int:
+        """Features of this instance's observation: the class's, plus (dx, dy, r) per zone."""
+        return type(self).obs_dim + 3 * self.obstacles
+
     def _extra_repr_options(self) -> str:
         return (
             f"negative_acceleration={self.negative_acceleration}, "
             f"out_of_bounds_terminates={self.out_of_bounds_terminates}, max_steps={self.max_steps}"
+            + (f", obstacles={self.obstacles}" if self.obstacles else "")
         )
 
     def __repr__(self) -> str:
@@ -243,7 +306,16 @@ class NavigationEnvBase(EnvBase):
     def _state_specs(self, n: int) -> dict[str, Any]:
         """Specs of the raw physical entries under ``"state"`` (subclasses add theirs)."""
         device = self.device
+        zones: dict[str, Any] = {}
+        if self.obstacles:
+            zones = {
+                "obstacles": Unbounded(
+                    shape=(n, self.obstacles, 3), dtype=torch.float32, device=device
+                ),
+                "collided": Binary(n=1, shape=(n, 1), dtype=torch.bool, device=device),
+            }
         return {
+            **zones,
             "position": Unbounded(shape=(n, 2), dtype=torch.float32, device=device),
             "speed": Unbounded(shape=(n, 1), dtype=torch.float32, device=device),
             "heading": Bounded(0.0, TWO_PI, shape=(n, 1), dtype=torch.float32, device=device),
@@ -374,6 +446,50 @@ class NavigationEnvBase(EnvBase):
             "t": zeros.clone(),
         }
 
+    def _keep_clear(
+        self, s: dict[str, torch.Tensor]
+    ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
+        """Points no obstacle may come near: ``(x [k], y [k], clearance)``, the UAV's start and
+        the target here; subclasses add theirs (the relay task's supplies)."""
+        return [(s["x"], s["y"], START_CLEARANCE), (s["tx"], s["ty"], self.goal_radius)]
+
+    def _draw_obstacles(self, s: dict[str, torch.Tensor], k: int) -> torch.Tensor:
+        """``[k, M, 3]`` no-fly zones (cx, cy, r) for the episodes starting in ``s``.
+
+        Each zone is re-drawn (centre and radius) while its edge comes within the clearance of a
+        point of :meth:`_keep_clear`: exact rejection sampling, as for the relay supply.
+        """
+        clear = self._keep_clear(s)
+        low, high = OBSTACLE_RADIUS_RANGE
+
+        def draw() -> torch.Tensor:
+            centre = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
+            return torch.cat((centre, self._uniform((1, k), low, high)), 0)
+
+        def blocked(z: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros((k,), dtype=torch.bool, device=self.device)
+            for px, py, margin in clear:
+                out |= (z[0] - px).square() + (z[1] - py).square() < (z[2] + margin).square()
+            return out
+
+        zones = []
+        for _ in range(self.obstacles):
+            z = draw()
+            bad = blocked(z)
+            while any_true(bad):
+                z = torch.where(bad, draw(), z)
+                bad = bad & blocked(z)
+            zones.append(z)
+        return torch.stack(zones, 0).permute(2, 0, 1).contiguous()  # [3, k] x M -> [k, M, 3]
+
+    def _draw_episode(self, k: int) -> dict[str, torch.Tensor]:
+        """:meth:`_draw_initial_state` plus, with obstacles, the no-fly zones (drawn last, so an
+        env without obstacles draws exactly the random numbers it always did)."""
+        s = self._draw_initial_state(k)
+        if self.obstacles:
+            s["obstacles"] = self._draw_obstacles(s, k)
+        return s
+
     def _reset_state(
         self, mask: torch.Tensor | None
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]] | None:
@@ -387,12 +503,12 @@ class NavigationEnvBase(EnvBase):
         or an empty mask).
         """
         if mask is None:
-            self._s = self._draw_initial_state(self.num_envs)
+            self._s = self._draw_episode(self.num_envs)
             return None
         index = mask.nonzero().squeeze(-1)
         if index.numel() == 0:
             return None
-        fresh = self._draw_initial_state(index.numel())
+        fresh = self._draw_episode(index.numel())
         for name, value in self._s.items():
             if name in self._shared_state:
                 self._s[name] = value.index_copy(0, index, fresh[name])
@@ -436,7 +552,7 @@ class NavigationEnvBase(EnvBase):
             # a separate tensor per entry, so an in-place write to one never shows in another
             return torch.zeros((n, 1), dtype=torch.bool, device=self.device)
 
-        out = self._output(state, false())
+        out = self._observe(state, false(), false())
         out["done"] = false()
         out["terminated"] = false()
         out["truncated"] = false()
@@ -577,16 +693,43 @@ class NavigationEnvBase(EnvBase):
         s = self._s
         return torch.maximum(s["x"].abs(), s["y"].abs()) > ARENA_HALF_WIDTH
 
+    def _collided(self, x0: torch.Tensor, y0: torch.Tensor) -> torch.Tensor | None:
+        """``[N]`` True where the step from ``(x0, y0)`` to the current position entered a
+        no-fly zone; None without obstacles."""
+        if not self.obstacles:
+            return None
+        s = self._s
+        zones = s["obstacles"]
+        hit = segment_hits_circle(
+            x0.unsqueeze(-1),
+            y0.unsqueeze(-1),
+            s["x"].unsqueeze(-1),
+            s["y"].unsqueeze(-1),
+            zones[..., 0],
+            zones[..., 1],
+            zones[..., 2],
+        )
+        return hit.any(-1)
+
     def _finish_step(
-        self, success: torch.Tensor, left_arena: torch.Tensor | None
+        self,
+        success: torch.Tensor,
+        left_arena: torch.Tensor | None,
+        collided: torch.Tensor | None = None,
     ) -> TensorDictBase:
-        """Advance the step counter and build the step output from the (updated) state."""
+        """Advance the step counter and build the step output from the (updated) state.
+
+        A step that enters a no-fly zone is a failure even where it also reaches the goal.
+        """
         t = self._s["t"] = self._s["t"] + 1.0
+        if collided is not None:
+            success = success & ~collided
+            left_arena = collided if left_arena is None else left_arena | collided
         terminated = success if left_arena is None else success | left_arena
         # The step limit is a time-out (truncated), never a terminal state.
         truncated = (t >= self.max_steps) & ~terminated
         success = success.unsqueeze(-1)
-        out = self._output(self._s, success)
+        out = self._observe(self._s, success, None if collided is None else collided.unsqueeze(-1))
         out["reward"] = as_float(success).sub_(1.0)
         out["terminated"] = terminated.unsqueeze(-1)
         out["truncated"] = truncated.unsqueeze(-1)
@@ -608,6 +751,28 @@ class NavigationEnvBase(EnvBase):
     def _state_td(self, entries: dict[str, torch.Tensor]) -> TensorDictBase:
         n = next(iter(entries.values())).shape[0]
         return TensorDict._new_unsafe(entries, batch_size=torch.Size([n]), device=self.device)
+
+    def _observe(
+        self, s: dict[str, torch.Tensor], success: torch.Tensor, collided: torch.Tensor | None
+    ) -> dict[str, Any]:
+        """:meth:`_output` plus, with obstacles, the zone features and ``("state", ...)`` entries."""
+        out = self._output(s, success)
+        if self.obstacles:
+            out["observation"] = torch.cat((out["observation"], self._zone_features(s)), -1)
+            out["state"]["obstacles"] = s["obstacles"]
+            out["state"]["collided"] = collided
+        return out
+
+    @staticmethod
+    def _zone_features(s: dict[str, torch.Tensor]) -> torch.Tensor:
+        """``[n, 3·M]``: (cx − x, cy − y, r) of every zone, nearest centre first."""
+        zones = s["obstacles"]
+        dx = zones[..., 0] - s["x"].unsqueeze(-1)
+        dy = zones[..., 1] - s["y"].unsqueeze(-1)
+        order = (dx * dx + dy * dy).argsort(-1)
+        feats = torch.stack((dx, dy, zones[..., 2]), -1)  # [n, M, 3]
+        feats = feats.gather(1, order.unsqueeze(-1).expand_as(feats))
+        return feats.reshape(feats.shape[0], -1)
 
     def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
         """Observation, goals, success and raw ``"state"`` of the UAVs in state dict ``s``.

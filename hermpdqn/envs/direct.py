@@ -37,6 +37,8 @@ class DirectNavigationEnv(NavigationEnvBase):
             original's evaluation used 200).
         time_scale: the step-fraction feature is ``t / time_scale`` (default ``max_steps``; an
             evaluation env with a longer horizon keeps the training value).
+        obstacles: number of circular no-fly zones (0: the paper's task; see
+            :class:`~hermpdqn.envs.base.NavigationEnvBase`).
         seed: seed of the env's ``torch.Generator`` (``None``: non-deterministic).
     """
 
@@ -54,6 +56,7 @@ class DirectNavigationEnv(NavigationEnvBase):
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
         time_scale: int | None = None,
+        obstacles: int = 0,
         seed: int | None = None,
     ) -> None:
         super().__init__(
@@ -63,6 +66,7 @@ class DirectNavigationEnv(NavigationEnvBase):
             out_of_bounds_terminates=out_of_bounds_terminates,
             max_steps=max_steps,
             time_scale=time_scale,
+            obstacles=obstacles,
             seed=seed,
         )
 
@@ -88,8 +92,9 @@ class DirectNavigationEnv(NavigationEnvBase):
         action_type, params = self._validate_action(tensordict)
         accel, turn = self._move_and_turn(action_type, params)
         s = self._s
+        x0, y0 = s["x"], s["y"]
         s["x"], s["y"], s["v"], s["h"], s["cos"], s["sin"] = uav_kinematics(
             s["x"], s["y"], s["v"], s["h"], accel, turn
         )
         success = reached_xy(s["x"], s["y"], s["tx"], s["ty"], self.goal_radius)
-        return self._finish_step(success, self._left_arena())
+        return self._finish_step(success, self._left_arena(), self._collided(x0, y0))

@@ -52,7 +52,9 @@ class RelayNavigationEnv(NavigationEnvBase):
     Goals (paper §4.2): with ``goal_switching=True`` (GSM), before the catch achieved = UAV
     position and desired = supply; after it achieved = supply (= UAV position) and desired =
     target. With ``goal_switching=False`` (conventional HER) achieved = supply, desired =
-    target throughout. The stage of a transition is ``("state", "carrying")`` at t and t+1.
+    target throughout. The stage of a transition is ``stage_key`` = ``("state", "carrying")``
+    at t and t+1 (0: fetch the supply, 1: deliver it); the hindsight replay reads the stage
+    through that key, for this task and for :class:`~hermpdqn.envs.MultiRelayNavigationEnv`.
 
     Args:
         num_envs: number of UAVs simulated in parallel (the env's batch size).
@@ -67,6 +69,8 @@ class RelayNavigationEnv(NavigationEnvBase):
         max_steps: episode length limit; reaching it sets ``truncated``.
         time_scale: the step-fraction feature is ``t / time_scale`` (default ``max_steps``; an
             evaluation env with a longer horizon keeps the training value).
+        obstacles: number of circular no-fly zones (0: the paper's task; see
+            :class:`~hermpdqn.envs.base.NavigationEnvBase`).
         seed: seed of the env's ``torch.Generator`` (``None``: non-deterministic).
     """
 
@@ -75,6 +79,8 @@ class RelayNavigationEnv(NavigationEnvBase):
     action_param_slots: ClassVar[tuple[tuple[int, ...], ...]] = ((0,), (1,), ())
     goal_radius: ClassVar[float] = 0.06
     catch_radius: ClassVar[float] = CATCH_RADIUS
+    stage_key: ClassVar[tuple[str, str]] = ("state", "carrying")
+    """The goal-switching stage (even: fetch a supply, odd: carry it), for the hindsight replay."""
 
     def __init__(
         self,
@@ -87,6 +93,7 @@ class RelayNavigationEnv(NavigationEnvBase):
         out_of_bounds_terminates: bool = True,
         max_steps: int = 100,
         time_scale: int | None = None,
+        obstacles: int = 0,
         seed: int | None = None,
     ) -> None:
         self.goal_switching = bool(goal_switching)
@@ -98,6 +105,7 @@ class RelayNavigationEnv(NavigationEnvBase):
             out_of_bounds_terminates=out_of_bounds_terminates,
             max_steps=max_steps,
             time_scale=time_scale,
+            obstacles=obstacles,
             seed=seed,
         )
 
@@ -128,6 +136,11 @@ class RelayNavigationEnv(NavigationEnvBase):
         s["sx"], s["sy"] = supply[0], supply[1]
         s["carry"] = torch.zeros((k,), dtype=torch.float32, device=self.device)
         return s
+
+    def _keep_clear(
+        self, s: dict[str, torch.Tensor]
+    ) -> list[tuple[torch.Tensor, torch.Tensor, float]]:
+        return [*super()._keep_clear(s), (s["sx"], s["sy"], self.catch_radius)]
 
     def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
         state = self._base_state(s)
@@ -161,6 +174,21 @@ class RelayNavigationEnv(NavigationEnvBase):
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action_type, params = self._validate_action(tensordict)
+        s = self._s
+        x0, y0 = s["x"], s["y"]
+        delivered = self._fly(action_type, params)
+        return self._finish_step(
+            self._on_delivery(delivered), self._left_arena(), self._collided(x0, y0)
+        )
+
+    def _on_delivery(self, delivered: torch.Tensor) -> torch.Tensor:
+        """The episode's success, given where the carried supply reached its target: here every
+        delivery (the multi-stage task moves on to the next pair instead, but for the last)."""
+        return delivered
+
+    def _fly(self, action_type: torch.Tensor, params: torch.Tensor) -> torch.Tensor:
+        """Apply one action to the state (eq. 5, the catch); ``[N]`` True where the supply now
+        lies within ``goal_radius`` of the target."""
         accel, turn = self._move_and_turn(action_type, params)
         s = self._s
         is_catch = action_type == keys.CATCH
@@ -176,5 +204,4 @@ class RelayNavigationEnv(NavigationEnvBase):
         # The carried supply moves with the UAV (snapped onto it at the catch).
         s["sx"] = _blend(carry, s["x"], s["sx"])
         s["sy"] = _blend(carry, s["y"], s["sy"])
-        success = reached_xy(s["sx"], s["sy"], s["tx"], s["ty"], self.goal_radius)
-        return self._finish_step(success, self._left_arena())
+        return reached_xy(s["sx"], s["sy"], s["tx"], s["ty"], self.goal_radius)

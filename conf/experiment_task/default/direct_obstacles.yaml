@@ -1,0 +1,4 @@
+# @package _global_
+# The direct task's defaults.
+defaults:
+  - /experiment_task/default/direct
