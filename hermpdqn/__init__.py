@@ -6,14 +6,19 @@ __version__ = "0.1.0"
 
 
 def _register_gymnasium_ids() -> None:
-    """Register the gymnasium ids of the two tasks (lazy entry points: torchrl is not imported)."""
+    """Register the gymnasium ids of the tasks (lazy entry points: torchrl is not imported)."""
     try:
         from gymnasium.envs.registration import register, registry
     except ImportError:  # gymnasium is a dependency, but keep `import hermpdqn` working without
         return
-    for env_id, entry_point in (
-        ("hermpdqn/DirectNavigation-v0", "hermpdqn.envs.gym_facade:DirectNavigationGymEnv"),
-        ("hermpdqn/RelayNavigation-v0", "hermpdqn.envs.gym_facade:RelayNavigationGymEnv"),
+    facade = "hermpdqn.envs.gym_facade"
+    zones = {"obstacles": 3}
+    for env_id, entry_point, kwargs in (
+        ("hermpdqn/DirectNavigation-v0", f"{facade}:DirectNavigationGymEnv", {}),
+        ("hermpdqn/RelayNavigation-v0", f"{facade}:RelayNavigationGymEnv", {}),
+        ("hermpdqn/MultiRelayNavigation-v0", f"{facade}:MultiRelayNavigationGymEnv", {}),
+        ("hermpdqn/DirectObstacleNavigation-v0", f"{facade}:DirectNavigationGymEnv", zones),
+        ("hermpdqn/RelayObstacleNavigation-v0", f"{facade}:RelayNavigationGymEnv", zones),
     ):
         if env_id not in registry:
             # gymnasium.make returns the env itself, not wrapped: gymnasium's wrappers do not
@@ -23,7 +28,11 @@ def _register_gymnasium_ids() -> None:
             # (tests/test_gym_facade.py). Behind other wrappers:
             # env.get_wrapper_attr("compute_reward").
             register(
-                id=env_id, entry_point=entry_point, order_enforce=False, disable_env_checker=True
+                id=env_id,
+                entry_point=entry_point,
+                kwargs=kwargs,
+                order_enforce=False,
+                disable_env_checker=True,
             )
 
 

@@ -52,6 +52,9 @@ class Episode:
     ``headings`` ``[T + 1]`` (rad) optional; ``target`` ``[2]``; ``supply`` ``[2]`` the supply's
     starting place (relay task) or None; ``catch_step`` the index into ``positions`` where the
     supply was picked up, or None; ``success`` whether the episode ended in the goal.
+    ``obstacles`` ``[M, 3]`` the no-fly zones (cx, cy, r) or None. With several supply–target
+    pairs, ``supplies`` and ``targets`` are ``[K, 2]`` and ``stage_steps`` the indices into
+    ``positions`` where each stage was reached (stage 1 = the first catch, 2 = its delivery, …).
     """
 
     positions: np.ndarray
@@ -60,6 +63,21 @@ class Episode:
     supply: np.ndarray | None = None
     catch_step: int | None = None
     success: bool = False
+    obstacles: np.ndarray | None = None
+    supplies: np.ndarray | None = None
+    targets: np.ndarray | None = None
+    stage_steps: list[int] | None = None
+
+    def arena(self) -> dict[str, Any]:
+        """The keyword arguments of :func:`draw_arena` for this episode."""
+        return {
+            "target": self.target,
+            "target_radius": 0.06 if self.supply is not None else 0.1,
+            "supply": self.supply,
+            "obstacles": self.obstacles,
+            "supplies": self.supplies,
+            "targets": self.targets,
+        }
 
 
 def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Episode:
@@ -86,7 +104,8 @@ def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Epi
         (part[keys.STATE_HEADING][:1], part["next", *keys.STATE_HEADING]), 0
     ).reshape(-1)
     supply = catch_step = None
-    if ("state", "supply") in part.keys(True):
+    names = part.keys(True)
+    if ("state", "supply") in names:
         supply = _np(part[keys.STATE_SUPPLY][0])
         carrying = part["next", *keys.STATE_CARRYING].reshape(-1)
         if bool(carrying.any()):
@@ -94,6 +113,17 @@ def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Epi
     success = (
         bool(part["next", keys.SUCCESS].reshape(-1)[-1]) if keys.SUCCESS in part["next"] else False
     )
+    extra: dict[str, Any] = {}
+    if ("state", "obstacles") in names:
+        extra["obstacles"] = _np(part["state", "obstacles"][0])
+    if ("state", "stage") in names:
+        extra["supplies"] = _np(part["state", "supplies"][0])
+        extra["targets"] = _np(part["state", "targets"][0])
+        stage = torch.cat((part["state", "stage"][:1], part["next", "state", "stage"]), 0)
+        stage = stage.reshape(-1)
+        steps = (stage[1:] != stage[:-1]).nonzero().reshape(-1).add(1).tolist()
+        # the last delivery ends the episode without a stage change
+        extra["stage_steps"] = steps + ([stage.numel() - 1] if success else [])
     return Episode(
         positions=_np(positions),
         target=_np(part[keys.STATE_TARGET][0]),
@@ -101,6 +131,7 @@ def episode_from_rollout(data: Any, env_index: int = 0, episode: int = 0) -> Epi
         supply=supply,
         catch_step=catch_step,
         success=success,
+        **extra,
     )
 
 
@@ -113,8 +144,16 @@ def draw_arena(
     catch_radius: float = 0.09,
     half_width: float = 1.0,
     margin: float = 0.1,
+    obstacles: ArrayLike | None = None,
+    supplies: ArrayLike | None = None,
+    targets: ArrayLike | None = None,
 ) -> None:
-    """The square arena ``[-half_width, half_width]²``, the target area and (relay) the supply."""
+    """The square arena ``[-half_width, half_width]²``, the target area and (relay) the supply.
+
+    ``obstacles`` ``[M, 3]`` draws the no-fly zones; ``supplies`` and ``targets`` ``[K, 2]``
+    draw every pair of the multi-stage relay task, numbered in the order they are done (then
+    ``target`` and ``supply`` are the first pair's).
+    """
     ax.add_patch(
         Rectangle(
             (-half_width, -half_width),
@@ -134,6 +173,25 @@ def draw_arena(
         s = _np(supply)
         ax.add_patch(Circle((s[0], s[1]), catch_radius, color="tab:orange", alpha=0.25))
         ax.plot([s[0]], [s[1]], marker="s", color="tab:orange", ls="none", label="supply")
+    if supplies is not None and targets is not None:
+        for i, (s, g) in enumerate(zip(_np(supplies), _np(targets), strict=True)):
+            if i:  # pair 0 is drawn above
+                ax.add_patch(Circle((g[0], g[1]), target_radius, color="tab:green", alpha=0.35))
+                ax.add_patch(Circle((s[0], s[1]), catch_radius, color="tab:orange", alpha=0.25))
+                ax.plot([s[0]], [s[1]], marker="s", color="tab:orange", ls="none")
+            ax.annotate(f"S{i + 1}", (s[0], s[1]), textcoords="offset points", xytext=(5, 5))
+            ax.annotate(f"T{i + 1}", (g[0], g[1]), textcoords="offset points", xytext=(5, 5))
+    if obstacles is not None:
+        for j, (cx, cy, r) in enumerate(_np(obstacles)):
+            ax.add_patch(
+                Circle(
+                    (cx, cy),
+                    r,
+                    color="dimgray",
+                    alpha=0.6,
+                    label="no-fly zone" if j == 0 else None,
+                )
+            )
     lim = half_width + margin
     ax.set_xlim(-lim, lim)
     ax.set_ylim(-lim, lim)
@@ -151,11 +209,20 @@ def draw_trajectory(
     label: str | None = None,
     catch_step: int | None = None,
     arrow_length: float = 0.08,
+    stage_steps: Sequence[int] | None = None,
 ) -> None:
-    """A flight path (dotted, as in the paper's Fig. 7), its start, and an arrow for the heading."""
+    """A flight path (dotted, as in the paper's Fig. 7), its start, and an arrow for the heading.
+
+    ``stage_steps`` (multi-stage relay) numbers the places where each stage was reached.
+    """
     p = _np(positions)
     ax.plot(p[:, 0], p[:, 1], ls=":", lw=1.5, color=color, label=label)
     ax.plot([p[0, 0]], [p[0, 1]], marker="o", color=color, ms=4, ls="none", label="start")
+    for n, step in enumerate(stage_steps or (), start=1):
+        if 0 <= step < len(p):
+            ax.annotate(
+                str(n), (p[step, 0], p[step, 1]), color=color, fontsize="small", weight="bold"
+            )
     if catch_step is not None and 0 <= catch_step < len(p):
         ax.plot(
             [p[catch_step, 0]],
@@ -209,7 +276,7 @@ def plot_episodes(
         target_radius if target_radius is not None else (0.06 if first.supply is not None else 0.1)
     )
     fig, ax = _figure(size_px)
-    draw_arena(ax, first.target, target_radius=radius, supply=first.supply)
+    draw_arena(ax, **{**first.arena(), "target_radius": radius})
     colors = ["red", "tab:blue", "tab:purple", "tab:brown", "tab:pink", "tab:gray"]
     for i, ep in enumerate(eps):
         draw_trajectory(
@@ -219,6 +286,7 @@ def plot_episodes(
             color=colors[i % len(colors)],
             label=f"UAV {i}" + (" (success)" if ep.success else ""),
             catch_step=ep.catch_step,
+            stage_steps=ep.stage_steps,
         )
     if title:
         ax.set_title(title)
@@ -239,10 +307,11 @@ def render_frame(
     supply: ArrayLike | None = None,
     trail: ArrayLike | None = None,
     size_px: int = 320,
+    obstacles: ArrayLike | None = None,
 ) -> np.ndarray:
     """The current scene as an ``[H, W, 3]`` uint8 RGB array (gymnasium ``rgb_array``)."""
     fig, ax = _figure(size_px)
-    draw_arena(ax, target, target_radius=target_radius, supply=supply)
+    draw_arena(ax, target, target_radius=target_radius, supply=supply, obstacles=obstacles)
     p = _np(position).reshape(1, 2)
     positions = p if trail is None else np.concatenate((_np(trail).reshape(-1, 2), p), 0)
     draw_trajectory(ax, positions, headings=[heading])
@@ -270,10 +339,14 @@ def plot_episode_grid(path: str | Path, episodes: Sequence[Episode], *, title: s
     FigureCanvasAgg(fig)
     for i, ep in enumerate(episodes):
         ax = fig.add_subplot(rows, cols, i + 1)
-        radius = 0.06 if ep.supply is not None else 0.1
-        draw_arena(ax, ep.target, target_radius=radius, supply=ep.supply)
+        draw_arena(ax, **ep.arena())
         draw_trajectory(
-            ax, ep.positions, headings=ep.headings, catch_step=ep.catch_step, label="UAV path"
+            ax,
+            ep.positions,
+            headings=ep.headings,
+            catch_step=ep.catch_step,
+            label="UAV path",
+            stage_steps=ep.stage_steps,
         )
         ax.set_title(f"episode {i}: {'success' if ep.success else 'failure'}", fontsize="small")
         ax.set_aspect("equal")

@@ -15,9 +15,14 @@ import hermpdqn  # noqa: F401 - registers the ids
 from hermpdqn.envs import DirectNavigationEnv, RelayNavigationEnv
 
 IDS = ["hermpdqn/DirectNavigation-v0", "hermpdqn/RelayNavigation-v0"]
+FUTURE_WORK_IDS = [
+    "hermpdqn/MultiRelayNavigation-v0",
+    "hermpdqn/DirectObstacleNavigation-v0",
+    "hermpdqn/RelayObstacleNavigation-v0",
+]
 
 
-@pytest.mark.parametrize("env_id", IDS)
+@pytest.mark.parametrize("env_id", IDS + FUTURE_WORK_IDS)
 def test_gymnasium_checker(env_id: str) -> None:
     env = gym.make(env_id)
     with warnings.catch_warnings():
@@ -25,7 +30,16 @@ def test_gymnasium_checker(env_id: str) -> None:
         check_env(env.unwrapped, skip_render_check=True)
 
 
-@pytest.mark.parametrize(("env_id", "k", "obs_dim"), [(IDS[0], 2, 6), (IDS[1], 3, 7)])
+@pytest.mark.parametrize(
+    ("env_id", "k", "obs_dim"),
+    [
+        (IDS[0], 2, 6),
+        (IDS[1], 3, 7),
+        (FUTURE_WORK_IDS[0], 3, 9),  # + one-hot of 2 pairs
+        (FUTURE_WORK_IDS[1], 2, 15),  # + 3 zones x (dx, dy, r)
+        (FUTURE_WORK_IDS[2], 3, 16),
+    ],
+)
 def test_spaces_and_goal_env_convention(env_id: str, k: int, obs_dim: int) -> None:
     env = gym.make(env_id)
     assert env.action_space["action_type"].n == k
@@ -125,3 +139,14 @@ def test_stable_baselines3_check_env_passes_on_gymnasium_make(env_id: str) -> No
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         sb3_checker.check_env(gym.make(env_id))
+
+
+def test_future_work_ids_build_their_tasks_and_render_the_zones() -> None:
+    multi = gym.make("hermpdqn/MultiRelayNavigation-v0", pairs=3).unwrapped
+    assert multi.env.pairs == 3 and multi.env.max_steps == 300
+    zoned = gym.make("hermpdqn/RelayObstacleNavigation-v0", render_mode="rgb_array").unwrapped
+    assert zoned.env.obstacles == 3
+    _, info = zoned.reset(seed=0)
+    assert info["obstacles"].shape == (3, 3) and info["collided"] is False
+    frame = zoned.render()
+    assert frame.ndim == 3 and frame.shape[-1] == 3

@@ -113,6 +113,32 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
     assert proc.stdout.count("training_curve.png") == 16
 
 
+def test_future_work_tasks_through_the_entry_point(tmp_path: Path) -> None:
+    envs = "relay_multi,direct_obstacles,relay_obstacles"
+    proc = _cli(
+        "-m", f"env={envs}", "algo=hermpdqn,herpdqn", *TINY, "episodes=2", "eval_episodes=5",
+        f"hydra.sweep.dir={tmp_path}/sweep", cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = sorted((tmp_path / "sweep").glob("*-seed0"))
+    assert len(runs) == 6, [r.name for r in runs]
+    for run in runs:
+        ev = json.loads((run / "eval.json").read_text())
+        extra = {"mean_pairs_delivered"} if "relay_multi" in run.name else set()
+        assert set(ev) == {*EVAL_KEYS, *extra, "networks", "by_networks"}
+        assert ev["collision_rate"] <= ev["failure_rate"]
+        config = load_checkpoint(run / "checkpoints" / "last.pt")["config"]["env"]
+        if "relay_multi" in run.name:
+            assert (config["pairs"], config["max_steps"], config["eval_max_steps"]) == (2, 200, 200)
+            assert 0.0 <= ev["mean_pairs_delivered"] <= 2.0
+        else:
+            assert config["obstacles"] == 3
+        assert (run / "trajectories.png").stat().st_size > 1000
+    # env.pairs sets the horizon: 100 steps per pair
+    proc = _cli("env=relay_multi", "env.pairs=3", "--cfg", "job", "--resolve", cwd=tmp_path)
+    assert proc.returncode == 0 and "max_steps: 300" in proc.stdout, proc.stderr[-2000:]
+
+
 def test_inclusive_seed_range_multirun(tmp_path: Path) -> None:
     proc = _cli(
         "seed=0..2", "-m", *TINY, "episodes=2", f"hydra.sweep.dir={tmp_path}/s", cwd=tmp_path

@@ -6,8 +6,10 @@ the GoalEnv convention (a Dict of ``observation``, ``achieved_goal``, ``desired_
 action space is ``Dict(action_type=Discrete(K), action_params=Box(-1, 1, (2,)))``, which
 TorchRL's ``GymWrapper`` converts (a ``Tuple`` action space would not).
 
-Registered ids (on ``import hermpdqn``): ``hermpdqn/DirectNavigation-v0`` and
-``hermpdqn/RelayNavigation-v0``; keyword arguments of ``gymnasium.make`` go to the wrapped
+Registered ids (on ``import hermpdqn``): ``hermpdqn/DirectNavigation-v0``,
+``hermpdqn/RelayNavigation-v0``, ``hermpdqn/MultiRelayNavigation-v0`` (two supply–target pairs)
+and the tasks with three no-fly zones, ``hermpdqn/DirectObstacleNavigation-v0`` and
+``hermpdqn/RelayObstacleNavigation-v0``; keyword arguments of ``gymnasium.make`` go to the wrapped
 env's constructor (e.g. ``goal_switching=False``, ``max_steps=200``). The wrapped env counts
 steps and truncates itself, so no ``TimeLimit`` wrapper is added.
 """
@@ -25,9 +27,15 @@ from tensordict import TensorDict
 from hermpdqn import keys
 from hermpdqn.envs.base import NavigationEnvBase
 from hermpdqn.envs.direct import DirectNavigationEnv
+from hermpdqn.envs.multi_relay import MultiRelayNavigationEnv
 from hermpdqn.envs.relay import RelayNavigationEnv
 
-__all__ = ["DirectNavigationGymEnv", "NavigationGymEnv", "RelayNavigationGymEnv"]
+__all__ = [
+    "DirectNavigationGymEnv",
+    "MultiRelayNavigationGymEnv",
+    "NavigationGymEnv",
+    "RelayNavigationGymEnv",
+]
 
 
 class NavigationGymEnv(gym.Env):
@@ -136,6 +144,7 @@ class NavigationGymEnv(gym.Env):
 
         td = self._last
         supply = td.get(keys.STATE_SUPPLY, None)
+        zones = td.get(("state", "obstacles"), None)
         return render_frame(
             td[keys.STATE_TARGET][0].numpy(),
             td[keys.STATE_POSITION][0].numpy(),
@@ -143,6 +152,7 @@ class NavigationGymEnv(gym.Env):
             target_radius=self.env.goal_radius,
             supply=None if supply is None else supply[0].numpy(),
             trail=np.stack(self._trail[:-1]) if len(self._trail) > 1 else None,
+            obstacles=None if zones is None else zones[0].numpy(),
         )
 
     # -------------------------------------------------------------- helpers
@@ -173,3 +183,9 @@ class RelayNavigationGymEnv(NavigationGymEnv):
     """``hermpdqn/RelayNavigation-v0``: the relay task (MOVE, TURN, CATCH) for one UAV."""
 
     env_class = RelayNavigationEnv
+
+
+class MultiRelayNavigationGymEnv(NavigationGymEnv):
+    """``hermpdqn/MultiRelayNavigation-v0``: K supply–target pairs in order for one UAV."""
+
+    env_class = MultiRelayNavigationEnv
