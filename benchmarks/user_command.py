@@ -140,7 +140,8 @@ def keep_policies(
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--env", required=True, choices=["direct", "relay"])
+    presets = sorted(f.stem for f in (ROOT / "conf" / "env").glob("*.yaml"))
+    p.add_argument("--env", required=True, choices=presets, help="a conf/env preset")
     p.add_argument("--algo", default="hermpdqn", choices=["hermpdqn", "herpdqn", "mpdqn", "pdqn"])
     p.add_argument("--seeds", default="0..6", help="the seed range, as the user types it")
     p.add_argument("--sweep-dir", type=Path, help="record a sweep of the command that already ran")
