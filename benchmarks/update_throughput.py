@@ -12,7 +12,8 @@ target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
 
 Timings of the variants are interleaved (one block of each per repeat) so that load from other
 processes on the shared cores hits them alike. ``--compile`` adds the fused update with
-``compile_step=True`` (multi-pass only; about a minute of compilation per network size here).
+``compile_step=True`` (multi-pass only), for the built-in loss and for a research subclass with
+its own target (``examples/double_q_loss.py``), beside that subclass on the autograd path.
 
 Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md
 section.
@@ -33,6 +34,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from benchmarks._results import update_section
+from examples.double_q_loss import DoubleQLoss
 from hermpdqn.modules import MultiPassQNet, make_agent
 from hermpdqn.objectives import PDQNLoss, PDQNUpdater
 
@@ -68,8 +70,11 @@ def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[f
     return [statistics.median(ts) for ts in times]
 
 
-def make_updater(task: str, qnet_kind: str = "multipass", **kwargs: object) -> PDQNUpdater:
-    """A seeded ``PDQNUpdater`` over fresh networks of ``SETUPS[task]`` (``kwargs`` go to it)."""
+def make_updater(
+    task: str, qnet_kind: str = "multipass", loss_class: type = PDQNLoss, **kwargs: object
+) -> PDQNUpdater:
+    """A seeded ``PDQNUpdater`` of ``loss_class`` over fresh networks of ``SETUPS[task]``
+    (``kwargs`` go to the updater)."""
     cfg = SETUPS[task]
     torch.manual_seed(0)
     agent = make_agent(
@@ -80,7 +85,7 @@ def make_updater(task: str, qnet_kind: str = "multipass", **kwargs: object) -> P
         qnet_kind=qnet_kind,
     )
     lr_a, lr_q = cfg["lr"]
-    return PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
+    return PDQNUpdater(loss_class(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
 
 
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
@@ -212,12 +217,21 @@ def main() -> None:
             variants = {"fast": {}, "autograd": {"hand_differentiated": False}}
             if args.compile and kind == "multipass":
                 variants["compiled"] = {"compile_step": True}
+                # a research subclass with its own target (examples/double_q_loss.py): the
+                # fused step calls its td_target, compiled alike
+                variants["research"] = {"compile_step": True, "loss_class": DoubleQLoss}
+                variants["research-autograd"] = {
+                    "hand_differentiated": False,
+                    "loss_class": DoubleQLoss,
+                }
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
             t_compile = float("nan")
-            if "compiled" in updaters:
-                t0 = time.perf_counter()
-                updaters["compiled"].step(batch)
-                t_compile = time.perf_counter() - t0
+            for name in ("compiled", "research"):
+                if name in updaters:
+                    t0 = time.perf_counter()
+                    updaters[name].step(batch)
+                    if name == "compiled":
+                        t_compile = time.perf_counter() - t0
             base = OriginalStyleUpdate(
                 obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
             )
@@ -269,13 +283,16 @@ def main() -> None:
             "updates as one graph; `compile_step=True`, the app's default for the relay budget), "
             "multi-pass:",
             "",
-            "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) |",
-            "|---|---|---|---|---|",
+            "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) "
+            "| research subclass (double-Q target), compiled (ms) | research / built-in, both compiled "
+            "| research subclass, autograd (ms) |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for task, ts, tc in compiled:
             lines.append(
                 f"| {task} | {ts['compiled'] * 1e3:.3f} | {ts['fast'] * 1e3:.3f} "
-                f"| {ts['fast'] / ts['compiled']:.2f}x | {tc:.0f} |"
+                f"| {ts['fast'] / ts['compiled']:.2f}x | {tc:.0f} | {ts['research'] * 1e3:.3f} "
+                f"| {ts['research'] / ts['compiled']:.2f}x | {ts['research-autograd'] * 1e3:.3f} |"
             )
     lines += [
         "",

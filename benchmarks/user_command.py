@@ -87,11 +87,15 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         "| seed | final greedy success (target networks) | online networks | run wall-clock (s) | compile (s) |",
         "|---|---|---|---|---|",
     ]
+    ends: dict[str, list[float]] = {}
     for seed, j in sorted(jobs.items()):
         if j["status"] != "completed":
             lines.append(f"| {seed} | {j['status']}: {j.get('error')} | — | — | — |")
             continue
         ev = json.loads((sweep / f"{j['algo']}-{j['task']}-seed{seed}" / "eval.json").read_text())
+        for key in ("failure_rate", "collision_rate", "timeout_rate", "mean_pairs_delivered"):
+            if key in ev:
+                ends.setdefault(key, []).append(ev[key])
         online = ev["by_networks"].get("online", {}).get("success_rate")
         compile_s = j["run"].get("wall_compile_s")
         lines.append(
@@ -107,6 +111,23 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
                 f"(IQM {g['success_iqm']:.3f} [{lo:.3f}, {hi:.3f}]), lowest seed "
                 f"{min(g['success_by_seed'].values()):.3f}, mean reward {g['mean_reward']:.2f}.",
             ]
+    if ends:
+        # How the other episodes ended, averaged over the seeds (eval.json of each run).
+        def mean(key: str) -> float:
+            return sum(ends[key]) / len(ends[key])
+
+        parts = [f"terminal failures {mean('failure_rate'):.3f}"]
+        if any(ends.get("collision_rate", [])):
+            parts[0] += (
+                f" (no-fly zones {mean('collision_rate'):.3f}, leaving the arena "
+                f"{mean('failure_rate') - mean('collision_rate'):.3f})"
+            )
+        parts.append(f"time-outs {mean('timeout_rate'):.3f}")
+        if "mean_pairs_delivered" in ends:
+            parts.append(
+                f"supply-target pairs delivered per episode {mean('mean_pairs_delivered'):.2f}"
+            )
+        lines += ["", "How the episodes ended, mean over the seeds: " + ", ".join(parts) + "."]
     return "\n".join(lines) + "\n"
 
 

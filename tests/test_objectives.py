@@ -192,7 +192,8 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
         # O(1) output weights, so that Q-values, actor outputs and their gradients are not ~0
         torch.nn.init.normal_(agent.qnet.module.out.weight, std=1.0)
         torch.nn.init.normal_(agent.actor.module.out.weight, std=1.0)
-        loss = PDQNLoss(agent.actor, agent.qnet, loss_function=kw.get("loss_function", "l2"))
+        loss_class = kw.get("loss_class", PDQNLoss)
+        loss = loss_class(agent.actor, agent.qnet, loss_function=kw.get("loss_function", "l2"))
         out.append(
             PDQNUpdater(
                 loss,
@@ -416,6 +417,71 @@ def test_a_loss_that_overrides_forward_never_takes_the_fused_path() -> None:
     actor, qnet = make_actor(6), make_qnet(6, ((0,), (1,)))
     assert PDQNUpdater(PDQNLoss(actor, qnet)).hand_differentiated
     assert not PDQNUpdater(Custom(make_actor(6), make_qnet(6, ((0,), (1,))))).hand_differentiated
+
+
+class _DoubleQ(PDQNLoss):
+    """A research loss with its own target only: the online networks pick the next action."""
+
+    @torch.no_grad()
+    def td_target(self, next_features, reward, terminated):
+        online = self._qvalues(
+            self.qvalue_network_params,
+            next_features,
+            self._actor(self.actor_network_params, next_features),
+        )
+        target = self._qvalues(
+            self.target_qvalue_network_params,
+            next_features,
+            self._actor(self.target_actor_network_params, next_features),
+        )
+        value = target.gather(-1, online.argmax(-1, keepdim=True)).squeeze(-1)
+        return self.bootstrap(reward, terminated, value).clamp(*self.target_bounds)
+
+
+class _HalfActor(PDQNLoss):
+    def losses(self, *args):
+        out = super().losses(*args)
+        out["loss_actor"] = 0.5 * out["loss_actor"]
+        return out
+
+
+@pytest.mark.parametrize("kind", ["multipass", "singlepass"])
+@pytest.mark.parametrize("slots", [DIRECT, RELAY], ids=["direct", "relay"])
+def test_a_loss_with_its_own_target_takes_the_fused_path_and_equals_autograd(kind, slots):
+    fast, ref = _updater_pair(kind, slots, loss_class=_DoubleQ)
+    assert fast.hand_differentiated and fast._fused.custom_target
+    assert not ref.hand_differentiated
+    plain, _ = _updater_pair(kind, slots)
+    assert not plain._fused.custom_target
+    differs = False
+    for i in range(10):
+        b = _batch(32, 5, len(slots), seed=i % 4)
+        mf, mr, mp = fast.step(b.clone()), ref.step(b.clone()), plain.step(b.clone())
+        for key in sorted(mr.keys()):
+            torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+        differs |= not torch.allclose(mf["target_value"], mp["target_value"])
+    assert differs, "the double-Q target should differ from eq. 14's"
+    for key, value in ref.loss.state_dict().items():
+        torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.slow
+def test_compiled_fused_step_with_a_custom_target_equals_autograd_step():
+    fast, ref = _updater_pair("multipass", RELAY, loss_class=_DoubleQ)
+    fast._fused.compile()
+    torch._dynamo.reset()
+    for i in range(6):
+        b = _batch(32, 5, 3, seed=i % 4)
+        mf, mr = fast.step(b.clone()), ref.step(b.clone())
+        for key in sorted(mr.keys()):
+            torch.testing.assert_close(mf[key], mr[key], rtol=1e-4, atol=1e-5)
+    # the graph ran (no fall-back to the eager step)
+    assert fast._fused._apply_fn is not None and fast.compile_seconds is not None
+
+
+def test_a_loss_that_overrides_losses_never_takes_the_fused_path() -> None:
+    fast, _ = _updater_pair("multipass", DIRECT, loss_class=_HalfActor)
+    assert not fast.hand_differentiated and fast.update_path == "autograd-eager"
 
 
 def test_failure_value_bootstraps_failed_terminals_only() -> None:

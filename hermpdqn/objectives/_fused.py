@@ -117,9 +117,14 @@ class FusedPDQNStep:
         qvalue_max_grad_norm: float | None,
         tau: float,
         matmul_precision: str = "float32",
+        custom_target: bool = False,
     ) -> None:
         check_matmul_precision(matmul_precision)
         self.matmul_precision = matmul_precision
+        # A loss subclass with its own td_target (a double-Q target, say): the step calls it for
+        # the target instead of computing eq. 14 inline. The target carries no gradient, so the
+        # hand-differentiated losses and gradients stay exact for any target.
+        self.custom_target = bool(custom_target)
         self._bf16 = matmul_precision == "bfloat16"
         self.loss = loss
         self.actor_net: ActorParamNet = loss.actor_network.module
@@ -195,6 +200,14 @@ class FusedPDQNStep:
         self.v_actor, self.v_q = self.exp_avg_sq[:n_a], self.exp_avg_sq[n_a:]
         self._ptrs = [p.data_ptr() for p in self._params] + [t.data_ptr() for t in targets]
         self._targets = targets
+        if self.custom_target:
+            # the loss's own td_target reads these views (see PDQNLoss._weight_views)
+            loss._weight_views = {
+                "actor_network_params": self.wa,
+                "target_actor_network_params": self.ta,
+                "qvalue_network_params": self.wq,
+                "target_qvalue_network_params": self.tq,
+            }
 
     def _layout_intact(self) -> bool:
         """False if a weight's storage moved (``module.to(...)`` and the like)."""
@@ -364,15 +377,18 @@ class FusedPDQNStep:
         loss, qnet = self.loss, self.qnet
         b = feats.shape[0]
         # eq. 14 with the target networks (their forward_with, on the target views)
-        if self._bf16:
-            next_x = self._actor_forward(next_feats, self.ta)[2]
-            next_q = self._target_q_values(next_feats, next_x)
+        if self.custom_target:
+            target = loss.td_target(next_feats, reward, terminated)
         else:
-            next_x = self.actor_net.forward_with(self.ta, next_feats)
-            next_q = qnet.forward_with(self.tq, next_feats, next_x)
-        target = loss.bootstrap(reward, terminated, next_q.amax(-1))
-        if loss.target_bounds is not None:
-            target = target.clamp_(*loss.target_bounds)
+            if self._bf16:
+                next_x = self._actor_forward(next_feats, self.ta)[2]
+                next_q = self._target_q_values(next_feats, next_x)
+            else:
+                next_x = self.actor_net.forward_with(self.ta, next_feats)
+                next_q = qnet.forward_with(self.tq, next_feats, next_x)
+            target = loss.bootstrap(reward, terminated, next_q.amax(-1))
+            if loss.target_bounds is not None:
+                target = target.clamp_(*loss.target_bounds)
 
         # Forward: rows [0, B) are the Q-loss copy (stored action, eq. 13), rows [B, (C+1)B) the
         # C actor copies (eq. 15; C = K multi-pass copies, or 1 single-pass copy).

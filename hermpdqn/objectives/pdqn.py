@@ -21,6 +21,7 @@ updated Q.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -139,7 +140,18 @@ class PDQNLoss(LossModule):
         self._q_wkeys = [_tuple_key(n) for n, _ in qvalue_network.named_parameters()]
 
     # ------------------------------------------------------------------ network evaluation
+    #: Set by the fused update for a loss with its own target: each weight set's plain views
+    #: of the fused step's flat buffers, by attribute name, which ``_weights`` hands out
+    #: instead of the Parameters. The same numbers (one storage); inside the compiled graph
+    #: the target then reads the very tensors the rest of the step does (torch.compile refuses
+    #: a graph whose inputs alias one storage through both Parameters and views).
+    _weight_views: dict[str, list[Tensor]] | None = None
+
     def _weights(self, params: TensorDictBase, wkeys: Sequence[tuple[str, ...]]) -> list[Tensor]:
+        if self._weight_views is not None:
+            for name, views in self._weight_views.items():
+                if params is getattr(self, name):
+                    return views
         return [params.get(k) for k in wkeys]
 
     def _actor(self, params: TensorDictBase, features: Tensor) -> Tensor:
@@ -290,6 +302,16 @@ class PDQNLoss(LossModule):
         return TensorDict(out, batch_size=[])
 
 
+def _overrides(loss: PDQNLoss, name: str) -> bool:
+    """Whether ``type(loss)`` replaces PDQNLoss's method ``name``.
+
+    Compared through ``inspect.unwrap``: torchrl's ``LossModule`` re-wraps ``forward`` on every
+    subclass, so ``type(loss).forward is PDQNLoss.forward`` is False even where the subclass
+    leaves it alone.
+    """
+    return inspect.unwrap(getattr(type(loss), name)) is not inspect.unwrap(getattr(PDQNLoss, name))
+
+
 class ForeachSoftUpdate(SoftUpdate):
     """torchrl's ``SoftUpdate`` of a loss's targets (target <- target + τ·(source - target)),
     stepped with one foreach lerp over tensor lists gathered once.
@@ -401,6 +423,7 @@ class PDQNUpdater:
                 qvalue_max_grad_norm,
                 tau,
                 matmul_precision=matmul_precision,
+                custom_target=_overrides(loss, "td_target"),
             )
             if compile_step:
                 self._fused.compile(steps_per_call=steps_per_call)
@@ -421,12 +444,15 @@ class PDQNUpdater:
 
     @staticmethod
     def fused_supported(loss: Any) -> bool:
-        """Whether the fused update can run ``loss``: a :class:`PDQNLoss` whose ``forward`` is
-        PDQNLoss's own (the fused step implements that maths; a subclass overriding ``forward``
-        changes it and must run through its forward instead) over the built-in networks."""
+        """Whether the fused update can run ``loss``: a :class:`PDQNLoss` whose ``forward`` and
+        ``losses`` are PDQNLoss's own (the fused step implements that maths; a subclass that
+        overrides either changes it and runs through autograd instead) over the built-in
+        networks. A subclass may override ``td_target`` or ``bootstrap`` (its own target, a
+        double-Q one say): the target carries no gradient, and the fused step calls them."""
         return (
             isinstance(loss, PDQNLoss)
-            and type(loss).forward is PDQNLoss.forward
+            and not _overrides(loss, "forward")
+            and not _overrides(loss, "losses")
             and fused_supported(loss.actor_network.module, loss.qvalue_network.module)
         )
 
