@@ -88,6 +88,47 @@ def make_updater(
     return PDQNUpdater(loss_class(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
 
 
+def compiled_autograd_step(updater: PDQNUpdater) -> Callable[[TensorDict], object]:
+    """An autograd update through ``torch.compile``, for comparison with the fused step: the
+    loss's tensor-level ``losses`` (any subclass that keeps ``forward``), backward, clipping,
+    Adam (foreach, which dynamo traces) and the soft update in one compiled function, fed
+    the batch's tensors (a TensorDict built inside the graph breaks it in pieces)."""
+    loss = updater.loss
+    features = loss.goal_features.module
+    params = updater.qvalue_params + updater.actor_params
+    for optim in (updater.actor_optim, updater.qvalue_optim):
+        for group in optim.param_groups:
+            group["fused"], group["foreach"] = None, True
+
+    def step(obs, ag, dg, action_type, action_params, reward, nobs, nag, ndg, terminated):
+        out = loss.losses(
+            features(obs, ag, dg), action_type, action_params, reward,
+            features(nobs, nag, ndg), terminated,
+        )  # fmt: skip
+        (out["loss_qvalue"] + out["loss_actor"]).backward()
+        nn.utils.clip_grad_norm_(updater.qvalue_params, 1.0, foreach=True)
+        nn.utils.clip_grad_norm_(updater.actor_params, 1.0, foreach=True)
+        updater.qvalue_optim.step()
+        updater.actor_optim.step()
+        for p in params:
+            p.grad = None
+        updater.soft_update.step()
+        return {k: v.detach() for k, v in out.items()}
+
+    compiled = torch.compile(step)
+
+    def run(batch: TensorDict) -> object:
+        nxt = batch["next"]
+        return compiled(
+            batch["observation"], batch["achieved_goal"], batch["desired_goal"],
+            batch["action", "action_type"], batch["action", "action_params"],
+            nxt["reward"].reshape(-1), nxt["observation"], nxt["achieved_goal"],
+            nxt["desired_goal"], nxt["terminated"].reshape(-1),
+        )  # fmt: skip
+
+    return run
+
+
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
     def obs() -> dict[str, torch.Tensor]:
         return {
@@ -236,8 +277,16 @@ def main() -> None:
                 obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
             )
             fns = [lambda u=u, bt=batch: u.step(bt) for u in updaters.values()]
+            names = list(updaters)
+            if "research" in updaters:
+                ca = compiled_autograd_step(
+                    make_updater(task, kind, DoubleQLoss, hand_differentiated=False)
+                )
+                ca(batch)  # compiles
+                fns.append(lambda ca=ca, bt=batch: ca(bt))
+                names.append("research-autograd-compiled")
             fns.append(lambda b=base, a=args_orig: b.step(*a))
-            ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
+            ts = dict(zip([*names, "base"], timeit_many(fns, n, repeats), strict=True))
             rows.append((task, kind, ts, t_compile))
 
         net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
@@ -285,14 +334,15 @@ def main() -> None:
             "",
             "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) "
             "| research subclass (double-Q target), compiled (ms) | research / built-in, both compiled "
-            "| research subclass, autograd (ms) |",
-            "|---|---|---|---|---|---|---|---|",
+            "| research subclass, autograd (ms) | research subclass, autograd compiled (ms) |",
+            "|---|---|---|---|---|---|---|---|---|",
         ]
         for task, ts, tc in compiled:
             lines.append(
                 f"| {task} | {ts['compiled'] * 1e3:.3f} | {ts['fast'] * 1e3:.3f} "
                 f"| {ts['fast'] / ts['compiled']:.2f}x | {tc:.0f} | {ts['research'] * 1e3:.3f} "
-                f"| {ts['research'] / ts['compiled']:.2f}x | {ts['research-autograd'] * 1e3:.3f} |"
+                f"| {ts['research'] / ts['compiled']:.2f}x | {ts['research-autograd'] * 1e3:.3f} "
+                f"| {ts['research-autograd-compiled'] * 1e3:.3f} |"
             )
     lines += [
         "",
