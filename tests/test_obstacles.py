@@ -174,7 +174,8 @@ def test_partial_reset_redraws_only_the_reset_envs_zones() -> None:
     assert torch.equal(td["state", "obstacles"], before)
 
 
-def test_collisions_stay_terminal_under_every_hindsight_goal() -> None:
+@pytest.mark.parametrize("failures_under_every_goal", [False, True])
+def test_collisions_stay_terminal_under_every_hindsight_goal(failures_under_every_goal) -> None:
     env = DirectNavigationEnv(4, obstacles=1, seed=0)
     td = env.reset()
     rows = []
@@ -186,12 +187,24 @@ def test_collisions_stay_terminal_under_every_hindsight_goal() -> None:
     batch = torch.stack(rows, 1)  # [4, 3]: one-step episodes that all collide
     assert bool(batch["next", "state", "collided"].all())
     buffer = HindsightReplayBuffer(
-        capacity=64, compute_reward=env.compute_reward, strategy="future", k=4, seed=0
+        capacity=64,
+        compute_reward=env.compute_reward,
+        strategy="future",
+        k=4,
+        seed=0,
+        failures_under_every_goal=failures_under_every_goal,
     )
     buffer.extend_trajectories(batch)
     sample = buffer.sample(256)
-    assert bool(sample["hindsight", "relabelled"].any())
+    relabelled = sample["hindsight", "relabelled"].squeeze(-1)
+    assert bool(relabelled.any())
     assert bool(sample["next", "terminated"].all())
+    reward = sample["next", "reward"].squeeze(-1)
+    if failures_under_every_goal:
+        assert bool((reward == -1).all())
+    else:
+        # a one-step episode's future goal is its own end point, inside the zone: "reached"
+        assert bool((reward[relabelled] == 0).all()) and bool((reward[~relabelled] == -1).all())
 
 
 class _ZoneAhead(DirectNavigationEnv):

@@ -114,6 +114,7 @@ ALLOWED: dict[str, str] = {
     "replay.strategy": _one_of(HINDSIGHT_STRATEGIES),
     "replay.k": "must be >= 0",
     "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
+    "replay.failures_under_every_goal": "must be true or false",
     "replay.sample_loss_keys_only": "must be true or false",
     # exploration
     "exploration.eps_initial": "must be in [0, 1]",
@@ -339,6 +340,10 @@ class ReplayConfig:
     gsm_subgoal: str = "catch"
     """Goal switching only: a hindsight stage-1 goal is reached by a CATCH within the catch radius
     of it (catch, default) or by any step ending within the goal radius (reach, original code)."""
+    failures_under_every_goal: bool = False
+    """A step that ended its episode without success (leaving the arena, entering a no-fly zone)
+    stays a failure whatever goal it is relabelled with: reward -1, terminal (false: a hindsight
+    goal at the failure's own end point counts as reached)."""
     sample_loss_keys_only: bool = True
     """Samples carry only the keys the loss reads (its ``in_keys``) and the relabeller needs,
     not the raw physics under ``state`` (faster sampling; see

@@ -243,6 +243,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         gsm_subgoal: with goal switching, what reaching a hindsight stage-1 goal means:
             ``"catch"`` (default, a CATCH within ``catch_radius``) or ``"reach"`` (original code).
         catch_radius: the relay env's ``catch_radius`` (0.09).
+        failures_under_every_goal: a step that ended its episode without success stays a failure
+            under every goal (see :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
         stage_key: with goal switching, the env's ``stage_key`` (``("state", "carrying")`` for
             the relay task, ``("state", "stage")`` for the multi-stage relay task).
         batch_size: default sample size.
@@ -268,6 +270,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         gsm_subgoal: GsmSubgoal = "catch",
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
+        failures_under_every_goal: bool = False,
         batch_size: int = 128,
         seed: int | None = None,
         storage: Literal["tensor", "memmap"] = "tensor",
@@ -294,6 +297,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             gsm_subgoal=gsm_subgoal,
             catch_radius=catch_radius,
             stage_key=stage_key,
+            failures_under_every_goal=failures_under_every_goal,
         )
         if storage == "tensor":
             store: Storage = LazyTensorStorage(capacity)

@@ -198,6 +198,11 @@ class HindsightRelabeller:
             step within the goal radius, the original code); see the module docstring.
         catch_radius: distance within which a CATCH attaches the supply (relay: 0.09).
         catch_action: index of the CATCH action (``keys.CATCH``).
+        failures_under_every_goal: a transition whose step ended the episode without success
+            (a goal-independent failure: leaving the arena, a no-fly zone) keeps reward -1 and
+            stays terminal under every goal; otherwise a hindsight goal at the failure's own end
+            point (``future`` draws it for the last step of every failed episode) counts as
+            reached, teaching that the failure reaches a goal.
         stage_key: with goal switching, where a transition's stage lies (the env's
             ``stage_key``: ``("state", "carrying")`` for the relay task, ``("state", "stage")``
             for the multi-stage relay task); even stages fetch, odd stages carry.
@@ -216,6 +221,7 @@ class HindsightRelabeller:
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         catch_action: int = keys.CATCH,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
+        failures_under_every_goal: bool = False,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
@@ -236,6 +242,7 @@ class HindsightRelabeller:
         self.gsm_subgoal: GsmSubgoal = gsm_subgoal
         self.catch_radius = float(catch_radius)
         self.catch_action = int(catch_action)
+        self.failures_under_every_goal = bool(failures_under_every_goal)
         self.stage_key: tuple[str, ...] = (
             (stage_key,) if isinstance(stage_key, str) else tuple(stage_key)
         )
@@ -262,7 +269,7 @@ class HindsightRelabeller:
             (nxt, keys.TERMINATED),
             (nxt, keys.TRUNCATED),
         ]
-        if self.terminal_on_relabelled_success:
+        if self.terminal_on_relabelled_success or self.failures_under_every_goal:
             out.append((nxt, keys.SUCCESS))
         if self.goal_switching:
             out += [self.stage_key, (nxt, *self.stage_key)]
@@ -337,6 +344,11 @@ class HindsightRelabeller:
                 reward = torch.where(pre_catch_real, catch.to(torch.float32) - 1.0, reward)
                 reached = reached & ~pre_catch_real
         terminated = nxt.get(keys.TERMINATED)
+        if self.failures_under_every_goal:
+            # terminated without success: the env's goal-independent failures
+            failed = terminated & ~nxt.get(keys.SUCCESS)
+            reward = torch.where(failed, -1.0, reward)
+            reached = reached & ~failed
         if self.terminal_on_relabelled_success:
             # Out-of-bounds termination is goal-independent; success termination follows the goal.
             terminated = terminated & ~nxt.get(keys.SUCCESS)
@@ -358,5 +370,6 @@ class HindsightRelabeller:
             f"successes_terminate={self.successes_terminate}, goal_switching={self.goal_switching}, "
             f"terminal_on_relabelled_success={self.terminal_on_relabelled_success}, "
             f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius}, "
-            f"stage_key={self.stage_key!r})"
+            f"stage_key={self.stage_key!r}, "
+            f"failures_under_every_goal={self.failures_under_every_goal})"
         )
