@@ -106,7 +106,21 @@ def main(cfg: DictConfig) -> float:
         from hermpdqn.app.sweep import write_job_status
 
         write_job_status(hc.runtime.output_dir, status)
+        if code >= 128:
+            # A signal stops the sweep, not only this job: the launcher would go on to the next.
+            raise _SweepStopped(code, str(hc.sweep.dir))
     return float("nan") if final is None else float(final["success_rate"])
+
+
+class _SweepStopped(BaseException):
+    """A job of a multirun was interrupted by a signal: the whole sweep stops (exit 128 + signal).
+
+    A BaseException, so that Hydra's launcher and error reporting (which catch ``Exception``)
+    let it through to ``__main__``."""
+
+    def __init__(self, code: int, sweep_dir: str) -> None:
+        super().__init__(code, sweep_dir)
+        self.code, self.sweep_dir = code, sweep_dir
 
 
 _last_error: str | None = None
@@ -262,8 +276,22 @@ if __name__ == "__main__":
     os.environ[SWEPT_KEYS_ENV] = ",".join(swept_keys(sys.argv[1:]))
     try:
         main()
-    except _Interrupted as stop:  # during Hydra's composition or the summary, before any run
-        print(f"interrupted by {stop.args[0]} before training started", file=sys.stderr)
+    except _Interrupted as stop:  # during composition, or while a sweep's workers train
+        if "-m" in sys.argv or "--multirun" in sys.argv:
+            print(
+                f"sweep interrupted by {stop.args[0]}; the same command with "
+                "hydra.sweep.dir=<its folder> resumes its runs",
+                file=sys.stderr,
+            )
+        else:
+            print(f"interrupted by {stop.args[0]} before training started", file=sys.stderr)
         sys.exit(128 + stop.signum)
+    except _SweepStopped as stop:
+        print(
+            f"sweep stopped by {signal.Signals(stop.code - 128).name}; the same command with "
+            f"hydra.sweep.dir={stop.sweep_dir} resumes its runs",
+            file=sys.stderr,
+        )
+        sys.exit(stop.code)
     _print_sweep_summary()
     sys.exit(_exit_code)
