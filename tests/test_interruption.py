@@ -19,7 +19,9 @@ SHAPE = [*TINY, "num_envs=4", "episodes=8", "progress=null", "eval.num_envs=10"]
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_during_start_up_exits_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
     proc = start_cli("hermpdqn.train", *SHAPE, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
-    time.sleep(1.0)  # importing and composing
+    # importing torch and composing take several seconds; by now the CLI has installed its
+    # handlers (the package import before it, gymnasium and numpy, is well under a second idle)
+    time.sleep(2.5)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 128 + int(sig), err[-2000:]
