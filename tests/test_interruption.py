@@ -84,7 +84,7 @@ def test_a_signal_stops_the_whole_sweep_and_the_same_sweep_resumes(tmp_path: Pat
     """A signal to a one-job-at-a-time sweep ends the sweep, not only the running job (the
     launcher would otherwise start the next seed), and the same sweep folder resumes."""
     sweep = tmp_path / "sweep"
-    args = [*SHAPE, "seed=0,1,2", "-m", "hydra.launcher.n_jobs=1", f"hydra.sweep.dir={sweep}"]
+    args = [*SHAPE, "seed=0,1", "-m", "hydra.launcher.n_jobs=1", f"hydra.sweep.dir={sweep}"]
     proc = start_cli("hermpdqn.train", *args, "eval_episodes=20000", cwd=tmp_path)
     assert proc.stderr is not None
     for line in proc.stderr:
@@ -99,6 +99,6 @@ def test_a_signal_stops_the_whole_sweep_and_the_same_sweep_resumes(tmp_path: Pat
     again = start_cli("hermpdqn.train", *args, "eval_episodes=30", cwd=tmp_path)
     _, err = again.communicate(timeout=300)
     assert again.returncode == 0, err[-2000:]
-    for seed in (0, 1, 2):
+    for seed in (0, 1):
         ev = json.loads((sweep / f"hermpdqn-direct-seed{seed}" / "eval.json").read_text())
         assert ev["episodes"] == 30

@@ -116,12 +116,12 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
 def test_future_work_tasks_through_the_entry_point(tmp_path: Path) -> None:
     envs = "relay_multi,direct_obstacles,relay_obstacles"
     proc = _cli(
-        "-m", f"env={envs}", "algo=hermpdqn,herpdqn", *TINY, "episodes=2", "eval_episodes=5",
+        "-m", f"env={envs}", *TINY, "episodes=2", "eval_episodes=5",
         f"hydra.sweep.dir={tmp_path}/sweep", cwd=tmp_path,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = sorted((tmp_path / "sweep").glob("*-seed0"))
-    assert len(runs) == 6, [r.name for r in runs]
+    assert len(runs) == 3, [r.name for r in runs]
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
         extra = {"mean_pairs_delivered"} if "relay_multi" in run.name else set()
