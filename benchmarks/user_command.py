@@ -60,6 +60,9 @@ def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, flo
     return sweep, wall
 
 
+_COMMAND_KEYS = ("env", "algo", "seed")
+
+
 def section_body(sweep: Path, command: str, wall: float | None, note: str) -> str:
     summary = summarize_sweep(sweep)
     jobs = {}
@@ -79,9 +82,27 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         wall_text = f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)"
     runs = [j["run"] for j in jobs.values() if j["run"]]
     paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products" for r in runs})
+    # The overrides the sweep was started with beyond the command (hydra.* included), so that
+    # a sweep run with more than the user's command says so.
+    import yaml
+
+    record = sweep / "multirun.yaml"
+    recorded = yaml.safe_load(record.read_text())["hydra"]["overrides"] if record.is_file() else {}
+    added = [
+        o
+        for o in recorded.get("hydra", [])
+        if not o.startswith(("hydra.sweep.dir=", "hydra.mode="))
+    ]
+    added += [o for o in recorded.get("task", []) if o.split("=", 1)[0] not in _COMMAND_KEYS]
+    launcher = (
+        "one job at a time, one torch thread"
+        if "hydra.launcher.n_jobs=1" in added
+        else "the default launcher (one job per core, one torch thread each)"
+    )
+    extra = f" plus `{' '.join(added)}`" if added else ", nothing else"
     lines = [
-        f"`{command}`, nothing else: {len(jobs)} jobs on {cpu_model()}, "
-        f"{os.cpu_count()} cores, the default launcher (one job per core, one torch thread each). "
+        f"`{command}`{extra}: {len(jobs)} jobs on {cpu_model()}, "
+        f"{os.cpu_count()} cores, {launcher}. "
         f"Sweep wall-clock: **{wall_text}**. Update: {'; '.join(paths)}. {note}".rstrip(),
         "",
         "| seed | final greedy success (target networks) | online networks | run wall-clock (s) | compile (s) |",
