@@ -222,6 +222,8 @@ def test_an_episodes_minibatches_come_from_one_draw(tmp_path: Path, monkeypatch)
         ("num_envs=1",),
         ("num_envs=3", "env=relay", "steps_per_batch=2"),
         ("num_envs=2", "eval.networks=average", "eval.average_tau=0.1"),
+        # the multi-stage task with zones: its pairs, stage and zones are part of the env state
+        ("num_envs=3", "env=relay_multi", "env.obstacles=2", "steps_per_batch=2"),
     ],
 )
 def test_resume_equals_training_straight(tmp_path: Path, overrides: tuple[str, ...]) -> None:
