@@ -332,3 +332,19 @@ def test_trajectory_plots_number_the_stages_and_draw_the_zones(tmp_path) -> None
     assert episode.obstacles.shape == (2, 3) and episode.supplies.shape == (2, 2)
     png = plot_episode_grid(tmp_path / "multi.png", [episode])
     assert png.stat().st_size > 1000
+
+
+def test_the_schema_bounds_are_the_envs_own() -> None:
+    """The config schema must not import torch (the CLI answers at once), so it writes the
+    environments' limits as numbers: they must stay the envs' constants."""
+    from omegaconf import OmegaConf
+
+    from hermpdqn.app.config import ALLOWED, register_configs
+    from hermpdqn.envs.base import MAX_OBSTACLES
+    from hermpdqn.envs.multi_relay import MAX_PAIRS, STEPS_PER_PAIR
+
+    assert f"1..{MAX_PAIRS}" in ALLOWED["env.pairs"]
+    assert f"0..{MAX_OBSTACLES}" in ALLOWED["env.obstacles"]
+    register_configs()
+    horizon = OmegaConf.create({"pairs": 3, "steps": "${hermpdqn_horizon:${pairs}}"}).steps
+    assert horizon == 3 * STEPS_PER_PAIR

@@ -29,6 +29,8 @@ EVAL_KEYS = (
     "mean_length",
     "episodes",
 )
+STAGED_EVAL_KEYS = ("mean_pairs_delivered",)
+"""Added to the result for tasks with several supply-target pairs."""
 
 
 @torch.no_grad()
@@ -126,8 +128,8 @@ def evaluate_policy(
             collided = nxt_state["collided"].squeeze(-1)[:take]
             totals["collision"] += float((first_done & collided).any(-1).double().sum())
         if "stage" in nxt_state:
-            # the stage at each episode's last step: pairs delivered = (stage + 1) // 2, and
-            # the last pair counts once delivered (its stage stays 2K - 1)
+            # the stage at each episode's last step: stage // 2 pairs were delivered before it,
+            # and a success adds the last pair (whose delivery leaves the stage at 2K - 1)
             staged = True
             stage = nxt_state["stage"].squeeze(-1)[:take]
             last = (stage * first_done).sum(-1)

@@ -42,7 +42,7 @@ from hermpdqn.app.checkpoint import (
     save_checkpoint,
 )
 from hermpdqn.app.config import ConfigError, TrainConfig, validate
-from hermpdqn.app.evaluation import evaluate_policy
+from hermpdqn.app.evaluation import EVAL_KEYS, STAGED_EVAL_KEYS, evaluate_policy
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
 from hermpdqn.app.resources import check_run_fits, peak_rss_bytes, rss_bytes
@@ -59,15 +59,7 @@ from hermpdqn.data.protocol import check_replay_buffer
 
 log = logging.getLogger(__name__)
 # The periodic evaluation's keys logged as eval/<key> (for eval.networks).
-_EVAL_LOGGED = (
-    "success_rate",
-    "failure_rate",
-    "collision_rate",
-    "timeout_rate",
-    "mean_reward",
-    "mean_length",
-    "mean_pairs_delivered",
-)
+_EVAL_LOGGED = tuple(k for k in (*EVAL_KEYS, *STAGED_EVAL_KEYS) if k != "episodes")
 
 
 class TrainingInterrupted(Exception):

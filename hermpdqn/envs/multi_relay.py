@@ -14,7 +14,7 @@ from typing import Any, ClassVar
 import torch
 from torchrl.data import Bounded, Unbounded
 
-from hermpdqn.envs.base import START_CLEARANCE, TARGET_HALF_WIDTH, any_true, as_float, reached_xy
+from hermpdqn.envs.base import START_CLEARANCE, TARGET_HALF_WIDTH, any_true, as_float
 from hermpdqn.envs.relay import RelayNavigationEnv, _blend
 
 __all__ = ["MAX_PAIRS", "STEPS_PER_PAIR", "MultiRelayNavigationEnv"]
@@ -105,14 +105,7 @@ class MultiRelayNavigationEnv(RelayNavigationEnv):
         )
         for _ in range(1, self.pairs):
             target = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
-            supply = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
-            close = reached_xy(supply[0], supply[1], target[0], target[1], self.goal_radius)
-            while any_true(close):  # the relay task's rejection rule, per pair
-                redraw = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
-                supply = torch.where(close, redraw, supply)
-                close = close & reached_xy(
-                    supply[0], supply[1], target[0], target[1], self.goal_radius
-                )
+            supply = self._draw_supply(target[0], target[1])  # the relay task's rule
             targets.append(target.t())
             supplies.append(supply.t())
         s["targets"] = torch.stack(targets, 1).contiguous()  # [k, K, 2]

@@ -125,17 +125,20 @@ class RelayNavigationEnv(NavigationEnvBase):
     def _draw_initial_state(self, k: int) -> dict[str, torch.Tensor]:
         """Base draws plus a supply ~ U([-0.9, 0.9]²), re-drawn while within 0.06 of the target."""
         s = super()._draw_initial_state(k)
+        s["sx"], s["sy"] = self._draw_supply(s["tx"], s["ty"])
+        s["carry"] = torch.zeros((k,), dtype=torch.float32, device=self.device)
+        return s
+
+    def _draw_supply(self, tx: torch.Tensor, ty: torch.Tensor) -> torch.Tensor:
+        """``[2, k]`` supplies ~ U([-0.9, 0.9]²), each re-drawn while within 0.06 of its target."""
+        k = tx.shape[0]
         supply = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
-        too_close = reached_xy(supply[0], supply[1], s["tx"], s["ty"], self.goal_radius)
+        too_close = reached_xy(supply[0], supply[1], tx, ty, self.goal_radius)
         while any_true(too_close):  # rejection sampling: exact uniform on the allowed set
             redraw = self._uniform((2, k), -TARGET_HALF_WIDTH, TARGET_HALF_WIDTH)
             supply = torch.where(too_close, redraw, supply)
-            too_close = too_close & reached_xy(
-                supply[0], supply[1], s["tx"], s["ty"], self.goal_radius
-            )
-        s["sx"], s["sy"] = supply[0], supply[1]
-        s["carry"] = torch.zeros((k,), dtype=torch.float32, device=self.device)
-        return s
+            too_close = too_close & reached_xy(supply[0], supply[1], tx, ty, self.goal_radius)
+        return supply
 
     def _keep_clear(
         self, s: dict[str, torch.Tensor]
