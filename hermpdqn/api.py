@@ -76,7 +76,7 @@ def load_policy(
     Tensors are mapped to ``device`` on load, so a checkpoint trained on CUDA loads on a CPU
     machine. ``networks``: online, target or average (a training checkpoint holds online and
     target; a policy file the ones it was exported with; default: the run's ``eval.networks``).
-    The returned :class:`~hermpdqn.modules.FusedPDQNPolicy` carries the run's config as
+    The returned :class:`~hermpdqn.modules.PDQNPolicy` carries the run's config as
     ``policy.config`` (a :class:`~hermpdqn.app.config.TrainConfig`), which
     :func:`evaluate_policy` uses to build the evaluation env; ``max_steps`` changes its horizon.
     Raises :class:`~hermpdqn.app.checkpoint.CheckpointError` naming the file on a bad one.

@@ -16,6 +16,7 @@ from hermpdqn.modules import (
     MultiPassQNet,
     PDQNExploration,
     SinglePassQNet,
+    goal_features,
     goal_features_dim,
     make_agent,
 )
@@ -173,12 +174,12 @@ def test_greedy_action_is_argmax_and_deterministic_under_deterministic_type():
         out2 = agent.policy(td.clone())
     a = out1[keys.ACTION_TYPE]
     assert a.dtype == torch.int64 and a.shape == (32,)
-    torch.testing.assert_close(a, out1[keys.ACTION_VALUE].argmax(-1))
     torch.testing.assert_close(out1[keys.ACTION_PARAMS], out2[keys.ACTION_PARAMS])
     torch.testing.assert_close(a, out2[keys.ACTION_TYPE])
-    # the Q-values were computed from the (clamped) parameters that are written out
-    q = agent.qnet.module(out1[keys.GOAL_FEATURES], out1[keys.ACTION_PARAMS])
-    torch.testing.assert_close(q, out1[keys.ACTION_VALUE])
+    # the greedy type is the argmax of Q over the (clamped) parameters that are written out
+    features = goal_features(td[keys.OBSERVATION], td[keys.ACHIEVED_GOAL], td[keys.DESIRED_GOAL])
+    q = agent.qnet.module(features, out1[keys.ACTION_PARAMS])
+    torch.testing.assert_close(a, q.argmax(-1))
 
 
 def test_eps_one_gives_uniform_actions_within_bounds():

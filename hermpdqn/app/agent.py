@@ -2,12 +2,14 @@
 
 This is glue between the config and the building blocks of :mod:`hermpdqn.modules` and
 :mod:`hermpdqn.objectives`; each part is instantiated from the class its ``_target_`` names, so a
-user's own Q-network, actor or loss plugs in from their own module. What each receives:
+user's own Q-network, actor or loss plugs in from their own module. The networks and the
+exploration come from :func:`hermpdqn.modules.make_agent`, the one agent builder. What each
+receives:
 
 - ``agent.qnet._target_``: ``cls(in_features, param_dim, action_param_slots, hidden_sizes)``,
   an ``nn.Module`` mapping (goal features [*, F], all parameters [*, P]) to Q values [*, K];
-- ``agent.actor._target_``: ``cls(in_features, param_dim, hidden_sizes, bound=...)``, an
-  ``nn.Module`` mapping goal features to all parameters [*, P];
+- ``agent.actor._target_``: ``cls(in_features, param_dim, hidden_sizes, bound=..., low=...,
+  high=...)``, an ``nn.Module`` mapping goal features to all parameters [*, P] in [low, high];
 - ``loss._target_``: ``cls(actor, qnet, gamma=..., loss_function=..., clamp_target=...,
   failure_value=...)``, a
   :class:`~hermpdqn.objectives.PDQNLoss`-compatible ``LossModule`` (the update step optimises
@@ -26,9 +28,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
-from hermpdqn import keys
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
-from hermpdqn.modules import FusedPDQNPolicy, PDQNExploration, goal_features_dim
+from hermpdqn.modules import PDQNExploration, PDQNPolicy, make_agent
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
 from hermpdqn.objectives.precision import has_large_products, resolve_matmul_precision
@@ -72,38 +73,27 @@ class Agent:
         self.actor, self.qnet, self.exploration = actor, qnet, exploration
         self.loss, self.updater = loss, updater
         self.lr_schedule = lr_schedule
-        # The fused form of make_policy(actor, qnet[, exploration]): same modules and actions,
-        # one module call per step (see FusedPDQNPolicy for why).
         #: greedy policy (evaluation): goal features -> params -> Q -> argmax
-        self.policy = FusedPDQNPolicy(actor, qnet)
+        self.policy = PDQNPolicy(actor, qnet)
         #: acting policy of training: the greedy one followed by ε-greedy exploration
-        self.exploration_policy = FusedPDQNPolicy(actor, qnet, exploration=exploration)
+        self.exploration_policy = PDQNPolicy(actor, qnet, exploration=exploration)
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: EnvBase) -> Agent:
         """Build every part from ``cfg`` for ``env``'s dimensions (seed the global RNG first)."""
-        in_features = goal_features_dim(env.obs_dim, env.goal_dim)
-        hidden = list(cfg.agent.hidden_sizes)
-        qnet_kwargs = {k: v for k, v in cfg.agent.qnet.items() if k != "_target_"}
-        actor_kwargs = {k: v for k, v in cfg.agent.actor.items() if k != "_target_"}
-        qnet_module = get_class(cfg.agent.qnet["_target_"])(
-            in_features, env.param_dim, env.action_param_slots, hidden, **qnet_kwargs
-        )
-        actor_module = get_class(cfg.agent.actor["_target_"])(
-            in_features, env.param_dim, hidden, bound=cfg.agent.param_bounds, **actor_kwargs
-        )
-        actor = TensorDictModule(
-            actor_module, in_keys=[keys.GOAL_FEATURES], out_keys=[keys.ACTION_PARAMS]
-        )
-        qnet = TensorDictModule(
-            qnet_module,
-            in_keys=[keys.GOAL_FEATURES, keys.ACTION_PARAMS],
-            out_keys=[keys.ACTION_VALUE],
-        )
         ex = cfg.exploration
-        exploration = PDQNExploration(
-            env.num_actions,
+        parts = make_agent(
+            obs_dim=env.obs_dim,
+            num_actions=env.num_actions,
+            action_param_slots=env.action_param_slots,
+            goal_dim=env.goal_dim,
             param_dim=env.param_dim,
+            qnet_kind=get_class(cfg.agent.qnet["_target_"]),
+            qnet_kwargs={k: v for k, v in cfg.agent.qnet.items() if k != "_target_"},
+            hidden_sizes=list(cfg.agent.hidden_sizes),
+            actor_network=get_class(cfg.agent.actor["_target_"]),
+            actor_kwargs={k: v for k, v in cfg.agent.actor.items() if k != "_target_"},
+            bound=cfg.agent.param_bounds,
             eps_init=ex.eps_initial,
             eps_end=ex.eps_final,
             eps_decay_episodes=ex.eps_decay_episodes,
@@ -111,6 +101,8 @@ class Agent:
             noise_sigma=ex.noise_sigma,
             seed=cfg.seed + 2,
         )
+        actor, qnet, exploration = parts.actor, parts.qnet, parts.exploration
+        hidden = list(cfg.agent.hidden_sizes)
         loss = get_class(cfg.loss._target_)(
             actor,
             qnet,
@@ -233,13 +225,13 @@ class Agent:
         """The kinds of weights this agent can act with: online, target and, if kept, average."""
         return ("online", "target") + (("average",) if self.updater.average is not None else ())
 
-    def greedy_policy(self, networks: str = "online") -> FusedPDQNPolicy:
+    def greedy_policy(self, networks: str = "online") -> PDQNPolicy:
         """The greedy policy acting with the ``online`` networks (:attr:`policy`, live weights),
         or with a snapshot of the ``target`` networks (the Polyak average the soft updates keep)
         or of the evaluation-only ``average`` (``eval.networks=average``)."""
         if networks == "online":
             return self.policy
-        return FusedPDQNPolicy(*self._snapshot_networks(networks))
+        return PDQNPolicy(*self._snapshot_networks(networks))
 
     def _snapshot_networks(self, networks: str) -> tuple[TensorDictModule, TensorDictModule]:
         """Copies of the actor and Q-network carrying the ``target`` or ``average`` weights."""

@@ -17,7 +17,6 @@ from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
-from hermpdqn.app.agent import Agent
 from hermpdqn.app.config import ConfigError, TrainConfig
 from hermpdqn.envs import DirectNavigationEnv
 
@@ -82,11 +81,6 @@ def make_env(cfg: TrainConfig, *, num_envs: int, training: bool) -> EnvBase:
     if cfg.env.name == "relay_multi":
         return MultiRelayNavigationEnv(**common, **relay, pairs=cfg.env.pairs)
     return RelayNavigationEnv(**common, **relay)
-
-
-def make_agent(cfg: TrainConfig, env: EnvBase) -> Agent:
-    """Networks, policy, exploration, loss and optimisers (see :class:`hermpdqn.app.agent.Agent`)."""
-    return Agent.from_config(cfg, env)
 
 
 def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:

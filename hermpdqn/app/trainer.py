@@ -35,6 +35,7 @@ from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDict, TensorDictBase
 
 from hermpdqn.app import factory
+from hermpdqn.app.agent import Agent
 from hermpdqn.app.checkpoint import (
     CheckpointError,
     load_checkpoint,
@@ -157,7 +158,7 @@ class Trainer:
         seed_everything(cfg.seed)
         self.env = factory.make_env(cfg, num_envs=cfg.num_envs, training=True)
         self.env.set_seed(cfg.seed)
-        self.agent = factory.make_agent(cfg, self.env)
+        self.agent = Agent.from_config(cfg, self.env)
         self.replay = factory.make_replay(cfg, self.env)
         check_replay_buffer(self.replay, f"replay._target_={cfg.replay._target_}")
         restrict = getattr(self.replay, "restrict_sample_keys", None)

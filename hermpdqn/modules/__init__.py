@@ -12,34 +12,32 @@ from hermpdqn.modules.networks import (
     resolve_hidden_sizes,
 )
 from hermpdqn.modules.policy import (
-    FusedPDQNPolicy,
-    GreedyAction,
+    QNET_KINDS,
     PDQNAgent,
     PDQNExploration,
+    PDQNPolicy,
     make_actor,
     make_agent,
-    make_policy,
     make_qnet,
 )
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
 __all__ = [
     "HIDDEN_PRESETS",
+    "QNET_KINDS",
     "ActorParamNet",
     "FunctionalMLP",
-    "FusedPDQNPolicy",
     "GoalFeatures",
-    "GreedyAction",
     "InvertGradients",
     "MultiPassQNet",
     "PDQNAgent",
     "PDQNExploration",
+    "PDQNPolicy",
     "SinglePassQNet",
     "goal_features",
     "goal_features_dim",
     "make_actor",
     "make_agent",
-    "make_policy",
     "make_qnet",
     "resolve_hidden_sizes",
 ]

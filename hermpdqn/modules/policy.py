@@ -1,6 +1,6 @@
 """Greedy parameterized-action policy, ε-greedy exploration, and the agent factory.
 
-Policy = GoalFeatures -> actor-parameter net -> clamp -> Q-net -> argmax (Figure 4):
+Policy = goal features -> actor-parameter net -> clamp -> Q-net -> argmax (Figure 4):
 ``("action", "action_type") = argmax_k Q(s, g, k, x_k)`` written together with all actions'
 parameters in ``("action", "action_params")``.
 """
@@ -10,47 +10,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from hermpdqn import keys
-from hermpdqn.modules.goal_features import GoalFeatures, goal_features, goal_features_dim
+from hermpdqn.modules.goal_features import goal_features, goal_features_dim
 from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
-
-
-class GreedyAction(TensorDictModuleBase):
-    """``"action_value"`` [*, K] -> ``("action", "action_type")`` = argmax_k (int64, [*])."""
-
-    def __init__(
-        self,
-        *,
-        action_value_key: NestedKey = keys.ACTION_VALUE,
-        action_type_key: NestedKey = keys.ACTION_TYPE,
-    ) -> None:
-        super().__init__()
-        self.in_keys = [action_value_key]
-        self.out_keys = [action_type_key]
-
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        tensordict.set(self.out_keys[0], tensordict.get(self.in_keys[0]).argmax(dim=-1))
-        return tensordict
-
-
-class _Clamp(nn.Module):
-    def __init__(self, low: Tensor, high: Tensor) -> None:
-        super().__init__()
-        self.register_buffer("low", low.clone())
-        self.register_buffer("high", high.clone())
-
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.maximum(torch.minimum(x, self.high), self.low)
 
 
 def _as_bounds(value: float | Sequence[float] | Tensor, param_dim: int) -> Tensor:
@@ -202,24 +174,21 @@ def make_actor(
     goal_dim: int = 2,
     param_dim: int = 2,
     hidden_sizes: Sequence[int] | str = "direct",
-    bound: Literal["invert_gradients", "tanh"] = "invert_gradients",
-    low: float | Sequence[float] = -1.0,
-    high: float | Sequence[float] = 1.0,
-    negative_slope: float = 0.01,
-    output_init_std: float = 0.01,
+    network: type[nn.Module] = ActorParamNet,
+    **network_kwargs: Any,
 ) -> TensorDictModule:
-    """Actor-parameter network as a TensorDictModule: ``"goal_features"`` -> action params."""
-    net = ActorParamNet(
-        goal_features_dim(obs_dim, goal_dim),
-        param_dim,
-        hidden_sizes,
-        bound=bound,
-        low=low,
-        high=high,
-        negative_slope=negative_slope,
-        output_init_std=output_init_std,
-    )
+    """Actor-parameter network as a TensorDictModule: ``"goal_features"`` -> action params.
+
+    ``network`` is built as ``network(in_features, param_dim, hidden_sizes, **network_kwargs)``
+    (:class:`ActorParamNet` takes ``bound``, ``low``, ``high``, ``negative_slope``,
+    ``output_init_std``); a research network with that signature plugs in the same way.
+    """
+    net = network(goal_features_dim(obs_dim, goal_dim), param_dim, hidden_sizes, **network_kwargs)
     return TensorDictModule(net, in_keys=[keys.GOAL_FEATURES], out_keys=[keys.ACTION_PARAMS])
+
+
+#: The built-in Q-networks by name: MP-DQN's multi-pass one and P-DQN's single pass.
+QNET_KINDS: dict[str, type[nn.Module]] = {"multipass": MultiPassQNet, "singlepass": SinglePassQNet}
 
 
 def make_qnet(
@@ -228,76 +197,52 @@ def make_qnet(
     *,
     goal_dim: int = 2,
     param_dim: int = 2,
-    kind: Literal["multipass", "singlepass"] = "multipass",
+    kind: str | type[nn.Module] = "multipass",
     hidden_sizes: Sequence[int] | str = "direct",
-    negative_slope: float = 0.01,
-    output_init_std: float = 0.01,
+    **network_kwargs: Any,
 ) -> TensorDictModule:
-    """Q-network as a TensorDictModule: goal features + action params -> ``"action_value"``."""
-    classes = {"multipass": MultiPassQNet, "singlepass": SinglePassQNet}
-    if kind not in classes:
-        raise ValueError(f"kind must be one of {sorted(classes)}, got {kind!r}")
-    net = classes[kind](
+    """Q-network as a TensorDictModule: goal features + action params -> ``"action_value"``.
+
+    ``kind`` is a name of :data:`QNET_KINDS` or a network class, built as
+    ``kind(in_features, param_dim, action_param_slots, hidden_sizes, **network_kwargs)``.
+    """
+    if isinstance(kind, str):
+        if kind not in QNET_KINDS:
+            raise ValueError(f"kind must be one of {sorted(QNET_KINDS)}, got {kind!r}")
+        kind = QNET_KINDS[kind]
+    net = kind(
         goal_features_dim(obs_dim, goal_dim),
         param_dim,
         action_param_slots,
         hidden_sizes,
-        negative_slope=negative_slope,
-        output_init_std=output_init_std,
+        **network_kwargs,
     )
     return TensorDictModule(
         net, in_keys=[keys.GOAL_FEATURES, keys.ACTION_PARAMS], out_keys=[keys.ACTION_VALUE]
     )
 
 
-def make_policy(
-    actor: TensorDictModule,
-    qnet: TensorDictModule,
-    *,
-    goal_features: TensorDictModule | None = None,
-    low: float | Sequence[float] | Tensor = -1.0,
-    high: float | Sequence[float] | Tensor = 1.0,
-    exploration: PDQNExploration | None = None,
-) -> TensorDictSequential:
-    """Greedy policy (goal features -> params -> clamp -> Q -> argmax), optionally exploring.
+class PDQNPolicy(TensorDictModuleBase):
+    """The greedy parameterized-action policy (Figure 4), optionally followed by exploration.
 
-    The parameters are clamped to [low, high] before the Q-network sees them, so the greedy
-    choice is made on the parameters actually executed (an inverting-gradients actor may
-    overshoot its bounds slightly).
-    """
-    param_dim = int(actor.module.param_dim) if hasattr(actor.module, "param_dim") else 1
-    clamp = TensorDictModule(
-        _Clamp(_as_bounds(low, param_dim), _as_bounds(high, param_dim)),
-        in_keys=[keys.ACTION_PARAMS],
-        out_keys=[keys.ACTION_PARAMS],
-    )
-    parts: list[TensorDictModuleBase] = [
-        goal_features if goal_features is not None else GoalFeatures(),
-        actor,
-        clamp,
-        qnet,
-        GreedyAction(),
-    ]
-    if exploration is not None:
-        parts.append(exploration)
-    return TensorDictSequential(*parts)
+    goal features -> actor -> clamp to [low, high] -> Q -> argmax: it writes
+    ``("action", "action_type") = argmax_k Q(s, g, k, x_k)`` and all actions' parameters in
+    ``("action", "action_params")``. The parameters are clamped before the Q-network sees them,
+    so the greedy choice is made on the parameters actually executed (an inverting-gradients
+    actor may overshoot its bounds slightly). The networks are the TensorDictModules' own
+    ``.module``s (weights shared with the loss).
 
-
-class FusedPDQNPolicy(TensorDictModuleBase):
-    """The policy of :func:`make_policy` as one module call: the acting hot path.
-
-    Same maths and the same modules (weights shared) as ``make_policy(actor, qnet, ...)``:
-    goal features -> actor -> clamp -> Q -> argmax -> optional exploration. It reads the three
-    input keys once and writes only ``("action", "action_type")`` and ``("action",
-    "action_params")``. Why not a ``TensorDictSequential``: on this machine its per-module
-    bookkeeping (four TensorDict reads and writes per step, plus tensordict's per-call checks)
-    cost more than the networks themselves for small batches, and the collector calls the policy
-    at every environment step. Research code that composes its own policy uses
-    :func:`make_policy`; both give identical actions (tested).
+    One module call, not a ``TensorDictSequential`` of goal features, actor, clamp, Q-net and
+    argmax: the collector calls the policy at every environment step, and a sequential's
+    per-module TensorDict reads, writes and checks cost more than these small networks.
 
     Args:
         actor, qnet: TensorDictModules whose ``.module`` maps features -> params and
             (features, params) -> Q values.
+        goal_features: the features the networks read; ``None`` (default) is the built-in
+            :func:`~hermpdqn.modules.goal_features` of (observation, achieved, desired goal).
+            A TensorDictModule writing ``"goal_features"`` (the loss's ``goal_features``, say)
+            replaces it.
         low, high: parameter bounds used by the clamp.
         exploration: optional :class:`PDQNExploration` applied after the greedy choice.
     """
@@ -307,6 +252,7 @@ class FusedPDQNPolicy(TensorDictModuleBase):
         actor: TensorDictModule,
         qnet: TensorDictModule,
         *,
+        goal_features: TensorDictModuleBase | None = None,
         low: float | Sequence[float] | Tensor = -1.0,
         high: float | Sequence[float] | Tensor = 1.0,
         exploration: PDQNExploration | None = None,
@@ -314,19 +260,27 @@ class FusedPDQNPolicy(TensorDictModuleBase):
         super().__init__()
         self.actor_net = actor.module
         self.qnet_net = qnet.module
+        self.goal_features = goal_features
         param_dim = int(getattr(actor.module, "param_dim", 1))
         self.register_buffer("low", _as_bounds(low, param_dim))
         self.register_buffer("high", _as_bounds(high, param_dim))
         self.exploration = exploration
-        self.in_keys = [keys.OBSERVATION, keys.ACHIEVED_GOAL, keys.DESIRED_GOAL]
+        self.in_keys = (
+            [keys.OBSERVATION, keys.ACHIEVED_GOAL, keys.DESIRED_GOAL]
+            if goal_features is None
+            else list(goal_features.in_keys)
+        )
         self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        features = goal_features(
-            tensordict.get(keys.OBSERVATION),
-            tensordict.get(keys.ACHIEVED_GOAL),
-            tensordict.get(keys.DESIRED_GOAL),
-        )
+        if self.goal_features is None:
+            features = goal_features(
+                tensordict.get(keys.OBSERVATION),
+                tensordict.get(keys.ACHIEVED_GOAL),
+                tensordict.get(keys.DESIRED_GOAL),
+            )
+        else:
+            features = self.goal_features(tensordict).get(keys.GOAL_FEATURES)
         params = torch.maximum(torch.minimum(self.actor_net(features), self.high), self.low)
         action_type = self.qnet_net(features, params).argmax(dim=-1)
         tensordict.set(keys.ACTION_TYPE, action_type)
@@ -338,11 +292,11 @@ class FusedPDQNPolicy(TensorDictModuleBase):
 
 @dataclass
 class PDQNAgent:
-    """The pieces of one agent: networks (for the loss) and the acting policy."""
+    """The pieces of one agent: networks (for the loss), exploration and the acting policy."""
 
     actor: TensorDictModule
     qnet: TensorDictModule
-    policy: TensorDictSequential
+    policy: PDQNPolicy
     exploration: PDQNExploration
 
 
@@ -353,9 +307,12 @@ def make_agent(
     action_param_slots: Sequence[Sequence[int]],
     goal_dim: int = 2,
     param_dim: int = 2,
-    qnet_kind: Literal["multipass", "singlepass"] = "multipass",
+    qnet_kind: str | type[nn.Module] = "multipass",
+    qnet_kwargs: dict[str, Any] | None = None,
     hidden_sizes: Sequence[int] | str = "direct",
     actor_hidden_sizes: Sequence[int] | str | None = None,
+    actor_network: type[nn.Module] = ActorParamNet,
+    actor_kwargs: dict[str, Any] | None = None,
     bound: Literal["invert_gradients", "tanh"] = "invert_gradients",
     low: float = -1.0,
     high: float = 1.0,
@@ -366,10 +323,14 @@ def make_agent(
     noise_sigma: float = 0.1,
     seed: int | None = None,
 ) -> PDQNAgent:
-    """Build actor, Q-net (MP-DQN ``"multipass"`` or P-DQN ``"singlepass"``) and policy.
+    """The one agent builder: Q-net (MP-DQN ``"multipass"``, P-DQN ``"singlepass"`` or a
+    class), actor, exploration and the exploring policy.
 
-    ``num_actions`` must equal ``len(action_param_slots)`` (checked). Seed the network
-    initialisation with ``torch.manual_seed`` beforehand; ``seed`` seeds exploration draws.
+    The training app builds its agent here too (``hermpdqn.app.agent.Agent.from_config``).
+    ``num_actions`` must equal ``len(action_param_slots)`` (checked). The Q-network is built
+    first, then the actor: seed the network initialisation with ``torch.manual_seed``
+    beforehand; ``seed`` seeds the exploration draws. ``qnet_kwargs`` / ``actor_kwargs`` go to
+    the network classes (the actor also gets ``bound``, ``low``, ``high``).
     """
     if num_actions != len(action_param_slots):
         raise ValueError(
@@ -378,15 +339,6 @@ def make_agent(
         )
     if math.isclose(low, high) or low > high:
         raise ValueError(f"need low < high, got {low=}, {high=}")
-    actor = make_actor(
-        obs_dim,
-        goal_dim=goal_dim,
-        param_dim=param_dim,
-        hidden_sizes=actor_hidden_sizes if actor_hidden_sizes is not None else hidden_sizes,
-        bound=bound,
-        low=low,
-        high=high,
-    )
     qnet = make_qnet(
         obs_dim,
         action_param_slots,
@@ -394,6 +346,18 @@ def make_agent(
         param_dim=param_dim,
         kind=qnet_kind,
         hidden_sizes=hidden_sizes,
+        **(qnet_kwargs or {}),
+    )
+    actor = make_actor(
+        obs_dim,
+        goal_dim=goal_dim,
+        param_dim=param_dim,
+        hidden_sizes=actor_hidden_sizes if actor_hidden_sizes is not None else hidden_sizes,
+        network=actor_network,
+        bound=bound,
+        low=low,
+        high=high,
+        **(actor_kwargs or {}),
     )
     exploration = PDQNExploration(
         num_actions,
@@ -407,5 +371,5 @@ def make_agent(
         noise_sigma=noise_sigma,
         seed=seed,
     )
-    policy = make_policy(actor, qnet, low=low, high=high, exploration=exploration)
+    policy = PDQNPolicy(actor, qnet, low=low, high=high, exploration=exploration)
     return PDQNAgent(actor=actor, qnet=qnet, policy=policy, exploration=exploration)
