@@ -13,10 +13,10 @@ import importlib.metadata
 from typing import Any
 
 import torch
-from torchrl.collectors import Collector
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType
 
+from hermpdqn.app.collector import ResumableCollector
 from hermpdqn.app.config import ConfigError, TrainConfig
 from hermpdqn.envs import DirectNavigationEnv
 
@@ -123,9 +123,9 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     )
 
 
-def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> Collector:
+def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> ResumableCollector:
     """A TorchRL Collector over the batched env, ``steps_per_batch`` steps of every env per batch."""
-    return Collector(
+    return ResumableCollector(
         env,
         policy,
         frames_per_batch=cfg.num_envs * cfg.steps_per_batch,

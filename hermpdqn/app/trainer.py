@@ -32,7 +32,7 @@ from typing import Any
 
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 
 from hermpdqn.app import factory
 from hermpdqn.app.agent import Agent
@@ -185,7 +185,7 @@ class Trainer:
             "global_rng": capture_global_rng(),
             "env": self.env.get_state(),
             "collector": {
-                "carrier": self.collector._carrier.to_dict(),  # the pending step: see _restore_collector
+                "carrier": self.collector.pending_step(),
                 "state": _tensors_only(self.collector.state_dict()),
             },
             "config": self.resolved_config,
@@ -205,12 +205,8 @@ class Trainer:
         if "replay" in state:
             self.replay.load_state_dict(state["replay"])
         # The collector made its first step input when it was built (a reset of a fresh env);
-        # a resumed run continues from the stored one instead. torchrl's Collector.state_dict
-        # does not hold this pending step ("runtime environment state is not generally
-        # serializable"), ours is, so it is restored into the collector's carrier here.
-        self.collector._carrier.update(
-            TensorDict(state["collector"]["carrier"], batch_size=self.env.batch_size)
-        )
+        # a resumed run continues from the stored one instead (ResumableCollector).
+        self.collector.restore_pending_step(state["collector"]["carrier"])
         restore_global_rng(state["global_rng"])
         self.wandb_id = state.get("wandb_id")
         self.timing.update(state.get("timing", {}))

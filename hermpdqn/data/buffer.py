@@ -31,7 +31,7 @@ from typing import Any, Literal
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
-from torchrl.data import LazyMemmapStorage, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import Storage
 
@@ -51,6 +51,7 @@ from hermpdqn.data.hindsight import (
     segment_offsets,
 )
 from hermpdqn.data.staging import EpisodeStaging, LeafReader, flat_key
+from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
 
 logger = logging.getLogger(__name__)
 
@@ -300,9 +301,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             failures_under_every_goal=failures_under_every_goal,
         )
         if storage == "tensor":
-            store: Storage = LazyTensorStorage(capacity)
+            store: Storage = EpisodeTensorStorage(capacity)
         elif storage == "memmap":
-            store = LazyMemmapStorage(capacity, scratch_dir=scratch_dir)
+            store = EpisodeMemmapStorage(capacity, scratch_dir=scratch_dir)
         else:
             raise ValueError(f"storage={storage!r} is not one of ('tensor', 'memmap')")
         if seed is None:
@@ -310,6 +311,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         super().__init__(
             storage=store,
             sampler=EpisodeSampler(capacity),
+            writer=EpisodeWriter(),
             batch_size=batch_size,
             generator=torch.Generator().manual_seed(int(seed)),
         )
@@ -348,12 +350,12 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
     @property
     def num_sampleable(self) -> int:
         """Transitions of intact episodes, the ones sampling draws from."""
-        return self._sampler.valid_len
+        return self.sampler.valid_len
 
     @property
     def episode_sampler(self) -> EpisodeSampler:
         """The sampler holding the per-slot episode bookkeeping."""
-        return self._sampler
+        return self.sampler
 
     def extend_trajectories(self, tensordict: TensorDictBase) -> EpisodesWritten:
         """Append collector output ``[N, T]`` (or one step ``[N]``); store episodes that ended.
@@ -388,7 +390,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             leaves = self._batch_leaves(td, t)
             # Our storage is a LazyTensorStorage on its default device, the CPU.
             staging = self._staging = EpisodeStaging(
-                self._reader.keys, leaves, torch.device(self._storage.device)
+                self._reader.keys, leaves, torch.device(self.storage.device)
             )
             self._done_index = staging.keys.index(flat_key(NEXT_DONE))
         elif n != staging.num_envs:
@@ -464,7 +466,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             kept_rows = rows[total - self.capacity :]
             fields = {name: v[total - self.capacity :] for name, v in fields.items()}
         index = self._store_rows(kept_rows, total)
-        self._sampler.register(index, written=total, **fields)
+        self.sampler.register(index, written=total, **fields)
         staging.finish(episodes)
         self._episode_counter += k
         success = ring.get(flat_key(NEXT_SUCCESS))
@@ -489,26 +491,26 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         kept rows. Why not ``self.extend``: its TensorDict setitem checks every leaf in Python on
         every call, which costs more than all the rest of a write. Once torchrl has created the lazy
         storage, each stored leaf gets one ``index_select`` straight into its storage slice here,
-        and the writer's and the storage's counters advance exactly as in torchrl's ``extend``
-        (the reference test compares storage, cursor, write count and length after both).
+        and :class:`~hermpdqn.data.storage.EpisodeWriter` moves the writer's and the storage's
+        counters exactly as torchrl's ``extend`` does (the reference test compares storage,
+        cursor, write count and length after both).
         """
         cap = self.capacity
         staging = self._staging
-        writer, storage = self._writer, self._storage
+        writer: EpisodeWriter = self.writer  # type: ignore[assignment]
         kept = rows.shape[0]
+        writer.skip(total - kept)
         store = self._storage_leaves()
-        if store is None or (self._transform is not None and len(self._transform) > 0):
+        if store is None or (self.transform is not None and len(self.transform) > 0):
             # torchrl's own path: creates the lazy storage and applies any inverse transforms.
             data = TensorDict(
                 {k: r[rows] for k, r in zip(staging.keys, staging.flat_ring, strict=True)},
                 batch_size=[kept],
             )
-            writer._cursor = (writer._cursor + total - kept) % cap
-            writer._write_count += total - kept
             return self.extend(data)
+        # The locks torchrl's own writes take (ReplayBuffer's, read only).
         with self._replay_lock, self._write_lock:
-            cursor = writer._cursor
-            first = (cursor + total - kept) % cap
+            first = writer.cursor
             index = torch.arange(first, first + kept)
             pieces = [(first, rows, index)]
             if first + kept > cap:  # the run wraps past the end of the storage
@@ -521,18 +523,13 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                     torch.index_select(src, 0, part, out=dst[slot:stop])
                 if self._store_index is not None:  # torchrl's writer stores each row's slot
                     self._store_index[slot:stop] = slots
-            writer._cursor = (cursor + total) % cap
-            writer._write_count += total
-            storage._set_last_cursor(index)
-            storage._len = min(storage._len + total, cap)
-            writer._bump_generation(index, None)
-            writer._mark_update_entities(index)
+            writer.mark_written(index)
         return index
 
     def _storage_leaves(self) -> list[torch.Tensor] | None:
         """The storage's leaf tensors in staging key order (None before torchrl created them)."""
-        root = getattr(self._storage, "_storage", None)
-        if root is None or not self._storage.initialized:
+        root = self.storage.root
+        if root is None:
             return None
         if self._store_root is not root:
             self._store_leaves = [root.get(k) for k in self._staging.keys]
@@ -544,12 +541,11 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
     def _can_gather_rows(self) -> bool:
         """Whether :meth:`_gather_rows` applies (in-RAM storage initialised, no transform)."""
         return (
-            type(self._storage) is LazyTensorStorage
-            and self._storage.initialized
-            and getattr(self._storage, "_storage", None) is not None
-            and (self._transform is None or not len(self._transform))
+            isinstance(self.storage, EpisodeTensorStorage)
+            and self.storage.root is not None
+            and (self.transform is None or not len(self.transform))
             and self._sample_unit is None
-            and not self._writer.tracks_generations
+            and not self.writer.tracks_generations
         )
 
     def restrict_sample_keys(self, sample_keys: Sequence[NestedKey] | None) -> None:
@@ -584,7 +580,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         per gradient step. Only for the in-RAM LazyTensorStorage
         (memory-mapped leaves go through torchrl); tested equal to ``storage[index]``.
         """
-        root = self._storage._storage
+        root = self.storage.root
         if self._gather_root is not root:
             self._gather_keys = _leaf_keys(root)
             if self._sample_keys is not None:
@@ -606,14 +602,14 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
     def _sample(self, batch_size: int) -> tuple[Any, dict]:
         if self._can_gather_rows():
             with self._replay_lock, self._write_lock:
-                index, info = self._sampler.sample(self._storage, batch_size)
+                index, info = self.sampler.sample(self.storage, batch_size)
                 info["index"] = index
                 data = self._gather_rows(index)
         else:
             data, info = super()._sample(batch_size)
         if self.relabeller.active:
             index = info["index"]
-            sampler = self._sampler
+            sampler = self.sampler
             # index_select rather than t[index]: advanced indexing is slower for these small
             # row gathers.
             offset, mask = self.relabeller.goal_offsets(
@@ -622,7 +618,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             goal_index = (index + offset) % self.capacity
             # Gather the one goal tensor straight from the storage: a second TensorDict-level
             # storage.get would copy every key of the goal rows.
-            achieved = self._storage._storage.get(NEXT_ACHIEVED_GOAL)
+            achieved = self.storage.root.get(NEXT_ACHIEVED_GOAL)
             self.relabeller.relabel(data, achieved.index_select(0, goal_index), mask)
             data.set(GOAL_INDEX, goal_index)
         return data, info
