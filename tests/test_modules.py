@@ -26,22 +26,28 @@ RELAY = ((0,), (1,), ())
 
 
 def _k_separate_passes(net: MultiPassQNet, f: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
-    """The definition of MP-DQN: K plain passes, pass k on concat(f, xe_k), output k of pass k."""
+    """The definition of MP-DQN: K plain passes, pass k on concat(f, xe_k), output k of pass k
+    (with ``layer_norm``, each hidden pre-activation standardised over its units first)."""
     outs = []
     for k, slots in enumerate(net.action_param_slots):
         xe = torch.zeros_like(p)
         xe[:, list(slots)] = p[:, list(slots)]
         x = torch.cat([f, xe], dim=-1)
         for layer in net.hidden:
-            x = F.leaky_relu(layer(x), 0.01)
+            z = layer(x)
+            if net.layer_norm:
+                mean, var = z.mean(-1, keepdim=True), z.var(-1, unbiased=False, keepdim=True)
+                z = (z - mean) / torch.sqrt(var + 1e-5)
+            x = F.leaky_relu(z, 0.01)
         outs.append(net.out(x)[:, k])
     return torch.stack(outs, dim=-1)
 
 
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
 @pytest.mark.parametrize(("slots", "sizes"), [(DIRECT, "direct"), (RELAY, "relay")])
-def test_multipass_equals_k_separate_passes(slots, sizes):
+def test_multipass_equals_k_separate_passes(slots, sizes, layer_norm):
     torch.manual_seed(0)
-    net = MultiPassQNet(7, 2, slots, sizes)
+    net = MultiPassQNet(7, 2, slots, sizes, layer_norm=layer_norm)
     f, p = torch.randn(5, 7), torch.rand(5, 2) * 2 - 1
     expected = _k_separate_passes(net, f, p)
     torch.testing.assert_close(net(f, p), expected, rtol=1e-5, atol=1e-6)
@@ -52,6 +58,28 @@ def test_multipass_equals_k_separate_passes(slots, sizes):
         rtol=1e-5,
         atol=1e-6,
     )
+
+
+def test_layer_norm_keeps_the_weights_and_standardises_every_hidden_layer():
+    torch.manual_seed(0)
+    plain = SinglePassQNet(7, 2, RELAY, (32, 16))
+    normed = SinglePassQNet(7, 2, RELAY, (32, 16), layer_norm=True)
+    normed.load_state_dict(plain.state_dict())  # the same weights: LayerNorm learns nothing
+    f, p = torch.randn(64, 7) * 5.0, torch.rand(64, 2) * 2 - 1
+    x = torch.cat([f, p], -1)
+    for layer in normed.hidden:
+        z = layer(x)
+        x = normed.activation(z)
+        standardised = (z - z.mean(-1, keepdim=True)) / z.std(-1, unbiased=False, keepdim=True)
+        torch.testing.assert_close(x, F.leaky_relu(standardised, 0.01), rtol=1e-4, atol=1e-4)
+    assert not torch.allclose(normed(f, p), plain(f, p))
+    # the output does not depend on the scale of a hidden layer's weights (up to LayerNorm's ε)
+    with torch.no_grad():
+        normed.hidden[1].weight.mul_(10.0)
+        normed.hidden[1].bias.mul_(10.0)
+    unscaled = SinglePassQNet(7, 2, RELAY, (32, 16), layer_norm=True)
+    unscaled.load_state_dict(plain.state_dict())
+    torch.testing.assert_close(normed(f, p), unscaled(f, p), rtol=1e-3, atol=1e-4)
 
 
 def test_multipass_q_ignores_other_actions_params_singlepass_does_not():

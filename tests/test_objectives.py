@@ -187,6 +187,7 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
             action_param_slots=slots,
             hidden_sizes=kw.get("hidden_sizes", (16, 8)),
             qnet_kind=kind,
+            qnet_kwargs={"layer_norm": kw.get("layer_norm", False)},
             bound=kw.get("bound", "invert_gradients"),
         )
         # O(1) output weights, so that Q-values, actor outputs and their gradients are not ~0
@@ -221,6 +222,8 @@ def _updater_pair(kind: str, slots, **kw) -> tuple[PDQNUpdater, PDQNUpdater]:
         {"clip": 0.05},
         {"clip": None, "loss_function": "smooth_l1"},
         {"bound": "tanh"},
+        {"layer_norm": True},
+        {"layer_norm": True, "hidden_sizes": (32, 16, 8), "loss_function": "smooth_l1"},
     ],
 )
 def test_fused_step_equals_autograd_step(kind, slots, kw):
@@ -362,8 +365,9 @@ def test_custom_networks_use_the_autograd_path():
 
 
 @pytest.mark.slow
-def test_compiled_fused_step_equals_autograd_step():
-    fast, ref = _updater_pair("multipass", RELAY)
+@pytest.mark.parametrize("layer_norm", [False, True], ids=["plain", "layer_norm"])
+def test_compiled_fused_step_equals_autograd_step(layer_norm):
+    fast, ref = _updater_pair("multipass", RELAY, layer_norm=layer_norm)
     fast._fused.compile()  # what compile_step=True does
     torch._dynamo.reset()  # no graph of an earlier test to reuse (guards do not pin the instance)
     torch._dynamo.utils.counters.clear()

@@ -89,7 +89,11 @@ class Agent:
             goal_dim=env.goal_dim,
             param_dim=env.param_dim,
             qnet_kind=get_class(cfg.agent.qnet["_target_"]),
-            qnet_kwargs={k: v for k, v in cfg.agent.qnet.items() if k != "_target_"},
+            qnet_kwargs={
+                **{k: v for k, v in cfg.agent.qnet.items() if k != "_target_"},
+                # only when asked for, so that a Q-network class of one's own need not take it
+                **({"layer_norm": True} if cfg.agent.layer_norm else {}),
+            },
             hidden_sizes=list(cfg.agent.hidden_sizes),
             actor_network=get_class(cfg.agent.actor["_target_"]),
             actor_kwargs={k: v for k, v in cfg.agent.actor.items() if k != "_target_"},

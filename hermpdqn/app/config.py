@@ -86,6 +86,7 @@ ALLOWED: dict[str, str] = {
     "agent.actor": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
     "agent.hidden_sizes": "must be a non-empty list of positive layer sizes",
     "agent.param_bounds": _one_of(PARAM_BOUNDS),
+    "agent.layer_norm": "must be true or false",
     # loss
     "loss._target_": _CLASS,
     "loss.gamma": "must be in [0, 1)",
@@ -215,6 +216,8 @@ class AgentConfig:
     """Hidden layer sizes of both networks (paper: (128, 64) direct, (256, 128, 64) relay)."""
     param_bounds: str = "invert_gradients"
     """How the actor keeps parameters in [-1, 1]: invert_gradients (original) or tanh."""
+    layer_norm: bool = False
+    """LayerNorm (no learned scale or shift) before each hidden activation of the Q-network, beyond the paper; keeps the fused update."""
 
     def __post_init__(self) -> None:
         _check(

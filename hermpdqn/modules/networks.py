@@ -41,7 +41,15 @@ class FunctionalMLP(nn.Module):
 
     Initialisation follows the original code: Kaiming-normal hidden weights (leaky-ReLU gain),
     zero biases, output weights N(0, ``output_init_std``) and zero output bias.
+
+    ``layer_norm=True`` normalises every hidden pre-activation over its units (a LayerNorm
+    without learned scale and shift, beyond the paper) before the leaky ReLU: the same weights,
+    so a checkpoint loads either way. Normalised hidden layers keep a TD-learned network's
+    features at one scale, against the drift and divergence of value learning.
     """
+
+    #: LayerNorm's ε (torch's default).
+    LAYER_NORM_EPS = 1e-5
 
     def __init__(
         self,
@@ -51,8 +59,10 @@ class FunctionalMLP(nn.Module):
         *,
         negative_slope: float = 0.01,
         output_init_std: float = 0.01,
+        layer_norm: bool = False,
     ) -> None:
         super().__init__()
+        self.layer_norm = bool(layer_norm)
         sizes = resolve_hidden_sizes(hidden_sizes)
         if in_features <= 0 or out_features <= 0:
             raise ValueError(f"in/out features must be positive, got {in_features}, {out_features}")
@@ -80,8 +90,14 @@ class FunctionalMLP(nn.Module):
     def hidden_with(self, weights: Sequence[Tensor], x: Tensor, start: int = 0) -> Tensor:
         """Hidden layers ``start..`` applied to ``x`` with explicit weights."""
         for i in range(start, len(self.hidden)):
-            x = F.leaky_relu(F.linear(x, weights[2 * i], weights[2 * i + 1]), self.negative_slope)
+            x = self.activation(F.linear(x, weights[2 * i], weights[2 * i + 1]))
         return x
+
+    def activation(self, z: Tensor) -> Tensor:
+        """A hidden layer's pre-activation -> its output: leaky ReLU, after LayerNorm if on."""
+        if self.layer_norm:
+            z = F.layer_norm(z, (z.shape[-1],), eps=self.LAYER_NORM_EPS)
+        return F.leaky_relu(z, self.negative_slope)
 
 
 class InvertGradients(torch.autograd.Function):

@@ -47,6 +47,7 @@ class _QNet(FunctionalMLP):
         *,
         negative_slope: float = 0.01,
         output_init_std: float = 0.01,
+        layer_norm: bool = False,
     ) -> None:
         slots = _check_slots(action_param_slots, param_dim)
         super().__init__(
@@ -55,6 +56,7 @@ class _QNet(FunctionalMLP):
             hidden_sizes,
             negative_slope=negative_slope,
             output_init_std=output_init_std,
+            layer_norm=layer_norm,
         )
         self.in_features = in_features
         self.param_dim = param_dim
@@ -108,7 +110,7 @@ class MultiPassQNet(_QNet):
         shared = F.linear(f, w0[:, : self.in_features], weights[1])  # [B, H]
         # [K, B, P] @ [P, H]: copy k carries only action k's slots (zero for CATCH).
         per_copy = (p.unsqueeze(0) * self.param_mask.unsqueeze(1)) @ w0[:, self.in_features :].t()
-        h = F.leaky_relu(shared.unsqueeze(0) + per_copy, self.negative_slope)  # [K, B, H]
+        h = self.activation(shared.unsqueeze(0) + per_copy)  # [K, B, H]
         h = self.hidden_with(weights, h, start=1)
         # Q[k, b] = <h[k, b], W_out[k]> + b_out[k]
         q = torch.baddbmm(weights[-1][:, None, None], h, weights[-2].unsqueeze(-1)).squeeze(-1)
@@ -132,7 +134,7 @@ class MultiPassQNet(_QNet):
         p = action_params.reshape(-1, self.param_dim) * self.param_mask[action_type.reshape(-1)]
         w0 = weights[0]
         x = torch.cat([f, p], dim=-1)
-        x = F.leaky_relu(F.linear(x, w0, weights[1]), self.negative_slope)
+        x = self.activation(F.linear(x, w0, weights[1]))
         x = self.hidden_with(weights, x, start=1)
         q = F.linear(x, weights[-2], weights[-1])
         return q.gather(-1, action_type.reshape(-1, 1)).reshape(lead)

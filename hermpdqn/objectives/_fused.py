@@ -346,23 +346,54 @@ class FusedPDQNStep:
         them, with the products through :meth:`_mm` (used for bfloat16 products only: the
         float32 step calls ``forward_with`` itself, so its numbers stay those of the module)."""
         qnet, w = self.qnet, self.tq
-        f_dim, slope = qnet.in_features, qnet.negative_slope
+        f_dim = qnet.in_features
         if self.multipass:
             k, b = qnet.num_actions, feats.shape[0]
             w0 = w[0]
             shared = self._addmm(w[1], feats, w0[:, :f_dim].t())
             p_rows = (x.unsqueeze(0) * qnet.param_mask.unsqueeze(1)).reshape(k * b, -1)
             z1 = self._mm(p_rows, w0[:, f_dim:].t()).view(k, b, -1).add_(shared)
-            h = F.leaky_relu(z1.view(k * b, -1), slope)
+            h = qnet.activation(z1.view(k * b, -1))
             for i in range(1, len(qnet.hidden)):
-                h = F.leaky_relu(self._addmm(w[2 * i + 1], h, w[2 * i].t()), slope)
+                h = qnet.activation(self._addmm(w[2 * i + 1], h, w[2 * i].t()))
             # Q[k, b] = <h[k, b], W_out[k]> + b_out[k] (a batched dot product, kept float32)
             q = torch.baddbmm(w[-1][:, None, None], h.view(k, b, -1), w[-2].unsqueeze(-1))
             return q.squeeze(-1).t()
         h = torch.cat([feats, x], -1)
         for i in range(len(qnet.hidden)):
-            h = F.leaky_relu(self._addmm(w[2 * i + 1], h, w[2 * i].t()), slope)
+            h = qnet.activation(self._addmm(w[2 * i + 1], h, w[2 * i].t()))
         return self._addmm(w[-1], h, w[-2].t())
+
+    def _hidden_activation(self, z: Tensor, norms: list[tuple[Tensor, Tensor, Tensor]]) -> Tensor:
+        """A Q-network hidden layer's output from its pre-activation ``z``: leaky ReLU, after a
+        LayerNorm without scale and shift when the network has ``layer_norm`` (whose
+        pre-activation, mean and 1/std are kept in ``norms`` for the backward pass)."""
+        qnet = self.qnet
+        if qnet.layer_norm:
+            normed, mean, rstd = torch.ops.aten.native_layer_norm(
+                z, [z.shape[-1]], None, None, qnet.LAYER_NORM_EPS
+            )
+            norms.append((z, mean, rstd))
+            z = normed
+        return F.leaky_relu(z, qnet.negative_slope)
+
+    def _hidden_backward(
+        self,
+        da: Tensor,
+        act: Tensor,
+        norms: list[tuple[Tensor, Tensor, Tensor]],
+        i: int,
+        rows: int,
+    ) -> Tensor:
+        """∂L/∂(pre-activation) of hidden layer ``i``'s first ``rows`` rows from ∂L/∂(output)."""
+        dz = _leaky_relu_backward(da, act[:rows], self.qnet.negative_slope, True)
+        if self.qnet.layer_norm:
+            z, mean, rstd = norms[i]
+            dz = torch.ops.aten.native_layer_norm_backward(
+                dz, z[:rows], [z.shape[-1]], mean[:rows], rstd[:rows], None, None,
+                [True, False, False],
+            )[0]  # fmt: skip
+        return dz
 
     def _compute(
         self,
@@ -393,7 +424,7 @@ class FusedPDQNStep:
         # Forward: rows [0, B) are the Q-loss copy (stored action, eq. 13), rows [B, (C+1)B) the
         # C actor copies (eq. 15; C = K multi-pass copies, or 1 single-pass copy).
         z_a, acts_a, x = self._actor_forward(feats)
-        wq, f_dim, slope = self.wq, qnet.in_features, qnet.negative_slope
+        wq, f_dim = self.wq, qnet.in_features
         w0 = wq[0]
         w0p = w0[:, f_dim:]
         if self.multipass:
@@ -409,11 +440,13 @@ class FusedPDQNStep:
         n_copies = p_rows.shape[0] // b
         shared = self._addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
         z1 = self._mm(p_rows, w0p.t()).view(n_copies, b, -1).add_(shared).view(n_copies * b, -1)
-        h = F.leaky_relu(z1, slope)
+        # With LayerNorm, norms[i] keeps (pre-activation, mean, 1/std) of hidden layer i.
+        norms: list[tuple[Tensor, Tensor, Tensor]] = []
+        h = self._hidden_activation(z1, norms)
         acts = [h]
         n_hidden = len(qnet.hidden)
         for i in range(1, n_hidden):
-            h = F.leaky_relu(self._addmm(wq[2 * i + 1], h, wq[2 * i].t()), slope)
+            h = self._hidden_activation(self._addmm(wq[2 * i + 1], h, wq[2 * i].t()), norms)
             acts.append(h)
         out = self._addmm(wq[-1], h, wq[-2].t())  # [(C+1)B, K]
         pred = out[:b].gather(1, action_type.unsqueeze(1)).squeeze(1)
@@ -441,11 +474,11 @@ class FusedPDQNStep:
         torch.sum(dout[:b], 0, out=gq[-1])
         da = self._mm(dout, wq[-2])
         for i in range(n_hidden - 1, 0, -1):
-            dz = _leaky_relu_backward(da, acts[i][:rows], slope, True)
+            dz = self._hidden_backward(da, acts[i], norms, i, rows)
             self._weight_grad(dz[:b], acts[i - 1][:b], gq[2 * i])
             torch.sum(dz[:b], 0, out=gq[2 * i + 1])
             da = self._mm(dz, wq[2 * i])
-        dz1 = _leaky_relu_backward(da, acts[0][:rows], slope, True)
+        dz1 = self._hidden_backward(da, acts[0], norms, 0, rows)
         self._weight_grad(dz1[:b], torch.cat([feats, taken], 1), gq[0])
         torch.sum(dz1[:b], 0, out=gq[1])
         dx = self._param_grad(dz1[b:], w0p).view(n_back - 1, b, -1)
