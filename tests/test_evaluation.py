@@ -125,3 +125,52 @@ def test_scores_equal_per_episode_values_with_a_partial_last_round() -> None:
     assert ev["success_rate"] == float(won_t.mean())
     assert ev["mean_reward"] == float(ret_t.mean())
     assert ev["mean_length"] == float(len_t.mean())
+
+
+def test_failures_by_stage_hand_case(monkeypatch) -> None:
+    """Four relay episodes of at most 3 steps: one success, a failed terminal before the catch,
+    one after it, and a time-out after it: the stage shares are those of the failures."""
+    from tensordict import TensorDict
+
+    from hermpdqn.app import evaluation
+
+    def flags(rows: list[list[int]]) -> torch.Tensor:
+        return torch.tensor(rows, dtype=torch.bool).unsqueeze(-1)
+
+    carrying = torch.tensor([[0, 1, 1], [0, 0, 0], [0, 1, 1], [1, 1, 1]]).unsqueeze(-1)
+    done = flags([[0, 1, 0], [1, 0, 0], [0, 0, 1], [0, 0, 1]])
+    rollout = TensorDict(
+        {
+            "state": {"carrying": carrying.bool()},
+            "next": {
+                "state": {"carrying": carrying.bool()},
+                keys.DONE: done,
+                keys.TERMINATED: flags([[0, 1, 0], [1, 0, 0], [0, 0, 1], [0, 0, 0]]),
+                keys.SUCCESS: flags([[0, 1, 0], [0, 0, 0], [0, 0, 0], [0, 0, 0]]),
+                keys.REWARD: torch.zeros(4, 3, 1),
+            },
+        },
+        batch_size=[4, 3],
+    )
+    monkeypatch.setattr(evaluation, "evaluation_rollouts", lambda *a, **k: iter([rollout]))
+    ev = evaluation.evaluate_policy(None, None, episodes=4, seed=0, num_envs=4)
+    assert ev["success_rate"] == 0.25 and ev["failure_rate"] == 0.5 and ev["timeout_rate"] == 0.25
+    assert ev[evaluation.STAGE_BREAKDOWN_KEY] == {"0": 0.25, "1": 0.5}
+    assert sum(ev[evaluation.STAGE_BREAKDOWN_KEY].values()) == pytest.approx(
+        ev["failure_rate"] + ev["timeout_rate"]
+    )
+    assert "stage 0 0.250" in evaluation.describe_evaluation(ev)
+
+
+def test_failures_by_stage_of_a_real_relay_evaluation_add_up() -> None:
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = validate(compose("config", overrides=["env=relay", "logger=none"]))
+
+    def make(n: int):
+        return factory.make_env(cfg, num_envs=n, training=False)
+
+    ev = evaluate_policy(ConstantPolicy(0, 1.0, make(1).param_dim), make, episodes=50, seed=3)
+    shares = ev["failures_by_stage"]
+    assert set(shares) <= {"0", "1"} and shares
+    assert sum(shares.values()) == pytest.approx(1.0 - ev["success_rate"])

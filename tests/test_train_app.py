@@ -100,10 +100,11 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
     assert len(runs) == 16, [r.name for r in runs]
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
-        assert set(ev) == {*EVAL_KEYS, "networks", "by_networks"}
+        staged = {"failures_by_stage"} if "relay" in run.name else set()
+        assert set(ev) == {*EVAL_KEYS, *staged, "networks", "by_networks"}
         assert ev["networks"] == "target" and set(ev["by_networks"]) == {"online", "target"}
-        assert {k: ev[k] for k in EVAL_KEYS} == ev["by_networks"]["target"]
-        assert set(ev["by_networks"]["online"]) == set(EVAL_KEYS)
+        assert {k: ev[k] for k in (*EVAL_KEYS, *staged)} == ev["by_networks"]["target"]
+        assert set(ev["by_networks"]["online"]) == {*EVAL_KEYS, *staged}
         assert ev["episodes"] == 5 and 0.0 <= ev["success_rate"] <= 1.0
         assert (run / "metrics.jsonl").stat().st_size > 0
         assert (run / "checkpoints" / "last.pt").is_file()
@@ -125,6 +126,7 @@ def test_future_work_tasks_through_the_entry_point(tmp_path: Path) -> None:
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
         extra = {"mean_pairs_delivered"} if "relay_multi" in run.name else set()
+        extra |= {"failures_by_stage"} if "relay" in run.name else set()
         assert set(ev) == {*EVAL_KEYS, *extra, "networks", "by_networks"}
         assert ev["collision_rate"] <= ev["failure_rate"]
         config = load_checkpoint(run / "checkpoints" / "last.pt")["config"]["env"]
@@ -401,7 +403,7 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     ev = json.loads(out_json.read_text())
-    assert set(ev) == {*EVAL_KEYS, "networks"} and ev["episodes"] == 30
+    assert set(ev) == {*EVAL_KEYS, "failures_by_stage", "networks"} and ev["episodes"] == 30
     assert ev["networks"] == "target"  # the run's eval.networks
     assert "success rate" in proc.stdout
     assert png.stat().st_size > 1000

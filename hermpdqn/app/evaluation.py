@@ -31,6 +31,11 @@ EVAL_KEYS = (
 )
 STAGED_EVAL_KEYS = ("mean_pairs_delivered",)
 """Added to the result for tasks with several supply-target pairs."""
+STAGE_BREAKDOWN_KEY = "failures_by_stage"
+"""Added to the result for tasks with stages (the relay tasks): ``{stage: share of all
+episodes}`` of the episodes that failed (a failed terminal or the horizon) in that stage. The
+relay task's stages are 0 (before the catch) and 1 (carrying); the multi-stage task's are
+2·pair + carrying."""
 
 
 @torch.no_grad()
@@ -94,7 +99,8 @@ def evaluate_policy(
 
     Returns:
         ``{"success_rate", "failure_rate", "collision_rate", "timeout_rate", "mean_reward",
-        "mean_length", "episodes"}`` and, if asked,
+        "mean_length", "episodes"}``, for staged tasks ``STAGED_EVAL_KEYS`` and
+        ``STAGE_BREAKDOWN_KEY``, and, if asked,
         ``"trajectories"``: the first episodes as :class:`hermpdqn.plotting.Episode`.
     """
     # Running counts and sums, not per-episode lists: memory stays that of one round of
@@ -105,6 +111,7 @@ def evaluate_policy(
         ("success", "failure", "collision", "timeout", "reward", "length", "pairs"), 0.0
     )
     staged = False
+    failed_in_stage: dict[int, float] | None = None  # a dict once the rollouts show stages
     scored = 0
     trajectories: list[Episode] = []
     for rollout in evaluation_rollouts(
@@ -124,6 +131,14 @@ def evaluate_policy(
         totals["failure"] += float(((first_done & terminated).any(-1) & ~won).double().sum())
         totals["timeout"] += float(((first_done & ~terminated).any(-1) & ~won).double().sum())
         nxt_state = rollout["next", "state"]
+        stage_key = "stage" if "stage" in nxt_state else "carrying"
+        if stage_key in nxt_state:
+            # the stage of each failed episode at its last step (the step itself, its t)
+            failed_in_stage = {} if failed_in_stage is None else failed_in_stage
+            at = rollout["state", stage_key].squeeze(-1)[:take].long()
+            last = (at * first_done).sum(-1)[~won]
+            for stage, count in zip(*torch.unique(last, return_counts=True), strict=True):
+                failed_in_stage[int(stage)] = failed_in_stage.get(int(stage), 0.0) + float(count)
         if "collided" in nxt_state:
             collided = nxt_state["collided"].squeeze(-1)[:take]
             totals["collision"] += float((first_done & collided).any(-1).double().sum())
@@ -152,6 +167,10 @@ def evaluate_policy(
     }
     if staged:
         result["mean_pairs_delivered"] = totals["pairs"] / scored
+    if failed_in_stage is not None:
+        result[STAGE_BREAKDOWN_KEY] = {
+            str(k): failed_in_stage[k] / scored for k in sorted(failed_in_stage)
+        }
     if return_trajectories:
         result["trajectories"] = trajectories
     return result
@@ -165,6 +184,9 @@ def describe_evaluation(result: dict[str, Any]) -> str:
     ends += f", timeout {result['timeout_rate']:.3f}"
     if "mean_pairs_delivered" in result:
         ends += f", pairs delivered {result['mean_pairs_delivered']:.2f}"
+    if result.get(STAGE_BREAKDOWN_KEY):
+        shares = ", ".join(f"stage {k} {v:.3f}" for k, v in result[STAGE_BREAKDOWN_KEY].items())
+        ends += f"; failed by stage: {shares}"
     return (
         f"success rate {result['success_rate']:.3f} ({ends}), mean reward "
         f"{result['mean_reward']:.2f}, mean length {result['mean_length']:.1f}"
