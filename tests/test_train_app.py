@@ -614,3 +614,13 @@ def test_update_many_keeps_a_subclass_own_update() -> None:
     builtin = object.__new__(Agent)
     builtin.updater = SimpleNamespace(step_many=lambda batches: ("step_many", tuple(batches)))
     assert builtin.update_many(["a", "b"]) == ("step_many", ("a", "b"))
+
+
+def test_periodic_relay_evaluations_log_the_failures_by_stage(tmp_path: Path) -> None:
+    _run(tmp_path / "run", "env=relay", "eval.interval_episodes=2")
+    evals = [r for r in _records(tmp_path / "run") if "eval/success_rate" in r]
+    assert evals
+    for rec in evals:
+        shares = {k: v for k, v in rec.items() if k.startswith("eval/failed_in_stage_")}
+        assert set(shares) <= {"eval/failed_in_stage_0", "eval/failed_in_stage_1"}
+        assert sum(shares.values()) == pytest.approx(1.0 - rec["eval/success_rate"])

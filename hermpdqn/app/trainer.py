@@ -43,7 +43,12 @@ from hermpdqn.app.checkpoint import (
     save_checkpoint,
 )
 from hermpdqn.app.config import ConfigError, TrainConfig, validate
-from hermpdqn.app.evaluation import EVAL_KEYS, STAGED_EVAL_KEYS, evaluate_policy
+from hermpdqn.app.evaluation import (
+    EVAL_KEYS,
+    STAGE_BREAKDOWN_KEY,
+    STAGED_EVAL_KEYS,
+    evaluate_policy,
+)
 from hermpdqn.app.metrics import RunLogger, check_wandb_online, resolve_wandb_mode
 from hermpdqn.app.progress import EvaluationProgress, TrainingProgress
 from hermpdqn.app.resources import check_run_fits, peak_rss_bytes, rss_bytes
@@ -411,6 +416,8 @@ class Trainer:
             record[f"eval/success_rate_{networks}"] = ev["success_rate"]
             if networks == chosen:
                 record.update({f"eval/{k}": ev[k] for k in _EVAL_LOGGED if k in ev})
+                for stage, share in ev.get(STAGE_BREAKDOWN_KEY, {}).items():
+                    record[f"eval/failed_in_stage_{stage}"] = share
         return record
 
     def final_evaluation(self, episodes: int, *, trajectories: int = 0) -> dict[str, Any]:
