@@ -11,10 +11,14 @@ from hermpdqn.data.hindsight import (
     segment_offsets,
 )
 from hermpdqn.data.protocol import PlainReplay, ReplayBufferProtocol, check_replay_buffer
+from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
 
 __all__ = [
     "STRATEGIES",
+    "EpisodeMemmapStorage",
     "EpisodeSampler",
+    "EpisodeTensorStorage",
+    "EpisodeWriter",
     "EpisodesWritten",
     "HindsightRelabeller",
     "HindsightReplayBuffer",
