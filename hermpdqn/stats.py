@@ -98,3 +98,11 @@ def paired_difference_ci(
         raise ValueError("need at least one pair of scores")
     rng = np.random.default_rng(seed)
     return _percentile_interval(_resampled_means(d, rng, n_resamples), confidence)
+
+
+def score_summary(x: Sequence[float]) -> dict[str, float | list[float] | int]:
+    """The per-configuration statistics of every table: ``n``, ``mean``, ``std`` (ddof = 1),
+    ``iqm`` and its 95 % bootstrap interval over seeds ``iqm_ci95``."""
+    m, sd = mean_std(x)
+    lo, hi = stratified_bootstrap_ci([x])
+    return {"n": len(x), "mean": m, "std": sd, "iqm": iqm(x), "iqm_ci95": [lo, hi]}

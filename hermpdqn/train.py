@@ -89,6 +89,7 @@ def main(cfg: DictConfig) -> float:
             str(hc.sweep.dir) if multirun else None,
             list(hc.overrides.task),
         )
+        status["draw"] = _last_draw
         status["status"] = {0: "completed", 1: "failed", 2: "failed"}.get(code, "interrupted")
         status["error"] = _last_error
     except Exception as err:
@@ -124,6 +125,8 @@ class _SweepStopped(BaseException):
 
 
 _last_error: str | None = None
+_last_draw: str | None = None
+"""The draw tag of the last run of this process (its ``job.json`` in a sweep)."""
 
 
 class _Interrupted(BaseException):
@@ -183,10 +186,11 @@ def _train(
     from hermpdqn.app.trainer import run_training
     from hermpdqn.data.protocol import ReplayBufferError
 
-    global _last_error
-    _last_error = None
+    global _last_error, _last_draw
+    _last_error, _last_draw = None, None
     try:
         result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir, overrides=overrides)
+        _last_draw = result.draw
     except (ConfigError, WandbUnavailable, ReplayBufferError) as err:
         _last_error = str(err)
         print(f"error: {err}", file=sys.stderr)

@@ -26,6 +26,7 @@ BAD: dict[str, list[typing.Any]] = {
     "device": ["tpu"],
     "num_threads": [0],
     "log_interval_episodes": [0],
+    "draw": ["a b", "x/y"],
     "env.name": ["mars"],
     "env.preset": ["a b"],
     "env.max_steps": [0],

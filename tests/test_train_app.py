@@ -20,6 +20,7 @@ import pytest
 import torch
 from hydra import compose, initialize_config_dir
 
+from hermpdqn.app import factory
 from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint
 from hermpdqn.app.config import register_configs
 from hermpdqn.app.evaluation import EVAL_KEYS
@@ -244,6 +245,17 @@ def test_resume_equals_training_straight(tmp_path: Path, overrides: tuple[str, .
     train = [r for r in _records(tmp_path / "straight") if "train/return_100" in r]
     resumed = [r for r in _records(tmp_path / "split") if "train/return_100" in r]
     assert train[-1] == resumed[-1]
+
+
+def test_a_resumed_run_keeps_the_draw_it_started_with(tmp_path: Path) -> None:
+    """``draw`` is fixed when the run starts and stored in its checkpoint: re-running without it
+    (where the default would name the code's commit) continues the same draw."""
+    _run(tmp_path / "run", "episodes=3", "draw=first-draw")
+    result = _run(tmp_path / "run", "episodes=5")
+    assert result.draw == "first-draw"
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["draw"] == "first-draw"
+    fresh = _run(tmp_path / "fresh", "episodes=3")
+    assert fresh.draw == factory.code_commit() != "first-draw"
 
 
 def test_resume_from_explicit_path_continues_the_budget(tmp_path: Path) -> None:

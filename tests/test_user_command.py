@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from hermpdqn.app.factory import code_commit
 from hermpdqn.app.metrics import WandbUnavailable, check_wandb_online, resolve_wandb_mode
 from hermpdqn.objectives.precision import cpu_flags, resolve_matmul_precision
 from hermpdqn.stats import iqm, mean_std
@@ -85,6 +86,8 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
     for r in runs:
         run = json.loads((r / "run.json").read_text())
         assert run["num_envs"] == 16 and run["experiment"] == "default"
+        # The draw tag defaults to the code's commit, fixed when the run started.
+        assert run["draw"] == code_commit() == run["code_commit"]
         assert run["update_path"] == "fused-eager"
         assert run["matmul_precision"] in ("float32", "bfloat16")
         assert "1 torch thread(s)" in (r / "train.log").read_text()
@@ -96,7 +99,12 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
         (run_rec,) = [x.run for x in records if x.WhichOneof("record_type") == "run"]
         assert run_rec.run_group == f"hermpdqn-direct-{sweep.name}"
         assert run_rec.display_name == f"hermpdqn-direct-seed{seed}"
-        assert set(run_rec.tags) == {"algo:hermpdqn", "task:direct", "experiment:default"}
+        assert set(run_rec.tags) == {
+            "algo:hermpdqn",
+            "task:direct",
+            "experiment:default",
+            f"draw:{code_commit()}",
+        }
         metrics = [x.metric for x in records if x.WhichOneof("record_type") == "metric"]
         assert any(m.glob_name == "*" and m.step_metric == "episode" for m in metrics)
         history = [
@@ -119,6 +127,7 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
     (group,) = summary["groups"]
     scores = [json.loads((r / "eval.json").read_text())["success_rate"] for r in runs]
     assert group["seeds"] == [0, 1] and group["completed"] == 2 and not summary["failed"]
+    assert group["draw"] == code_commit() and [j["draw"] for j in jobs] == [code_commit()] * 2
     assert group["success_mean"] == pytest.approx(mean_std(scores)[0])
     assert group["success_std"] == pytest.approx(mean_std(scores)[1])
     assert group["success_iqm"] == pytest.approx(iqm(scores))
@@ -271,3 +280,27 @@ def test_matmul_precision_auto_keeps_float32_without_large_products() -> None:
     amx = cpu_flags(AMX)
     assert resolve_matmul_precision("auto", large_products=direct, flags=amx) == "float32"
     assert resolve_matmul_precision("auto", large_products=relay, flags=amx) == "bfloat16"
+
+
+def test_the_sweep_summary_keeps_draws_apart(tmp_path: Path) -> None:
+    """Jobs that differ only in the seed form one group; another draw of the same configuration
+    is a group of its own, with the statistics of its own seeds."""
+    from hermpdqn.app.sweep import summarize_sweep, write_job_status
+    from hermpdqn.stats import score_summary
+
+    scores = {("a", 0): 0.9, ("a", 1): 0.8, ("a", 2): 0.95, ("b", 0): 0.5, ("b", 1): 0.7}
+    for (draw, seed), success in scores.items():
+        write_job_status(
+            tmp_path / f"{draw}-seed{seed}",
+            {"algo": "hermpdqn", "task": "direct", "experiment": "default", "seed": seed,
+             "draw": draw, "status": "completed", "success_rate": success,
+             "mean_reward": -30.0, "wall_s": 10.0},
+        )  # fmt: skip
+    groups = {g["draw"]: g for g in summarize_sweep(tmp_path)["groups"]}
+    assert set(groups) == {"a", "b"}
+    for draw, group in groups.items():
+        mine = [v for (d, _), v in scores.items() if d == draw]
+        assert group["seeds"] == list(range(len(mine)))
+        assert group["success_mean"] == pytest.approx(score_summary(mine)["mean"])
+        assert group["success_iqm_ci95"] == score_summary(mine)["iqm_ci95"]
+        assert group["group"].endswith(f"draw={draw}")

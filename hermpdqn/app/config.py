@@ -69,6 +69,7 @@ ALLOWED: dict[str, str] = {
     "progress": "must be null, true or false",
     "overwrite": "must be true or false",
     "num_threads": "must be a positive integer or null",
+    "draw": "must be null or " + _NAME,
     "log_interval_episodes": "must be a positive integer",
     # env
     "env.name": _one_of(ENV_NAMES),
@@ -504,6 +505,10 @@ class TrainConfig:
     want 1: two processes with torch's default threads stall each other badly."""
     log_interval_episodes: int = 10
     """Training episodes between metric records (metrics.jsonl and W&B)."""
+    draw: str | None = None
+    """Tag of this draw of the configuration (null: the code's commit, fixed when the run
+    starts). Runs of one configuration with different draws live side by side and are summarised
+    apart; a resumed run keeps the draw it started with."""
     env: EnvConfig = field(default_factory=EnvConfig)
     agent: AgentConfig = field(default_factory=AgentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -519,6 +524,8 @@ class TrainConfig:
         _check_seed("seed", self.seed)
         _check_name("algo", self.algo)
         _check_name("env.preset", self.env.preset)
+        if self.draw is not None:
+            _check_name("draw", self.draw)
         _check(self.episodes > 0, "episodes", self.episodes)
         _check(self.eval_episodes >= 0, "eval_episodes", self.eval_episodes)
         _check(self.num_envs > 0, "num_envs", self.num_envs)

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import importlib
 import importlib.metadata
+import subprocess
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -146,6 +148,24 @@ def make_collector(cfg: TrainConfig, env: EnvBase, policy: Any) -> ResumableColl
         # the collector's ("collector", "traj_ids") bookkeeping is not needed.
         track_traj_ids=False,
     )
+
+
+def code_commit() -> str:
+    """Short commit of the checkout that holds this package (the default draw tag); for an
+    installed copy outside a git checkout, ``v<version>``."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
+    except (OSError, subprocess.SubprocessError):
+        out = None
+    if out is not None and out.returncode == 0 and out.stdout.strip():
+        return out.stdout.strip()
+    return f"v{package_versions()['hermpdqn']}"
 
 
 def package_versions() -> dict[str, str]:

@@ -17,7 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from hermpdqn.stats import iqm, mean_std, stratified_bootstrap_ci
+from hermpdqn.stats import mean_std, score_summary
 
 JOB_FILE = "job.json"
 """The file each job of a sweep writes into its run directory."""
@@ -48,12 +48,13 @@ def _overrides(job_dir: Path) -> list[str]:
 
 
 def group_key(job: dict[str, Any], overrides: Sequence[str]) -> str:
-    """What a group's runs share: experiment, algorithm and task, and their other overrides
-    (without ``seed=`` and Hydra's own keys)."""
-    named = ("seed=", "algo=", "env=", "experiment=", "hydra.", "hydra/")
+    """What a group's runs share: experiment, algorithm and task, their other overrides
+    (without ``seed=`` and Hydra's own keys) and their draw tag."""
+    named = ("seed=", "algo=", "env=", "experiment=", "draw=", "hydra.", "hydra/")
     kept = sorted(o for o in overrides if not o.startswith(named))
     head = f"{job.get('experiment')} {job.get('algo')} {job.get('task')}"
-    return " ".join([head, *kept])
+    draw = [f"draw={job['draw']}"] if job.get("draw") else []
+    return " ".join([head, *kept, *draw])
 
 
 def summarize_sweep(sweep_dir: str | os.PathLike[str]) -> dict[str, Any]:
@@ -84,14 +85,13 @@ def summarize_sweep(sweep_dir: str | os.PathLike[str]) -> dict[str, Any]:
             "completed": len(done),
         }
         if done:
-            success = [float(j["success_rate"]) for j in done]
-            m, sd = mean_std(success)
-            lo, hi = stratified_bootstrap_ci([success])
+            stats = score_summary([float(j["success_rate"]) for j in done])
             row.update(
-                success_mean=m,
-                success_std=sd,
-                success_iqm=iqm(success),
-                success_iqm_ci95=[lo, hi],
+                draw=members[0].get("draw"),
+                success_mean=stats["mean"],
+                success_std=stats["std"],
+                success_iqm=stats["iqm"],
+                success_iqm_ci95=stats["iqm_ci95"],
                 success_by_seed={str(j["seed"]): j["success_rate"] for j in done},
                 mean_reward=mean_std([float(j["mean_reward"]) for j in done])[0],
                 wall_s_mean=mean_std([float(j["wall_s"]) for j in done])[0],

@@ -87,6 +87,8 @@ class TrainResult:
     interrupted: str | None = None
     checkpoint: Path | None = None
     plots: list[Path] = field(default_factory=list)
+    draw: str | None = None
+    """The run's draw tag (``draw``, resolved when it started)."""
 
 
 def updates_for_episode(cfg: TrainConfig, length: int) -> int:
@@ -528,6 +530,9 @@ def _run_training(
             log.info("metrics.jsonl cut back to episode %d (the checkpoint's)", episode)
     else:
         check_fresh_run_dir(run_dir, overwrite=bool(cfg.overwrite))
+    if cfg.draw is None:
+        # Fixed here, so the checkpoint's config carries it: a resumed run keeps its draw.
+        cfg.draw = factory.code_commit()
     schema = validate(cfg)
     if schema.device == "cuda" and not torch.cuda.is_available():
         raise ConfigError(
@@ -575,7 +580,10 @@ def _run_training(
     )
     trainer.wandb_id = logger.wandb_id
     result = TrainResult(
-        run_dir=run_dir, episodes=trainer.counters.episodes, wandb_dir=logger.wandb_dir
+        run_dir=run_dir,
+        episodes=trainer.counters.episodes,
+        wandb_dir=logger.wandb_dir,
+        draw=schema.draw,
     )
     previous = {s: signal.signal(s, trainer._signal) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
@@ -612,6 +620,8 @@ def _run_training(
                 "env_steps": trainer.counters.env_steps,
                 "updates": trainer.counters.updates,
                 "experiment": schema.experiment.name,
+                "draw": schema.draw,
+                "code_commit": factory.code_commit(),
                 "num_envs": schema.num_envs,
                 # What the update ran (auto choices resolved on this machine).
                 "update_path": trainer.agent.updater.update_path,
@@ -662,7 +672,12 @@ def run_identity(
     return {
         "group": cfg.logger.group or f"{prefix}-{where}",
         "name": cfg.logger.name or f"{cfg.algo}-{cfg.env.preset}-seed{cfg.seed}",
-        "tags": [f"algo:{cfg.algo}", f"task:{cfg.env.preset}", f"experiment:{cfg.experiment.name}"],
+        "tags": [
+            f"algo:{cfg.algo}",
+            f"task:{cfg.env.preset}",
+            f"experiment:{cfg.experiment.name}",
+            *([f"draw:{cfg.draw}"] if cfg.draw else []),
+        ],
     }
 
 
