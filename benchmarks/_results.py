@@ -16,7 +16,14 @@ import sys
 import tempfile
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "conf" / "experiment"
+DEFAULT_RUNS = Path(__file__).resolve().parent / "runs" / "reproduce"
+"""Where benchmarks/reproduce.py puts its draws (git-ignored)."""
+PAPER_SEEDS = (0, 1, 20, 40, 60, 80, 100)
+"""The paper's seven seeds (§5)."""
 _HEADER = "# Benchmark results\n\nEvery section below is written by the script it names; do not edit numbers by hand.\n"
 
 
@@ -139,3 +146,16 @@ def record_policies(entries: list[dict], dest: Path = CHECKPOINTS) -> Path:
         path, json.dumps(sorted(by_file.values(), key=lambda e: e["file"]), indent=1) + "\n"
     )
     return path
+
+
+def experiment_metadata(conf_dir: Path = EXPERIMENTS) -> dict[str, dict]:
+    """``{name: {label, compare_to, plan}}`` of every experiment file, read without composing."""
+    out = {}
+    for path in sorted(conf_dir.glob("*.yaml")):
+        meta = OmegaConf.to_container(OmegaConf.load(path)).get("experiment", {})  # type: ignore[union-attr]
+        out[path.stem] = {
+            "label": meta.get("label", path.stem),
+            "compare_to": meta.get("compare_to"),
+            "plan": list(meta.get("plan", [])),
+        }
+    return out

@@ -61,6 +61,11 @@ def stratified_bootstrap_ci(
     if not strata or any(s.size == 0 for s in strata):
         raise ValueError("every stratum needs at least one score")
     rng = np.random.default_rng(seed)
+    if len(strata) == 1 and statistic is iqm:
+        # The same draws as the loop below (one row of indices per resample), at once.
+        x = np.sort(strata[0][rng.integers(0, strata[0].size, (n_resamples, strata[0].size))], 1)
+        cut = int(0.25 * x.shape[1])
+        return _percentile_interval(x[:, cut : x.shape[1] - cut].mean(1), confidence)
     stats = np.empty(n_resamples)
     for i in range(n_resamples):
         stats[i] = statistic(np.concatenate([s[rng.integers(0, s.size, s.size)] for s in strata]))

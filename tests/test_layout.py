@@ -81,5 +81,5 @@ def test_find_cycle_finds_a_planted_cycle() -> None:
 
 def test_no_import_cycle() -> None:
     graph = import_graph()
-    assert "benchmarks.plan" in graph["benchmarks.aggregate"]
+    assert "benchmarks._results" in graph["benchmarks.aggregate"] & graph["benchmarks.reproduce"]
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])

@@ -69,6 +69,7 @@ BAD: dict[str, list[typing.Any]] = {
     "logger.project": ["my project"],
     "experiment.name": ["a/b"],
     "experiment.compare_to": ["../paper"],
+    "experiment.plan": [["hermpdqn"], ["hermpdqn@"]],
     "checkpoint.interval_episodes": [-1],
 }
 # Checked when the run starts, against the machine or the file system (tests elsewhere).

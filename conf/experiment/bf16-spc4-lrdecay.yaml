@@ -1,11 +1,12 @@
 # @package _global_
-# Research variant on the paper's protocol (benchmarks/reproduce.py runs it as hermpdqn-bf16-spc4-lrdecay).
+# Research variant on the paper's protocol (benchmarks/reproduce.py runs `plan`; results label: hermpdqn-bf16-spc4-lrdecay).
 defaults:
   - paper
 experiment:
   name: bf16-spc4-lrdecay
   label: bfloat16, 4 steps per call, rates annealed to 10 %
   compare_to: bf16-spc4
+  plan: [hermpdqn@relay]
 optim:
   compile_update: true
   matmul_precision: bfloat16

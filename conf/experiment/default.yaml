@@ -5,3 +5,4 @@ experiment:
   name: default
   label: defaults (fast, tuned)
   compare_to: paper
+  plan: [hermpdqn@direct, herpdqn@direct, mpdqn@direct, pdqn@direct, hermpdqn@relay, herpdqn@relay, mpdqn@relay, pdqn@relay]

@@ -8,3 +8,4 @@ experiment:
   name: original
   label: authors' code's dynamics
   compare_to: paper
+  plan: [hermpdqn@direct, hermpdqn@relay]

@@ -6,6 +6,7 @@ experiment:
   name: paper
   label: paper's protocol
   compare_to: null
+  plan: [hermpdqn@direct, herpdqn@direct, mpdqn@direct, pdqn@direct, hermpdqn@relay, herpdqn@relay, mpdqn@relay, pdqn@relay]
 num_envs: 8
 optim:
   compile_update: null

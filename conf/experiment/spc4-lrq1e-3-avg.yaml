@@ -1,11 +1,12 @@
 # @package _global_
-# Research variant on the paper's protocol (benchmarks/reproduce.py runs it as hermpdqn-spc4-lrq1e-3-avg).
+# Research variant on the paper's protocol (benchmarks/reproduce.py runs `plan`; results label: hermpdqn-spc4-lrq1e-3-avg).
 defaults:
   - paper
 experiment:
   name: spc4-lrq1e-3-avg
   label: "compiled, 4 steps per call, Q rate 1e-3, average (τ = 3e-4)"
   compare_to: spc4-lrq1e-3
+  plan: [hermpdqn@direct]
 optim:
   compile_update: true
   steps_per_call: 4

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -142,6 +143,7 @@ ALLOWED: dict[str, str] = {
     "experiment.name": _NAME,
     "experiment.label": "may be any text",
     "experiment.compare_to": "must be null or an experiment's name",
+    "experiment.plan": "must be a list of <algo>@<env preset>",
     # checkpoint
     "checkpoint.interval_episodes": "must be >= 0",
     "checkpoint.keep_buffer": "must be true or false",
@@ -454,11 +456,22 @@ class ExperimentConfig:
     """What the experiment is, in a few words (tables and W&B)."""
     compare_to: str | None = None
     """The experiment it is measured against (null: none)."""
+    plan: list[str] = field(default_factory=list)
+    """The runs benchmarks/reproduce.py makes of it, as ``<algo>@<env preset>`` (each on the
+    paper's seven seeds; empty: none)."""
 
     def __post_init__(self) -> None:
         _check_name("experiment.name", self.name)
         if self.compare_to is not None:
             _check_name("experiment.compare_to", self.compare_to)
+        for cell in self.plan:
+            algo, _, env = str(cell).partition("@")
+            _check(
+                re.fullmatch(_NAME_RE, algo) is not None
+                and re.fullmatch(_NAME_RE, env) is not None,
+                "experiment.plan",
+                list(self.plan),
+            )
 
 
 @dataclass

@@ -51,7 +51,7 @@ def evaluation_rollouts(
     seeded with ``seed``, until every environment has finished one episode, as many rounds as
     ``episodes`` needs (each environment's first episode of a round counts; see
     :func:`first_episode_steps`). :func:`evaluate_policy` scores them; analyses that need more
-    than its summary (``benchmarks/relay_failures.py``) replay exactly the same episodes."""
+    than its summary replay exactly the same episodes."""
     if episodes <= 0:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     num_envs = min(num_envs, episodes)

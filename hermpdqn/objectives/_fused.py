@@ -279,7 +279,7 @@ class FusedPDQNStep:
         Where the layer has few inputs (the first layers: 14-17 features for 128-256 units) the
         float32 product is taken as ``(aᵀ·dz)ᵀ``: the same sums, but MKL's one-thread sgemm
         computes a wide, short result faster than a tall, narrow one (benchmarks/RESULTS.md,
-        section ``update_variants_amd-epyc``, from benchmarks/update_variants.py). Inside the
+        section ``update_variants_amd-epyc``). Inside the
         compiled graph the transposed copy into ``out`` is one small fused loop.
         """
         if not self._low_precision(dz.t(), a) and 4 * a.shape[1] <= dz.shape[1]:
