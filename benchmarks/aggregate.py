@@ -30,7 +30,6 @@ import json
 import math
 import statistics
 import sys
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -369,25 +368,10 @@ def wall_clock(records: Sequence[Record]) -> str:
 
 
 # ----------------------------------------------------------------------------------- figures
-def mean_band(
-    curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and std across runs of curves interpolated onto ``grid``, each only within its own
-    range (points no run covers are NaN, left undrawn)."""
-    stack = np.full((len(curves), grid.size), np.nan)
-    for i, (x, y) in enumerate(curves):
-        inside = (grid >= x[0]) & (grid <= x[-1]) if x.size else np.zeros(grid.size, bool)
-        stack[i, inside] = np.interp(grid[inside], x, y)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        return np.nanmean(stack, axis=0), np.nanstd(stack, axis=0)
-
-
 def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list[Path]:
     """The paper's Figs. 5 (direct) and 6 (relay), both panels, for the paper's protocol: one
-    figure per env preset, UAVs and draw, one line per algorithm."""
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    figure per env preset, UAVs and draw, one line per algorithm (hermpdqn.plotting)."""
+    from hermpdqn.plotting import plot_seed_bands
 
     figs: dict[tuple, dict[str, list[Record]]] = {}
     for (exp, algo, env, budget, num_envs, draw), runs in groups.items():
@@ -397,48 +381,31 @@ def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list
     for (env, budget, num_envs, draw), by_algo in sorted(figs.items(), key=str):
         window = 10 if env.startswith("direct") else 100
         number = 5 if window == 10 else 6
-        suffix = f"-ne{num_envs}" if num_envs else ""
-        suffix += "" if draw == LEGACY_DRAW else f"-{draw}"
+        suffix = (f"-ne{num_envs}" if num_envs else "") + (
+            "" if draw == LEGACY_DRAW else f"-{draw}"
+        )
         path = figures_dir / f"fig{number}_{env}{suffix}.png"
         if path.is_file() and any(not r.curves for rs in by_algo.values() for r in rs):
             # Records from before results/*.json stored curves: redrawing would drop those
             # seeds from a figure drawn when their run folders were at hand.
             out.append(path)
             continue
-        fig = Figure(figsize=(11, 4.2), dpi=100)
-        FigureCanvasAgg(fig)
-        axes = [fig.add_subplot(1, 2, i + 1) for i in range(2)]
-        grid = np.linspace(0, budget, 201)
-        drawn = False
-        for algo in sorted(by_algo, key=lambda a: PAPER_ALGOS.index(a) if a in PAPER_ALGOS else 9):
-            for ax, key in zip(axes, (f"train/success_rate_{window}", CURVE_KEYS[2]), strict=True):
-                curves = [r.curves.get(key) for r in by_algo[algo]]
-                arrays = [(np.asarray(c["episodes"], float), np.asarray(c["values"], float))
-                          for c in curves if c]  # fmt: skip
-                if not arrays:
-                    continue
-                mean, std = mean_band(arrays, grid)
-                name = f"{DISPLAY.get(algo, algo)} ({len(arrays)} seeds)"
-                (line,) = ax.plot(grid, mean, label=name)
-                lo, hi = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)
-                ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
-                drawn = True
-        if not drawn:
+        panels = []
+        last, total = f"success rate, last {window} episodes", "success rate, all episodes so far"
+        for key, ylabel in ((f"train/success_rate_{window}", last), (CURVE_KEYS[2], total)):
+            lines = {}
+            for a in sorted(by_algo, key=lambda a: (a not in PAPER_ALGOS, a)):
+                curves = [r.curves[key] for r in by_algo[a] if key in r.curves]
+                lines[DISPLAY.get(a, a)] = [
+                    (np.asarray(c["episodes"], float), np.asarray(c["values"], float))
+                    for c in curves
+                ]
+            panels.append((ylabel, {k: v for k, v in lines.items() if v}))
+        if not any(lines for _, lines in panels):
             continue
-        axes[0].set_ylabel(f"success rate, last {window} training episodes")
-        axes[1].set_ylabel("success rate, all training episodes so far")
-        for ax in axes:
-            ax.set(xlabel="training episode", ylim=(-0.02, 1.02))
-            ax.grid(alpha=0.3)
-        handles, labels = axes[0].get_legend_handles_labels()
-        fig.legend(handles, labels, loc="lower center", ncol=4, fontsize="small")
-        fig.suptitle(f"{env}: training success (paper Fig. {number}), mean ± std over seeds")
-        fig.tight_layout(rect=(0, 0.1, 1, 1))
         figures_dir.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp.png")
-        fig.savefig(tmp, format="png")
-        tmp.replace(path)
-        out.append(path)
+        title = f"{env}: training success (paper Fig. {number}), mean ± std over seeds"
+        out.append(plot_seed_bands(path, panels, episodes=budget, title=title))
     return out
 
 

@@ -9,6 +9,7 @@ backend or needs a display.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,8 +29,10 @@ __all__ = [
     "draw_arena",
     "draw_trajectory",
     "episode_from_rollout",
+    "mean_band",
     "plot_episode_grid",
     "plot_episodes",
+    "plot_seed_bands",
     "plot_training_curve",
     "render_frame",
 ]
@@ -398,4 +401,48 @@ def plot_training_curve(
     if title:
         ax.set_title(title)
     fig.tight_layout()
+    return _save_atomic(fig, path)
+
+
+def mean_band(
+    curves: Sequence[tuple[np.ndarray, np.ndarray]], grid: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and std across runs of curves ``(x, y)`` interpolated onto ``grid``, each run only
+    within its own range (a point beyond a run's records does not count it; points no run
+    covers are NaN, left undrawn)."""
+    stack = np.full((len(curves), grid.size), np.nan)
+    for i, (x, y) in enumerate(curves):
+        inside = (grid >= x[0]) & (grid <= x[-1]) if len(x) else np.zeros(grid.size, bool)
+        stack[i, inside] = np.interp(grid[inside], x, y)
+    with warnings.catch_warnings():  # all-NaN columns stay NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanmean(stack, axis=0), np.nanstd(stack, axis=0)
+
+
+def plot_seed_bands(
+    path: str | Path,
+    panels: Sequence[tuple[str, dict[str, Sequence[tuple[np.ndarray, np.ndarray]]]]],
+    *,
+    episodes: int,
+    title: str = "",
+) -> Path:
+    """Success curves over seeds (the paper's Figs. 5 and 6): one panel per ``(y label, {line
+    label: [(episodes, values) per seed]})``, each line its mean with a ±1 std band."""
+    fig = Figure(figsize=(5.5 * len(panels), 4.2), dpi=100)
+    FigureCanvasAgg(fig)
+    grid = np.linspace(0, episodes, 201)
+    for i, (ylabel, lines) in enumerate(panels):
+        ax = fig.add_subplot(1, len(panels), i + 1)
+        for label, curves in lines.items():
+            mean, std = mean_band(curves, grid)
+            (line,) = ax.plot(grid, mean, label=f"{label} ({len(curves)} seeds)")
+            lo, hi = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)
+            ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+        ax.set(xlabel="training episode", ylabel=ylabel, ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.3)
+    handles, labels = fig.axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=4, fontsize="small")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     return _save_atomic(fig, path)

@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 
 from hermpdqn.envs import DirectNavigationEnv, RelayNavigationEnv
-from hermpdqn.plotting import Episode, episode_from_rollout, plot_episodes, render_frame
+from hermpdqn.plotting import (
+    Episode,
+    episode_from_rollout,
+    mean_band,
+    plot_episodes,
+    plot_seed_bands,
+    render_frame,
+)
 
 
 @pytest.mark.parametrize("env_cls", [DirectNavigationEnv, RelayNavigationEnv])
@@ -77,3 +84,21 @@ def test_training_curve_draws_both_networks_evaluations(tmp_path: Path, monkeypa
     old = [{"episode": 10, "train/success_rate_10": 0.1}, {"episode": 20, "eval/success_rate": 0.3}]
     plot_training_curve(tmp_path / "b.png", old)
     assert labels == ["train/success_rate_10", "eval/success_rate"]
+
+
+def test_mean_band_interpolates_within_each_runs_range() -> None:
+    a = (np.array([0.0, 10.0]), np.array([0.0, 1.0]))
+    b = (np.array([0.0, 5.0]), np.array([1.0, 1.0]))
+    mean, std = mean_band([a, b], np.array([0.0, 5.0, 10.0, 20.0]))
+    assert mean[:3].tolist() == pytest.approx([0.5, 0.75, 1.0])  # at 10 only run a counts
+    assert std[:3].tolist() == pytest.approx([0.5, 0.25, 0.0])
+    assert np.isnan(mean[3])
+
+
+def test_plot_seed_bands_writes_one_panel_per_curve_kind(tmp_path) -> None:
+    a = (np.array([0.0, 10.0]), np.array([0.0, 1.0]))
+    path = plot_seed_bands(
+        tmp_path / "f.png", [("last 10", {"A": [a, a]}), ("so far", {"A": [a]})], episodes=10
+    )
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert not list(tmp_path.glob(".*"))  # written atomically, nothing left beside it

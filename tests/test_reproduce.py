@@ -209,15 +209,6 @@ def test_a_run_folder_becomes_a_record_with_thinned_deduplicated_curves(tmp_path
     assert "<!-- BEGIN reproduction -->" in md and "| paper-pdqn-relay-seed3-d2 | 0.250 |" in md
 
 
-def test_mean_band_interpolates_within_each_runs_range() -> None:
-    a = (np.array([0.0, 10.0]), np.array([0.0, 1.0]))
-    b = (np.array([0.0, 5.0]), np.array([1.0, 1.0]))
-    mean, std = agg.mean_band([a, b], np.array([0.0, 5.0, 10.0, 20.0]))
-    assert mean[:3].tolist() == pytest.approx([0.5, 0.75, 1.0])  # at 10 only run a counts
-    assert std[:3].tolist() == pytest.approx([0.5, 0.25, 0.0])
-    assert np.isnan(mean[3])
-
-
 def test_real_tiny_plan_end_to_end(tmp_path: Path, monkeypatch) -> None:
     """reproduce.py -> a Hydra multirun of hermpdqn.train -> aggregate.py; then nothing to run."""
     for key, value in cli_env().items():
