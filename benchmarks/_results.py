@@ -28,33 +28,22 @@ _HEADER = "# Benchmark results\n\nEvery section below is written by the script i
 
 
 def git_commit() -> str:
-    """Short commit of this checkout, with " (+ uncommitted changes)" when tracked files other
-    than the benchmarks' outputs differ from it, or "unknown" outside a git checkout."""
-    root = Path(__file__).resolve().parent.parent
+    """The code's commit (:func:`hermpdqn.app.factory.code_commit`, the runs' default draw),
+    with " (+ uncommitted changes)" when tracked files other than the benchmarks' outputs differ
+    from it: a script run after another has rewritten RESULTS.md is still the committed code."""
+    from hermpdqn.app.factory import code_commit
+
+    outputs = ("benchmarks/RESULTS.md", "benchmarks/results/", "benchmarks/figures/",
+               "benchmarks/checkpoints/")  # fmt: skip
     try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.strip()
-        # The benchmarks' own outputs do not count as changes to the code that produced them
-        # (a script run after another has rewritten RESULTS.md is still the committed code).
-        outputs = ("benchmarks/RESULTS.md", "benchmarks/results/", "benchmarks/figures/",
-                   "benchmarks/checkpoints/")  # fmt: skip
         status = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=root,
-            capture_output=True,
-            text=True,
-        ).stdout.splitlines()
-        dirty = [line for line in status if not line[3:].startswith(outputs)]
-        if dirty:
-            commit += " (+ uncommitted changes)"
-    except (OSError, subprocess.CalledProcessError):
-        commit = "unknown"
-    return commit
+            cwd=Path(__file__).resolve().parent.parent, capture_output=True, text=True,
+        ).stdout.splitlines()  # fmt: skip
+    except OSError:
+        status = []
+    dirty = any(not line[3:].startswith(outputs) for line in status)
+    return code_commit() + (" (+ uncommitted changes)" if dirty else "")
 
 
 MATMUL_FLAGS = ("amx_bf16", "avx512_bf16", "avx512f", "avx2")

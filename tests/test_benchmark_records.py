@@ -53,3 +53,8 @@ def test_seed_selection_pools_and_judges_the_goals(tmp_path: Path) -> None:
     assert "| tuning | 2 (missing 20, 40, 60, 80, 100) |" in body
     assert "every seed ≥ 0.9: **missed**" in body
     assert "mean ≥ 0.95: **missed**" in body  # (0.96 + 0.97 + 0.89) / 3 = 0.94
+    # Only the seeds of the column's own draw count; a later draw names its own missing seeds.
+    assert seed_scores(sweep, allowed=[1]) == {1: 0.97}
+    body = section_body("relay", {}, {17501: 0.95}, None, draw="confirmation_2")
+    assert "`confirmation_2` of benchmarks/seeds.json" in body
+    assert "| confirmation | 1 (missing 196571, 526836, 530277, 608094, 637262, 765911) |" in body
