@@ -240,3 +240,15 @@ def test_real_tiny_plan_end_to_end(tmp_path: Path, monkeypatch) -> None:
         "paper-hermpdqn-direct-seed1-t1",
     ]
     assert rep.main([*argv, "--dry-run"]) == 0  # finished: nothing left to run
+    # benchmarks/relay_failures.py replays a run's final evaluation exactly (it raises
+    # otherwise) and classifies each of its episodes once.
+    from benchmarks import relay_failures
+
+    run = runs / "t1" / "paper-hermpdqn-direct-seed0"
+    ev = json.loads((run / "eval.json").read_text())
+    res = relay_failures.classify_run(run)
+    assert res["success"] == ev["success_rate"] and res["outcome"].shape == (10,)
+    assert set(res["outcome"].tolist()) <= {0, 1, 2}
+    assert relay_failures.table({run.name: res})[-1].startswith(
+        f"| {run.name} | {ev['success_rate']:.3f} |"
+    )

@@ -1,0 +1,274 @@
+"""How trained agents fail, on both tasks: how episodes end, where the goal lay, what the
+networks expected, and how the training went.
+
+For each finished run (run folders or sweep folders, direct or relay), the final
+evaluation is replayed exactly (same networks, same evaluation seed, same rounds of
+``eval.num_envs`` episodes, first episode of each environment; its success rate is checked
+against the run's ``eval.json``), and every episode is classified by how it ended (success,
+left the arena, time-out) and, on the relay task, whether the UAV was carrying the supply then.
+For each class it reports the mean distance from the arena's centre, in the max-norm, of the
+first goal (the relay task's supply, the direct task's target; the arena is [-1, 1]^2 and they
+are drawn from [-0.9, 0.9]^2), and the value diagnostic: the acting networks' greedy value at the
+episode's first step, max_k Q(s0, k, x_k(s0)) (PDQNLoss.action_values), beside the episode's
+discounted return. Per run it adds the gradient norms and TD error of the last tenth of training
+(metrics.jsonl) and, with ``--runs``, a figure of every run's periodic evaluations.
+
+Why: with the paper text's dynamics leaving the arena ends an episode, and the relay agents'
+failures (5-10 % of the evaluation episodes) are what keeps them from 0.95; with the original
+code's dynamics (no boundary) the same agent reaches 0.978.
+
+Run: ``python benchmarks/relay_failures.py SWEEP_OR_RUN_DIR ... [--section-tag NAME]`` (section
+``seed_failures_<task>_<NAME>``; the sections ``relay_failures*`` came from its earlier form,
+which found the reproduction's runs by plan label).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import torch  # noqa: E402
+from omegaconf import OmegaConf  # noqa: E402
+
+from benchmarks._results import update_section  # noqa: E402
+from hermpdqn import keys  # noqa: E402
+from hermpdqn.app import factory  # noqa: E402
+from hermpdqn.app.agent import Agent  # noqa: E402
+from hermpdqn.app.checkpoint import load_checkpoint  # noqa: E402
+from hermpdqn.app.config import TrainConfig, register_configs, validate  # noqa: E402
+from hermpdqn.app.evaluation import evaluation_rollouts, first_episode_steps  # noqa: E402
+
+OUTCOMES = ("success", "left the arena", "time-out")
+
+
+@torch.no_grad()
+def classify_run(run_dir: Path) -> dict[str, Any]:
+    """Replay ``run_dir``'s final evaluation; per episode: outcome, carrying at the end, the first
+    goal's distance from the centre, the greedy value at the first step and the return."""
+    state = load_checkpoint(run_dir / "checkpoints" / "last.pt")
+    cfg = validate(OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"]))
+    agent = Agent.from_config(cfg, factory.make_env(cfg, num_envs=1, training=True))
+    agent.load_state_dict(state["agent"])
+    networks = cfg.eval.networks
+    policy = agent.greedy_policy(networks)
+    relay = cfg.env.name == "relay"
+    goal_key = keys.STATE_SUPPLY if relay else keys.STATE_TARGET
+    episodes = cfg.eval_episodes
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in PER_EPISODE}
+    for r in evaluation_rollouts(  # the final evaluation's own rounds, replayed
+        policy,
+        lambda n: factory.make_env(cfg, num_envs=n, training=False),
+        episodes=episodes,
+        seed=cfg.eval.seed,
+        num_envs=cfg.eval.num_envs,
+    ):
+        done = r["next", keys.DONE].squeeze(-1)
+        before = first_episode_steps(done)
+        last = (done & before).float().argmax(-1)  # the first episode's last step
+        rows = torch.arange(done.shape[0])
+        won = (r["next", keys.SUCCESS].squeeze(-1) & before).any(-1)
+        term = r["next", keys.TERMINATED].squeeze(-1)[rows, last] & done[rows, last]
+        parts["outcome"].append(torch.where(won, 0, torch.where(term, 1, 2)))
+        parts["carrying"].append(
+            r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last]
+            if relay
+            else torch.zeros_like(won)
+        )
+        parts["goal_edge"].append(r[goal_key][:, 0].abs().amax(-1))
+        gap = (r[keys.STATE_POSITION] - r[goal_key]).norm(dim=-1)  # [N, T] UAV to first goal
+        parts["start_distance"].append(gap[:, 0])
+        parts["closest"].append(torch.where(before, gap, torch.inf).amin(-1))
+        discount = cfg.loss.gamma ** torch.arange(done.shape[1], dtype=torch.float64)
+        reward = r["next", keys.REWARD].squeeze(-1).double() * before
+        ret = (reward * discount).sum(-1)
+        if cfg.loss.absorbing_failure:  # as training values it: a failure is worth -1/(1-γ) after
+            failed = ~won & term
+            steps = before.sum(-1).double()
+            ret = ret + torch.where(failed, cfg.loss.gamma**steps * (-1 / (1 - cfg.loss.gamma)), 0)
+        parts["return"].append(ret)
+        if networks == "average":  # no loss networks to read: the average is kept apart
+            parts["value"].append(torch.full((done.shape[0],), float("nan")))
+        else:
+            q0 = agent.loss.action_values(r[:, 0], target=networks == "target")
+            parts["value"].append(q0.amax(-1).double())
+    out: dict[str, Any] = {k: torch.cat(v)[:episodes] for k, v in parts.items()}
+    stored = json.loads((run_dir / "eval.json").read_text())
+    score = stored["by_networks"][networks]["success_rate"] if "by_networks" in stored else None
+    success = float((out["outcome"] == 0).double().mean())
+    if score is not None and abs(success - score) > 1e-9:
+        raise RuntimeError(f"{run_dir.name}: replayed success {success} != eval.json {score}")
+    out.update(
+        success=success, task=cfg.env.name, seed=cfg.seed, training=training_summary(run_dir)
+    )
+    out["supply_edge"] = out["goal_edge"]  # the relay task's first goal: its supply
+    return out
+
+
+PER_EPISODE = ("outcome", "carrying", "goal_edge", "start_distance", "closest", "value", "return")
+
+
+def training_summary(run_dir: Path) -> dict[str, Any]:
+    """From metrics.jsonl: the periodic evaluations (episode, success) and the mean gradient
+    norms and TD error over the last tenth of the training records."""
+    recs = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    train = [r for r in recs if "losses/td_error" in r]
+    tail = train[-max(1, len(train) // 10) :]
+
+    def mean(key: str) -> float:
+        values = [r[key] for r in tail if key in r]
+        return sum(values) / len(values) if values else float("nan")
+
+    return {
+        "evals": [(r["episode"], r["eval/success_rate"]) for r in recs if "eval/success_rate" in r],
+        "grad_norm_qvalue": mean("losses/grad_norm_qvalue"),
+        "grad_norm_actor": mean("losses/grad_norm_actor"),
+        "td_error": mean("losses/td_error"),
+    }
+
+
+def table(results: dict[str, dict[str, Any]]) -> list[str]:
+    """One row per (outcome, carrying) class over all runs' episodes, plus per-run rows."""
+    cat = {k: torch.cat([r[k] for r in results.values()]) for k in PER_EPISODE}
+    outcome, carrying, edge = cat["outcome"], cat["carrying"], cat["goal_edge"]
+    relay = any(r["task"] == "relay" for r in results.values())
+    goal = "supply" if relay else "target"
+    n = outcome.numel()
+    lines = [
+        f"| how the episode ended | carrying the supply then | episodes | share | {goal}'s "
+        f"distance from the centre (max-norm), mean | share with the {goal} beyond 0.8 | UAV's "
+        f"distance to the {goal} at the start, mean | closest approach, median | greedy value "
+        "at the first step, mean | discounted return, mean |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for k, name in enumerate(OUTCOMES):
+        for carry in (False, True):
+            sel = (outcome == k) & (carrying == carry)
+            m = int(sel.sum())
+            if m == 0:
+                continue
+            lines.append(
+                f"| {name} | {('yes' if carry else 'no') if relay else '—'} | {m} | {m / n:.1%} "
+                f"| {float(edge[sel].mean()):.3f} | {float((edge[sel] > 0.8).double().mean()):.1%} "
+                f"| {float(cat['start_distance'][sel].mean()):.3f} "
+                f"| {float(cat['closest'][sel].median()):.3f} "
+                f"| {float(cat['value'][sel].mean()):.2f} | {float(cat['return'][sel].mean()):.2f} |"
+            )
+    lines.append(
+        f"| all episodes | | {n} | 100 % | {float(edge.mean()):.3f} | "
+        f"{float((edge > 0.8).double().mean()):.1%} | {float(cat['start_distance'].mean()):.3f} "
+        f"| {float(cat['closest'].median()):.3f} | {float(cat['value'].mean()):.2f} "
+        f"| {float(cat['return'].mean()):.2f} |"
+    )
+    lines += ["", f"| {goal}'s distance from the centre (max-norm) | episodes | success rate |"]
+    lines.append("|---|---|---|")
+    for name, sel in (("at most 0.8", edge <= 0.8), ("beyond 0.8 (up to 0.9)", edge > 0.8)):
+        m = int(sel.sum())
+        rate = float((outcome[sel] == 0).double().mean()) if m else float("nan")
+        lines.append(f"| {name} | {m} | {rate:.3f} |")
+    lines += [
+        "",
+        "| run | success | left the arena before the catch | left after | time-out | start "
+        "distance: successes / time-outs | value − return, mean | grad norm Q / actor (last "
+        "tenth) | TD error (last tenth) | best periodic eval (episode) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
+        o, c, t = r["outcome"], r["carrying"], r["training"]
+        bias = float((r["value"] - r["return"]).mean())
+        best = max(t["evals"], key=lambda e: e[1]) if t["evals"] else (None, float("nan"))
+        lines.append(
+            f"| {name} | {r['success']:.3f} | {float(((o == 1) & ~c).double().mean()):.3f} | "
+            f"{float(((o == 1) & c).double().mean()):.3f} | {float((o == 2).double().mean()):.3f} "
+            f"| {_mean(r['start_distance'][o == 0])} / {_mean(r['start_distance'][o == 2])} "
+            f"| {bias:+.2f} | {t['grad_norm_qvalue']:.2f} / {t['grad_norm_actor']:.3f} "
+            f"| {t['td_error']:.3f} | {best[1]:.2f} ({best[0]}) |"
+        )
+    return lines
+
+
+def _mean(x: torch.Tensor) -> str:
+    return f"{float(x.mean()):.2f}" if x.numel() else "—"
+
+
+def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
+    """Every run's periodic evaluations against training episodes, the worst run in red."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    worst = min(results, key=lambda k: results[k]["success"])
+    for name, r in sorted(results.items()):
+        ev = r["training"]["evals"]
+        if not ev:
+            continue
+        xs, ys = zip(*ev, strict=True)
+        ax.plot(xs, ys, color="tab:red" if name == worst else "0.6", lw=1.5 if name == worst else 1,
+                label=f"seed {r['seed']} (final {r['success']:.3f})")  # fmt: skip
+    ax.set_xlabel("training episode")
+    ax.set_ylabel("periodic greedy success rate")
+    ax.set_ylim(0, 1.02)
+    ax.legend(fontsize=7, loc="lower right")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _run_dirs(paths: list[Path]) -> list[Path]:
+    out = []
+    for p in paths:
+        out += (
+            [p] if (p / "eval.json").is_file() else sorted(d.parent for d in p.glob("*/eval.json"))
+        )
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("runs", type=Path, nargs="+", help="run folders, or sweep folders of them")
+    parser.add_argument("--section-tag", default="", help="the section's suffix")
+    parser.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)
+    register_configs()
+    results = {}
+    for run_dir in _run_dirs(args.runs):
+        results[run_dir.name] = classify_run(run_dir)
+        print(f"{run_dir.name}: success {results[run_dir.name]['success']:.3f}", flush=True)
+    if not results:
+        print("error: no finished runs under " + " ".join(map(str, args.runs)), file=sys.stderr)
+        return 1
+    tasks = sorted({r["task"] for r in results.values()})
+    body = [
+        f"The {len(results)} finished runs of {', '.join(str(p) for p in args.runs)}: each run's "
+        "final evaluation replayed exactly (its networks of `eval.networks`, the evaluation seed, "
+        "1000 episodes; the replayed success rate is checked against eval.json), every episode "
+        "classified by how it ended and, on the relay task, whether the UAV carried the supply "
+        "then. Goals are drawn from [-0.9, 0.9]^2 in the [-1, 1]^2 arena. Value: max_k Q(s0, k, "
+        "x_k(s0)) of the acting networks; return: the episode's discounted sum of rewards, plus, "
+        "for an episode that left the arena, the value training gives that (-1/(1-γ) from there "
+        "on, `loss.absorbing_failure`); a time-out's return stops at the horizon. Both ≤ 0.",
+        "",
+        *table(results),
+    ]
+    name = f"seed_failures_{'_'.join(tasks)}" + (f"_{args.section_tag}" if args.section_tag else "")
+    fig = plot_curves(results, ROOT / "benchmarks" / "figures" / f"{name}.png")
+    body += ["", f"Periodic evaluations of every run: `{fig.relative_to(ROOT)}`."]
+    text = "\n".join(body)
+    print(text)
+    if not args.no_write:
+        update_section(name, f"How the runs fail, per seed ({', '.join(tasks)})", text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
