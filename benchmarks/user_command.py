@@ -157,7 +157,7 @@ def keep_policies(
 ) -> list[Path]:
     """Copy the sweep's finished policies into ``dest`` as ``<experiment>-<algo>-<task>-seed<k>.pt``
     and list them in its manifest (the policies behind a README results cell); ``commit``: the
-    code that trained them (default: this checkout's)."""
+    code that trained them (default: the run's recorded ``code_commit``, else this checkout's)."""
     import shutil
 
     out, entries = [], []
@@ -167,12 +167,16 @@ def keep_policies(
         if job.get("status") != "completed" or not policy.is_file():
             continue
         name = f"{job['experiment']}-{job['algo']}-{job['task']}-seed{job['seed']}.pt"
+        run_file = job_file.parent / "run.json"
+        trained = (
+            json.loads(run_file.read_text()).get("code_commit") if run_file.is_file() else None
+        )
         dest.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(policy, dest / name)
         out.append(dest / name)
         entries.append({
             "file": name, "experiment": job["experiment"], "algo": job["algo"],
-            "task": job["task"], "seed": job["seed"], "commit": commit or git_commit(),
+            "task": job["task"], "seed": job["seed"], "commit": commit or trained or git_commit(),
             "success_rate": job["success_rate"], "section": section,
         })  # fmt: skip
     if entries:

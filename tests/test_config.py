@@ -187,8 +187,9 @@ def test_defaults_are_the_fast_tuned_configuration(algo: str) -> None:
     # α_Q = 1e-3 on the direct task for the hindsight algorithms (measured better for both),
     # the paper's 1e-2 for MP-DQN and P-DQN (measured worse at 1e-3).
     assert direct.optim.lr_qvalue == (1e-3 if algo in ("hermpdqn", "herpdqn") else 1e-2)
-    # The relay annealing was measured for HER-MPDQN only.
+    # The relay annealing and the Q-networks' LayerNorm were measured for HER-MPDQN only.
     assert relay.optim.lr_schedule == ("linear" if algo == "hermpdqn" else "constant")
+    assert relay.agent.layer_norm is (algo == "hermpdqn") and direct.agent.layer_norm is False
     assert relay.optim.lr_qvalue == 1e-3 and relay.optim.lr_actor == 1e-5
 
 
@@ -197,7 +198,7 @@ def test_experiment_paper_is_the_tables_protocol(env: str) -> None:
     cfg = _compose(f"env={env}", "experiment=paper")
     assert cfg.num_envs == 8 and cfg.optim.steps_per_call == 1
     assert cfg.optim.compile_update is None and cfg.optim.matmul_precision == "float32"
-    assert cfg.optim.lr_schedule == "constant"
+    assert cfg.optim.lr_schedule == "constant" and cfg.agent.layer_norm is False
     assert cfg.optim.lr_qvalue == {"direct": 1e-2, "relay": 1e-3}[env]
 
 
