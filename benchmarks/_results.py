@@ -101,18 +101,20 @@ def check_section_tag(tag: str | None) -> None:
         raise ValueError(f"--section-tag must be letters, digits, '-', '_' or '.', got {tag!r}")
 
 
-def update_section(name: str, title: str, body: str) -> None:
-    """Replace (or append) section ``name`` of RESULTS.md with ``title`` + provenance + ``body``."""
+def update_section(name: str, title: str, body: str, results: Path | None = None) -> None:
+    """Replace (or append) section ``name`` of ``results`` (default: RESULTS.md) with ``title``
+    + provenance + ``body``."""
+    results = RESULTS if results is None else results
     begin, end = f"<!-- BEGIN {name} -->", f"<!-- END {name} -->"
     block = f"{begin}\n## {title}\n\n{provenance()}\n{body.rstrip()}\n{end}"
-    text = RESULTS.read_text() if RESULTS.exists() else _HEADER
+    text = results.read_text() if results.exists() else _HEADER
     if begin in text and end in text:
         head, rest = text.split(begin, 1)
         _, tail = rest.split(end, 1)
         text = head + block + tail
     else:
         text = text.rstrip() + "\n\n" + block + "\n"
-    write_text_atomic(RESULTS, text)
+    write_text_atomic(results, text)
 
 
 CHECKPOINTS = Path(__file__).resolve().parent / "checkpoints"

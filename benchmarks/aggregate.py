@@ -465,11 +465,8 @@ def aggregate(runs_dir: Path, out_dir: Path, *, pool_draws: bool = False) -> dic
     groups = group_runs(records, pool_draws)
     figures = plot_curves(groups, out_dir / "figures")
     body = results_markdown(records, groups, meta, figures, out_dir)
-    saved, _results.RESULTS = _results.RESULTS, out_dir / "RESULTS.md"
-    try:
-        _results.update_section(SECTION, "Reproduction: paper Tables 1-2 and Figures 5-6", body)
-    finally:
-        _results.RESULTS = saved
+    title = "Reproduction: paper Tables 1-2 and Figures 5-6"
+    _results.update_section(SECTION, title, body, out_dir / "RESULTS.md")
     return {"records": records, "fresh": fresh, "groups": groups, "figures": figures}
 
 

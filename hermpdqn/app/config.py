@@ -464,14 +464,9 @@ class ExperimentConfig:
         _check_name("experiment.name", self.name)
         if self.compare_to is not None:
             _check_name("experiment.compare_to", self.compare_to)
-        for cell in self.plan:
-            algo, _, env = str(cell).partition("@")
-            _check(
-                re.fullmatch(_NAME_RE, algo) is not None
-                and re.fullmatch(_NAME_RE, env) is not None,
-                "experiment.plan",
-                list(self.plan),
-            )
+        cell_re = f"{_NAME_RE}@{_NAME_RE}"
+        well_formed = all(re.fullmatch(cell_re, str(cell)) for cell in self.plan)
+        _check(well_formed, "experiment.plan", list(self.plan))
 
 
 @dataclass
