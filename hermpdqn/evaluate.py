@@ -70,7 +70,10 @@ class EvaluateArgs:
 
 
 def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
-    """Rebuild env and policy from a checkpoint and evaluate it; returns the eval.json dict."""
+    """Rebuild env and policy from a checkpoint and evaluate it.
+
+    Returns ``{"result": <the eval.json dict, with "networks">, "png": <the plot's path or None>}``.
+    """
     from hermpdqn.api import evaluate_policy, load_policy
 
     path = resolve_checkpoint(args.checkpoint)

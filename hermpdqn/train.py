@@ -178,16 +178,31 @@ def _train(
 ) -> tuple[int, dict | None]:
     """Run the training app on ``cfg``; (exit code, final evaluation or None). Errors that the
     user can fix are one line on stderr."""
+    from hermpdqn.app.config import ConfigError, validate
+
+    global _last_error, _last_draw
+    _last_error, _last_draw = None, None
+    try:
+        # Every range check of the schema before torch and torchrl load (they take seconds):
+        # a bad value answers at once. run_training checks again once the checkpoint's config
+        # is merged in on a resume.
+        validate(cfg)
+    except ConfigError as err:
+        from hermpdqn.app.run_dir import remove_if_only_hydra_files
+
+        _last_error = str(err)
+        print(f"error: {err}", file=sys.stderr)
+        if sweep_dir is None:  # a sweep's job folder keeps the job.json that names the failure
+            remove_if_only_hydra_files(run_dir)
+        return 2, None
+
     from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
-    from hermpdqn.app.config import ConfigError
     from hermpdqn.app.evaluation import describe_evaluation
     from hermpdqn.app.metrics import WandbUnavailable
     from hermpdqn.app.run_dir import RunDirError
     from hermpdqn.app.trainer import run_training
     from hermpdqn.data.protocol import ReplayBufferError
 
-    global _last_error, _last_draw
-    _last_error, _last_draw = None, None
     try:
         result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir, overrides=overrides)
         _last_draw = result.draw

@@ -244,3 +244,29 @@ def test_help_lists_every_key_with_its_description_without_importing_torch() -> 
         capture_output=True, text=True, env=env, timeout=120,
     )  # fmt: skip
     assert probe.stdout.strip() == "False", probe.stderr
+
+
+def test_a_bad_value_answers_before_torch_loads(tmp_path: Path) -> None:
+    """The schema's range checks run before the training modules import torch and torchrl, so a
+    bad value on the command line answers at once (and leaves no run folder behind)."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parent.parent
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(root), os.environ.get("PYTHONPATH", "")]),
+    }
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", "-m", "hermpdqn.train", "optim.tau=2",
+         "logger=none", f"hydra.run.dir={run_dir}"],
+        capture_output=True, text=True, env=env, cwd=tmp_path, timeout=120,
+    )  # fmt: skip
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    errors = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert errors == [errors[0]] and "optim.tau=2" in errors[0]
+    imported = {ln.rsplit("|", 1)[-1].strip() for ln in proc.stderr.splitlines() if "|" in ln}
+    assert "hermpdqn.app.config" in imported and "torch" not in imported
+    assert not run_dir.exists()

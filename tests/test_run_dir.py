@@ -11,16 +11,22 @@ import time
 from pathlib import Path
 
 import pytest
+from hydra import compose, initialize_config_dir
 
+from hermpdqn.app.checkpoint import load_checkpoint
+from hermpdqn.app.config import ConfigError, register_configs
 from hermpdqn.app.run_dir import (
     RunDirError,
     RunDirLock,
     check_fresh_run_dir,
+    check_resume_overrides,
+    remove_if_only_hydra_files,
     remove_stale_temp_files,
     truncate_metrics,
 )
 
 ROOT = Path(__file__).resolve().parent.parent
+register_configs()
 TINY = [
     "experiment=paper", "num_envs=1", "logger=none", "episodes=4", "eval_episodes=10",
     "eval.episodes=10", "eval.interval_episodes=2", "optim.updates_per_episode=3",
@@ -72,17 +78,24 @@ def test_resume_refuses_an_override_that_changes_the_run(tmp_path: Path) -> None
     run_dir = tmp_path / "run"
     assert _cli(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
     before = (run_dir / "metrics.jsonl").read_text()
+    # The CLI's one line, once; every refused key through the check the CLI runs.
+    proc = _cli(f"resume={run_dir}", "env=relay", "logger=none", cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert "cannot resume with env" in line and "env.preset='direct'" in line
+    assert "Traceback" not in proc.stderr
+    stored = load_checkpoint(run_dir / "checkpoints" / "last.pt")["config"]
     for override, shown in (
         ("env=relay", "env.preset='direct'"),
         ("seed=3", "seed=0"),
         ("optim.lr_qvalue=0.5", "optim.lr_qvalue=0.01"),
         ("num_envs=2", "num_envs=1"),
     ):
-        proc = _cli(f"resume={run_dir}", override, "logger=none", cwd=tmp_path)
-        assert proc.returncode == 2, proc.stderr[-2000:]
-        (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
-        assert f"cannot resume with {override.split('=')[0]}" in line and shown in line
-        assert "Traceback" not in proc.stderr
+        with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+            current = compose("config", overrides=[*TINY, override])
+        with pytest.raises(ConfigError, match="cannot resume with") as err:
+            check_resume_overrides([override, "logger=none"], current, stored)
+        assert shown in str(err.value)
     assert (run_dir / "metrics.jsonl").read_text() == before
     # Resumable keys may change: a longer budget continues the run.
     proc = _cli(*TINY, "episodes=6", f"hydra.run.dir={run_dir}", cwd=tmp_path)
@@ -135,3 +148,21 @@ def test_check_fresh_run_dir_overwrite_clears_the_records(tmp_path: Path) -> Non
     check_fresh_run_dir(tmp_path, overwrite=True)
     assert not (tmp_path / "eval.json").exists()
     check_fresh_run_dir(tmp_path, overwrite=False)  # an empty folder is fine
+
+
+def test_only_hydras_own_files_are_removed(tmp_path: Path) -> None:
+    refused = tmp_path / "refused"
+    (refused / ".hydra").mkdir(parents=True)
+    (refused / ".hydra" / "config.yaml").write_text("seed: 0\n")
+    (refused / "train.log").write_text("")
+    assert remove_if_only_hydra_files(refused) and not refused.exists()
+    for extra in ("metrics.jsonl", "notes.txt"):
+        kept = tmp_path / f"kept-{extra}"
+        (kept / ".hydra").mkdir(parents=True)
+        (kept / extra).write_text("x")
+        assert not remove_if_only_hydra_files(kept) and (kept / extra).is_file()
+    logged = tmp_path / "logged"
+    logged.mkdir()
+    (logged / "train.log").write_text("a line\n")
+    assert not remove_if_only_hydra_files(logged) and logged.is_dir()
+    assert not remove_if_only_hydra_files(tmp_path / "absent")

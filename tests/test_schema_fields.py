@@ -152,5 +152,4 @@ def test_cli_bad_values_are_one_line_and_write_nothing(override: str, tmp_path) 
     assert proc.returncode == 2
     errors = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(errors) == 1 and errors[0].startswith("error: invalid config value"), proc.stderr
-    assert not (run_dir / "metrics.jsonl").exists()
-    assert not (run_dir / "checkpoints").exists()
+    assert not run_dir.exists()  # not even Hydra's own files of the refused run

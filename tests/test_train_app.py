@@ -25,6 +25,7 @@ from hermpdqn.app.checkpoint import CheckpointError, load_checkpoint
 from hermpdqn.app.config import register_configs
 from hermpdqn.app.evaluation import EVAL_KEYS
 from hermpdqn.app.trainer import run_training
+from hermpdqn.evaluate import EvaluateArgs, evaluate_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 CONF = str(ROOT / "conf")
@@ -90,15 +91,29 @@ def _records(run_dir: Path) -> list[dict]:
     return out
 
 
-def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
-    envs, algos = "direct,relay,direct_original,relay_original", "hermpdqn,herpdqn,mpdqn,pdqn"
+ALL_ENVS = "direct,relay,direct_original,relay_original"
+ALL_ALGOS = "hermpdqn,herpdqn,mpdqn,pdqn"
+
+
+@pytest.mark.parametrize(
+    ("envs", "algos"),
+    [
+        # Two halves of the grid: every env with two algorithms and every algorithm with two
+        # envs, each task with and without hindsight; the whole grid is the slow case.
+        ("direct,relay_original", "hermpdqn,mpdqn"),
+        ("relay,direct_original", "herpdqn,pdqn"),
+        pytest.param(ALL_ENVS, ALL_ALGOS, marks=pytest.mark.slow),
+    ],
+)
+def test_every_env_and_algo_through_the_entry_point(tmp_path: Path, envs: str, algos: str) -> None:
+    n = len(envs.split(",")) * len(algos.split(","))
     proc = _cli(
         "-m", f"env={envs}", f"algo={algos}", *TINY, "episodes=2", "eval_episodes=5",
         f"hydra.sweep.dir={tmp_path}/sweep", cwd=tmp_path,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     runs = sorted((tmp_path / "sweep").glob("*-seed0"))
-    assert len(runs) == 16, [r.name for r in runs]
+    assert len(runs) == n, [r.name for r in runs]
     for run in runs:
         ev = json.loads((run / "eval.json").read_text())
         staged = {"failures_by_stage"} if "relay" in run.name else set()
@@ -111,8 +126,8 @@ def test_every_env_and_algo_through_the_entry_point(tmp_path: Path) -> None:
         assert (run / "checkpoints" / "last.pt").is_file()
         for png in ("trajectories.png", "training_curve.png"):
             assert (run / png).stat().st_size > 1000
-    assert proc.stdout.count("final greedy evaluation (target networks) over 5 episodes") == 16
-    assert proc.stdout.count("training_curve.png") == 16
+    assert proc.stdout.count("final greedy evaluation (target networks) over 5 episodes") == n
+    assert proc.stdout.count("training_curve.png") == n
 
 
 def test_future_work_tasks_through_the_entry_point(tmp_path: Path) -> None:
@@ -423,36 +438,30 @@ def test_evaluate_command_on_a_checkpoint_alone(tmp_path: Path) -> None:
     exported = load_checkpoint(policy)
     assert "replay" not in exported and "agent" not in exported  # networks and config only
     assert set(exported["policy"]) == {"actor", "qnet"}
-    proc2 = _cli(
-        f"checkpoint={policy}",
-        "episodes=30",
-        f"output={tmp_path / 'ev2.json'}",
-        cwd=tmp_path,
-        module="hermpdqn.evaluate",
-    )
-    assert proc2.returncode == 0, proc2.stderr[-3000:]
-    assert json.loads((tmp_path / "ev2.json").read_text()) == ev  # same weights, same seeds
+    from_policy = evaluate_checkpoint(EvaluateArgs(checkpoint=str(policy), episodes=30))
+    assert from_policy["result"] == ev  # same weights, same seeds
     assert exported["networks"] == "target"
     # The training checkpoint holds both kinds of networks; each reproduces the final
     # evaluation of the training run (same weights, same evaluation seed, 20 episodes).
+    # The command's networks= is checked once through the CLI, the equality in process (the
+    # same function the command runs).
     final = json.loads((tmp_path / "run" / "eval.json").read_text())
-    for networks in ("online", "target"):
-        out = tmp_path / f"ev-{networks}.json"
-        proc3 = _cli(
-            f"checkpoint={ckpt}", "episodes=20", f"networks={networks}", f"output={out}",
-            cwd=tmp_path, module="hermpdqn.evaluate",
-        )  # fmt: skip
-        assert proc3.returncode == 0, proc3.stderr[-3000:]
-        assert f"({networks} networks)" in proc3.stdout
-        got = json.loads(out.read_text())
-        assert got.pop("networks") == networks
-        assert got == final["by_networks"][networks]
+    out = tmp_path / "ev-online.json"
+    proc3 = _cli(
+        f"checkpoint={ckpt}", "episodes=20", "networks=online", f"output={out}",
+        cwd=tmp_path, module="hermpdqn.evaluate",
+    )  # fmt: skip
+    assert proc3.returncode == 0, proc3.stderr[-3000:]
+    assert "(online networks)" in proc3.stdout
+    got = json.loads(out.read_text())
+    assert got.pop("networks") == "online" and got == final["by_networks"]["online"]
+    got = evaluate_checkpoint(EvaluateArgs(checkpoint=str(ckpt), episodes=20, networks="target"))
+    assert got["png"] is None
+    got = got["result"]
+    assert got.pop("networks") == "target" and got == final["by_networks"]["target"]
     # A policy file holds one kind only: asking it for the other is an error naming both.
-    proc4 = _cli(
-        f"checkpoint={policy}", "networks=online", cwd=tmp_path, module="hermpdqn.evaluate"
-    )
-    assert proc4.returncode == 1
-    assert "target networks only, not the online ones" in proc4.stderr
+    with pytest.raises(CheckpointError, match="target networks only, not the online ones"):
+        evaluate_checkpoint(EvaluateArgs(checkpoint=str(policy), networks="online"))
 
 
 def test_joblib_launcher_finishes_each_wandb_run(tmp_path: Path) -> None:

@@ -98,6 +98,25 @@ def remove_stale_temp_files(run_dir: str | os.PathLike[str]) -> list[Path]:
     return removed
 
 
+def remove_if_only_hydra_files(run_dir: str | os.PathLike[str]) -> bool:
+    """Remove ``run_dir`` if it holds nothing but what Hydra writes at a job's start (its
+    ``.hydra/`` folder and an empty ``train.log``): a run refused before it began leaves no
+    folder behind. Returns whether it was removed; any other content keeps the folder."""
+    import shutil
+
+    path = Path(run_dir)
+    if not path.is_dir():
+        return False
+    for entry in path.iterdir():
+        if entry.name == ".hydra" and entry.is_dir():
+            continue
+        if entry.name == "train.log" and entry.is_file() and entry.stat().st_size == 0:
+            continue
+        return False
+    shutil.rmtree(path)
+    return True
+
+
 def check_fresh_run_dir(run_dir: str | os.PathLike[str], *, overwrite: bool) -> None:
     """Refuse a fresh run into a folder that holds another run's records (no checkpoint to
     resume from), unless ``overwrite``: then those records are deleted first."""
