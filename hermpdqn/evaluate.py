@@ -27,9 +27,8 @@ if __name__ == "__main__":  # before the imports below, which take a moment
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from hermpdqn.app.checkpoint import CheckpointError, resolve_checkpoint
-from hermpdqn.app.evaluation import describe_evaluation
-from hermpdqn.plotting import plot_episode_grid
+# The checkpoint, evaluation and plotting modules (torch, torchrl, matplotlib) load only when an
+# evaluation runs: --help, --cfg and a bad key answer without them.
 
 log = logging.getLogger(__name__)
 
@@ -75,6 +74,8 @@ def evaluate_checkpoint(args: EvaluateArgs) -> dict[str, Any]:
     Returns ``{"result": <the eval.json dict, with "networks">, "png": <the plot's path or None>}``.
     """
     from hermpdqn.api import evaluate_policy, load_policy
+    from hermpdqn.app.checkpoint import resolve_checkpoint
+    from hermpdqn.plotting import plot_episode_grid
 
     path = resolve_checkpoint(args.checkpoint)
     policy = load_policy(path, device=args.device, networks=args.networks, max_steps=args.max_steps)
@@ -136,6 +137,9 @@ def run(args: EvaluateArgs) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    from hermpdqn.app.checkpoint import CheckpointError
+    from hermpdqn.app.evaluation import describe_evaluation
+
     try:
         out = evaluate_checkpoint(args)
     except CheckpointError as err:

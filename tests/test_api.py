@@ -151,3 +151,9 @@ def test_evaluate_is_a_hydra_app_that_writes_nothing_unasked(tmp_path: Path) -> 
     typo = cli("checkpoint=x.pt", "episods=3")
     assert typo.returncode != 0 and "episods" in typo.stderr
     assert list(tmp_path.iterdir()) == []  # no run folder, no log file
+    # torch loads only once an evaluation runs: --help and a bad key answer at once
+    probe = subprocess.run(
+        [sys.executable, "-c", "import sys, hermpdqn.evaluate; print('torch' in sys.modules)"],
+        capture_output=True, text=True, env=env, timeout=120,
+    )  # fmt: skip
+    assert probe.stdout.strip() == "False", probe.stderr
