@@ -29,7 +29,9 @@ def test_a_signal_during_start_up_exits_cleanly(tmp_path: Path, sig: signal.Sign
     assert f"interrupted by {sig.name}" in err
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+@pytest.mark.parametrize(
+    "sig", [pytest.param(signal.SIGINT, marks=pytest.mark.slow), signal.SIGTERM]
+)
 def test_a_signal_during_the_final_evaluation_stops_it_and_resume_finishes(
     tmp_path: Path, sig: signal.Signals
 ) -> None:

@@ -237,7 +237,8 @@ def test_an_episodes_minibatches_come_from_one_draw(tmp_path: Path, monkeypatch)
 @pytest.mark.parametrize(
     "overrides",
     [
-        ("num_envs=1",),
+        # one UAV: the slow case (the batched cases below resume through the same state)
+        pytest.param(("num_envs=1",), marks=pytest.mark.slow),
         ("num_envs=3", "env=relay", "steps_per_batch=2"),
         ("num_envs=2", "eval.networks=average", "eval.average_tau=0.1"),
         # the multi-stage task with zones: its pairs, stage and zones are part of the env state
@@ -283,7 +284,11 @@ def test_resume_from_explicit_path_continues_the_budget(tmp_path: Path) -> None:
     )
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+# Both signals go through one handler: each scenario runs one of them in the default suite (the
+# final-evaluation scenario in tests/test_interruption.py the other), both with -m slow.
+@pytest.mark.parametrize(
+    "sig", [signal.SIGINT, pytest.param(signal.SIGTERM, marks=pytest.mark.slow)]
+)
 def test_interrupt_writes_a_usable_checkpoint(tmp_path: Path, sig: signal.Signals) -> None:
     run_dir = tmp_path / "run"
     args = [*TINY, "episodes=100000", "checkpoint.interval_episodes=0", f"hydra.run.dir={run_dir}"]
