@@ -11,9 +11,10 @@ target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
 - the cost of one multi-pass forward against K separate passes.
 
 Timings of the variants are interleaved (one block of each per repeat) so that load from other
-processes on the shared cores hits them alike. ``--compile`` adds the fused update with
-``compile_step=True`` (multi-pass only), for the built-in loss and for a research subclass with
-its own target (``examples/double_q_loss.py``), beside that subclass on the autograd path.
+processes on the shared cores hits them alike. ``--compile`` adds, for both Q-networks,
+``compile_step=True`` on the fused path and on the compiled autograd path (the built-in loss),
+a research subclass that overrides ``losses`` (compiled autograd, and eager) and one with its own
+target only (``examples/double_q_loss.py``, which the fused step runs).
 
 Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md
 section.
@@ -88,45 +89,13 @@ def make_updater(
     return PDQNUpdater(loss_class(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
 
 
-def compiled_autograd_step(updater: PDQNUpdater) -> Callable[[TensorDict], object]:
-    """An autograd update through ``torch.compile``, for comparison with the fused step: the
-    loss's tensor-level ``losses`` (any subclass that keeps ``forward``), backward, clipping,
-    Adam (foreach, which dynamo traces) and the soft update in one compiled function, fed
-    the batch's tensors (a TensorDict built inside the graph breaks it in pieces)."""
-    loss = updater.loss
-    features = loss.goal_features.module
-    params = updater.qvalue_params + updater.actor_params
-    for optim in (updater.actor_optim, updater.qvalue_optim):
-        for group in optim.param_groups:
-            group["fused"], group["foreach"] = None, True
+class HalvedActorLoss(PDQNLoss):
+    """A research loss that changes the losses themselves (``losses``): the autograd path."""
 
-    def step(obs, ag, dg, action_type, action_params, reward, nobs, nag, ndg, terminated):
-        out = loss.losses(
-            features(obs, ag, dg), action_type, action_params, reward,
-            features(nobs, nag, ndg), terminated,
-        )  # fmt: skip
-        (out["loss_qvalue"] + out["loss_actor"]).backward()
-        nn.utils.clip_grad_norm_(updater.qvalue_params, 1.0, foreach=True)
-        nn.utils.clip_grad_norm_(updater.actor_params, 1.0, foreach=True)
-        updater.qvalue_optim.step()
-        updater.actor_optim.step()
-        for p in params:
-            p.grad = None
-        updater.soft_update.step()
-        return {k: v.detach() for k, v in out.items()}
-
-    compiled = torch.compile(step)
-
-    def run(batch: TensorDict) -> object:
-        nxt = batch["next"]
-        return compiled(
-            batch["observation"], batch["achieved_goal"], batch["desired_goal"],
-            batch["action", "action_type"], batch["action", "action_params"],
-            nxt["reward"].reshape(-1), nxt["observation"], nxt["achieved_goal"],
-            nxt["desired_goal"], nxt["terminated"].reshape(-1),
-        )  # fmt: skip
-
-    return run
+    def losses(self, *args: torch.Tensor) -> dict[str, torch.Tensor]:
+        out = super().losses(*args)
+        out["loss_actor"] = 0.5 * out["loss_actor"]
+        return out
 
 
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
@@ -255,39 +224,36 @@ def main() -> None:
             batch["next", "terminated"].squeeze(1).float(),
         )
         for kind in ("multipass", "singlepass"):
-            variants = {"fast": {}, "autograd": {"hand_differentiated": False}}
-            if args.compile and kind == "multipass":
-                variants["compiled"] = {"compile_step": True}
-                # a research subclass with its own target (examples/double_q_loss.py): the
-                # fused step calls its td_target, compiled alike
-                variants["research"] = {"compile_step": True, "loss_class": DoubleQLoss}
-                variants["research-autograd"] = {
-                    "hand_differentiated": False,
-                    "loss_class": DoubleQLoss,
+            variants: dict[str, dict[str, object]] = {
+                "fast": {},
+                "autograd": {"hand_differentiated": False},
+            }
+            if args.compile:
+                variants |= {
+                    "compiled": {"compile_step": True},
+                    # the built-in loss through the compiled autograd update
+                    "autograd-compiled": {"compile_step": True, "hand_differentiated": False},
+                    # a research loss that overrides losses: the compiled autograd update
+                    "research": {"compile_step": True, "loss_class": HalvedActorLoss},
+                    "research-eager": {"loss_class": HalvedActorLoss},
+                    # one with its own target only (examples/double_q_loss.py): the fused step
+                    "research-target": {"compile_step": True, "loss_class": DoubleQLoss},
                 }
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
-            t_compile = float("nan")
-            for name in ("compiled", "research"):
-                if name in updaters:
+            t_compile = {}
+            for name, up in updaters.items():
+                if "compile_step" in variants[name]:
                     t0 = time.perf_counter()
-                    updaters[name].step(batch)
-                    if name == "compiled":
-                        t_compile = time.perf_counter() - t0
+                    up.step(batch)
+                    t_compile[name] = time.perf_counter() - t0
+            paths = {name: up.update_path for name, up in updaters.items()}
             base = OriginalStyleUpdate(
                 obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
             )
             fns = [lambda u=u, bt=batch: u.step(bt) for u in updaters.values()]
-            names = list(updaters)
-            if "research" in updaters:
-                ca = compiled_autograd_step(
-                    make_updater(task, kind, DoubleQLoss, hand_differentiated=False)
-                )
-                ca(batch)  # compiles
-                fns.append(lambda ca=ca, bt=batch: ca(bt))
-                names.append("research-autograd-compiled")
             fns.append(lambda b=base, a=args_orig: b.step(*a))
-            ts = dict(zip([*names, "base"], timeit_many(fns, n, repeats), strict=True))
-            rows.append((task, kind, ts, t_compile))
+            ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
+            rows.append((task, kind, ts, t_compile, paths))
 
         net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
         f = torch.randn(BATCH, obs_dim + 5)
@@ -317,32 +283,41 @@ def main() -> None:
         "| speed-up vs original | fused vs autograd | goal |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for task, kind, ts, _ in rows:
+    for task, kind, ts, _, _ in rows:
         goal = "<= 1 ms" if task == "direct" else "<= 2.5 ms"
         lines.append(
             f"| {task} | {kind} | {ts['fast'] * 1e3:.3f} | {ts['autograd'] * 1e3:.3f} "
             f"| {ts['base'] * 1e3:.3f} | {ts['base'] / ts['fast']:.2f}x "
             f"| {ts['autograd'] / ts['fast']:.2f}x | {goal} |"
         )
-    compiled = [(task, ts, tc) for task, _, ts, tc in rows if "compiled" in ts]
-    if compiled:
+    if args.compile:
         lines += [
             "",
-            "`torch.compile` of the whole fused update step (losses, gradients, clipping, Adam, soft "
-            "updates as one graph; `compile_step=True`, the app's default for the relay budget), "
-            "multi-pass:",
+            "`compile_step=True` (`optim.compile_update=true`, the app's default for long runs), "
+            "ms per step, interleaved with the rows above. *fused*: the whole hand-differentiated "
+            "step as one graph; *autograd compiled*: the compiled autograd update "
+            "(hermpdqn/objectives/_compiled.py) of the same built-in loss; *research*: a subclass "
+            "overriding `losses` (halved actor loss), which only autograd can run, compiled and "
+            "eager; *research, target*: a subclass overriding `td_target` (double-Q), which the "
+            "fused step runs. Goal: research compiled / built-in compiled <= 1.5x. The first "
+            "step's time includes the compilation.",
             "",
-            "| task | compiled (ms) | fused eager (ms) | eager / compiled | first step incl. compile (s) "
-            "| research subclass (double-Q target), compiled (ms) | research / built-in, both compiled "
-            "| research subclass, autograd (ms) | research subclass, autograd compiled (ms) |",
-            "|---|---|---|---|---|---|---|---|---|",
+            "| task | Q-net | fused compiled | autograd compiled | autograd compiled / fused "
+            "| research compiled | research eager | research compiled / built-in compiled "
+            "| research, target, compiled | first step (s): fused, autograd |",
+            "|---|---|---|---|---|---|---|---|---|---|",
         ]
-        for task, ts, tc in compiled:
+        for task, kind, ts, tc, paths in rows:
+            assert paths["research"] == paths["autograd-compiled"] == "autograd-compiled", paths
+            assert paths["research-target"] == "fused-compiled", paths
             lines.append(
-                f"| {task} | {ts['compiled'] * 1e3:.3f} | {ts['fast'] * 1e3:.3f} "
-                f"| {ts['fast'] / ts['compiled']:.2f}x | {tc:.0f} | {ts['research'] * 1e3:.3f} "
-                f"| {ts['research'] / ts['compiled']:.2f}x | {ts['research-autograd'] * 1e3:.3f} "
-                f"| {ts['research-autograd-compiled'] * 1e3:.3f} |"
+                f"| {task} | {kind} | {ts['compiled'] * 1e3:.3f} "
+                f"| {ts['autograd-compiled'] * 1e3:.3f} "
+                f"| {ts['autograd-compiled'] / ts['compiled']:.2f}x "
+                f"| {ts['research'] * 1e3:.3f} | {ts['research-eager'] * 1e3:.3f} "
+                f"| {ts['research'] / ts['compiled']:.2f}x "
+                f"| {ts['research-target'] * 1e3:.3f} "
+                f"| {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
             )
     lines += [
         "",

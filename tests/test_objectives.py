@@ -384,6 +384,95 @@ def test_compiled_fused_step_equals_autograd_step(layer_norm):
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
 
 
+class _HalvedActorLoss(PDQNLoss):
+    """A research loss of the README's kind: it overrides ``losses``, so it runs autograd."""
+
+    def losses(self, *args, **kwargs):
+        out = super().losses(*args, **kwargs)
+        out["loss_actor"] = 0.5 * out["loss_actor"]
+        return out
+
+
+def _autograd_pair(clip: float | None = 1.0) -> tuple[PDQNUpdater, PDQNUpdater]:
+    """A research-loss updater with the compiled autograd update, and the same one eager."""
+    out = []
+    for compiled in (True, False):
+        torch.manual_seed(1)
+        agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
+        torch.nn.init.normal_(agent.qnet.module.out.weight, std=1.0)
+        torch.nn.init.normal_(agent.actor.module.out.weight, std=1.0)
+        out.append(
+            PDQNUpdater(
+                _HalvedActorLoss(agent.actor, agent.qnet),
+                actor_lr=1e-2,
+                qvalue_lr=1e-2,
+                tau=0.1,
+                actor_max_grad_norm=clip,
+                qvalue_max_grad_norm=clip,
+                compile_step=compiled,
+            )
+        )
+    return out[0], out[1]
+
+
+@pytest.mark.parametrize("clip", [1.0, None], ids=["clipped", "unclipped"])
+def test_compiled_autograd_update_equals_the_eager_one(clip) -> None:
+    """A loss the fused step cannot run, compiled: the eager autograd update's metrics and
+    weights to float rounding, over steps whose learning rates a schedule moves, with no
+    recompilation after the first step."""
+    compiled, eager = _autograd_pair(clip)
+    assert not compiled.hand_differentiated
+    assert (compiled.update_path, eager.update_path) == ("autograd-compiled", "autograd-eager")
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for i in range(6):
+        if i == 3:  # what optim.lr_schedule does between episodes
+            for up in (compiled, eager):
+                for optim in (up.actor_optim, up.qvalue_optim):
+                    optim.param_groups[0]["lr"] = 3e-3
+        b = _batch(32, 5, 3, seed=i % 4)
+        if i == 1:
+            graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+        mc, me = compiled.step(b), eager.step(b)
+        assert set(mc.keys()) == set(me.keys())
+        for key in sorted(me.keys()):
+            torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
+    assert compiled.compile_seconds is not None and eager.compile_seconds is None
+    for key, value in eager.loss.state_dict().items():
+        torch.testing.assert_close(compiled.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    # The optimisers keep the state a checkpoint saves: eager Adam continues from it.
+    for a, b in (
+        (compiled.qvalue_optim, eager.qvalue_optim),
+        (compiled.actor_optim, eager.actor_optim),
+    ):
+        for pa, pb in zip(a.param_groups[0]["params"], b.param_groups[0]["params"], strict=True):
+            for name in ("exp_avg", "exp_avg_sq", "step"):
+                torch.testing.assert_close(
+                    a.state[pa][name], b.state[pb][name], rtol=1e-4, atol=1e-6
+                )
+
+
+def test_compiled_autograd_update_falls_back_to_eager(monkeypatch, caplog) -> None:
+    def broken_compile(fn, **kwargs):
+        def run(*args):
+            raise RuntimeError("no C++ compiler")
+
+        return run
+
+    monkeypatch.setattr(torch, "compile", broken_compile)
+    compiled, eager = _autograd_pair()
+    b = _batch(32, 5, 3)
+    with caplog.at_level("WARNING"):
+        mc, me = compiled.step(b), eager.step(b)
+    assert "torch.compile of the autograd update failed" in caplog.text
+    assert compiled.update_path == "autograd-eager" and compiled.compile_seconds is None
+    for key in sorted(me.keys()):
+        torch.testing.assert_close(mc[key], me[key], rtol=0, atol=0)
+    for key, value in eager.loss.state_dict().items():
+        torch.testing.assert_close(compiled.loss.state_dict()[key], value, rtol=0, atol=0)
+
+
 def test_failed_compilation_falls_back_to_the_eager_step(monkeypatch, caplog) -> None:
     """A compile that fails (no C++ compiler, say) leaves the buffers alone; the eager step
     runs instead, with a warning, and gives the eager results."""

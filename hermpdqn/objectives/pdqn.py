@@ -36,6 +36,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from hermpdqn import keys
 from hermpdqn.modules.goal_features import GoalFeatures
+from hermpdqn.objectives._compiled import CompiledAutogradStep
 from hermpdqn.objectives._fused import (
     FusedPDQNStep,
     check_matmul_precision,
@@ -364,19 +365,23 @@ class PDQNUpdater:
             rounding), in a fraction of the ops. Any other network uses the autograd path. It
             moves the weights into flat buffers (in place: modules, ``state_dict`` and the
             policy keep seeing the same tensors) and leaves ``.grad`` unset.
-        compile_step: ``torch.compile`` the whole fused update step (hand-differentiated path only; losses,
-            gradients, clipping, Adam and soft updates as one graph; same results to float
-            rounding; falls back to the eager step if compilation fails). Costs a long first step
-            (the compilation) and a recompile per new batch size; off by default here, on in
-            the training app for long runs (``optim.compile_update``; benchmarks/RESULTS.md,
-            run_speed).
+        compile_step: ``torch.compile`` the update: on the fused path the whole step (losses,
+            gradients, clipping, Adam and soft updates as one graph); on the autograd path (a
+            loss overriding ``forward`` or ``losses``, a network of one's own) the compiled
+            autograd update of :mod:`hermpdqn.objectives._compiled` (the loss and its backward,
+            then clipping, Adam and soft updates). Same results to float rounding; falls back to
+            the eager step if compilation fails. Costs a long first step (the compilation) and
+            a recompile per new batch size; off by default here, on in the training app for long
+            runs (``optim.compile_update``).
         average_tau: also keep a :class:`~hermpdqn.objectives.averaging.PolyakAverage` of the
             online weights at this rate (:attr:`average`; read by evaluation only).
         matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
             matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
             hand-differentiated path only, a ValueError otherwise).
-        steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
-            gradient steps per call of one compiled graph (default 1: one step per call).
+        steps_per_call: with ``compile_step`` on the fused path, :meth:`step_many` runs this many
+            consecutive gradient steps per call of one compiled graph (default 1: one step per
+            call). The autograd path runs the same steps one per call (its backward runs
+            between its two graphs, so steps cannot share one).
     """
 
     def __init__(
@@ -435,6 +440,10 @@ class PDQNUpdater:
                 "built-in networks, PDQNLoss's own forward); this updater runs the autograd path"
             )
         self._compiled = bool(compile_step and self._fused is not None)
+        #: the compiled autograd update of a loss or network the fused step cannot run
+        self._compiled_autograd: CompiledAutogradStep | None = None
+        if compile_step and self._fused is None:
+            self._compiled_autograd = CompiledAutogradStep(self)
         #: Polyak average of the online weights for evaluation only (None: not kept).
         self.average: PolyakAverage | None = None
         if average_tau is not None:
@@ -463,9 +472,11 @@ class PDQNUpdater:
 
     @property
     def update_path(self) -> str:
-        """Which update runs: ``fused-compiled``, ``fused-eager`` or ``autograd-eager``."""
+        """Which update runs: ``fused-compiled``, ``fused-eager``, ``autograd-compiled`` or
+        ``autograd-eager`` (a compilation that failed falls back to the eager path)."""
         if self._fused is None:
-            return "autograd-eager"
+            ca = self._compiled_autograd
+            return "autograd-compiled" if ca is not None and ca.compiled else "autograd-eager"
         return "fused-compiled" if self._compiled else "fused-eager"
 
     @property
@@ -477,7 +488,10 @@ class PDQNUpdater:
     def compile_seconds(self) -> float | None:
         """Wall-clock of the compiled update's first call (its compilation), None if it was
         not compiled (or has not run yet) in this process."""
-        return None if self._fused is None else self._fused.compile_seconds
+        if self._fused is not None:
+            return self._fused.compile_seconds
+        ca = self._compiled_autograd
+        return None if ca is None or not ca.compiled else ca.compile_seconds
 
     def step(self, batch: TensorDictBase) -> TensorDict:
         """One update on ``batch`` [B]; returns detached losses, grad norms and diagnostics.
@@ -512,6 +526,12 @@ class PDQNUpdater:
     def _step(self, batch: TensorDictBase) -> TensorDict:
         if self._fused is not None:
             return self._fused.step(batch)
+        if self._compiled_autograd is not None:
+            return self._compiled_autograd.step(batch)
+        return self._autograd_step(batch)
+
+    def _autograd_step(self, batch: TensorDictBase) -> TensorDict:
+        """The eager autograd update (the reference of the fused and the compiled paths)."""
         out = self.loss(batch)
         self.actor_optim.zero_grad(set_to_none=True)
         self.qvalue_optim.zero_grad(set_to_none=True)
