@@ -79,8 +79,11 @@ class CompiledAutogradStep:
                 )
         self._lrs = [torch.zeros((), device=_device(o)) for o in self.optimizers]
         self._lrs_written: list[float | None] = [None, None]
+        # Inductor's C++ wrapper calls the forward graph's kernels from C++ (less Python per
+        # step; measured faster for the forward, not for the optimiser graph).
         self._forward_fn = torch.compile(
-            self._forward, options={"custom_partitioner_fn": _SaveForwardValues()}
+            self._forward,
+            options={"custom_partitioner_fn": _SaveForwardValues(), "cpp_wrapper": True},
         )
         self._apply_fn = torch.compile(self._apply, fullgraph=True)
         self.compiled = True
