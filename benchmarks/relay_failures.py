@@ -43,8 +43,9 @@ from hermpdqn.app.agent import Agent  # noqa: E402
 from hermpdqn.app.checkpoint import load_checkpoint  # noqa: E402
 from hermpdqn.app.config import TrainConfig, register_configs, validate  # noqa: E402
 from hermpdqn.app.evaluation import evaluation_rollouts, first_episode_steps  # noqa: E402
+from hermpdqn.envs.base import segment_hits_circle  # noqa: E402
 
-OUTCOMES = ("success", "left the arena", "time-out")
+OUTCOMES = ("success", "left the arena", "time-out", "entered a no-fly zone")
 
 
 @torch.no_grad()
@@ -57,10 +58,11 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     agent.load_state_dict(state["agent"])
     networks = cfg.eval.networks
     policy = agent.greedy_policy(networks)
-    relay = cfg.env.name == "relay"
+    relay = cfg.env.name in ("relay", "relay_multi")
     goal_key = keys.STATE_SUPPLY if relay else keys.STATE_TARGET
+    zones = cfg.env.obstacles > 0
     episodes = cfg.eval_episodes
-    parts: dict[str, list[torch.Tensor]] = {k: [] for k in PER_EPISODE}
+    parts: dict[str, list[torch.Tensor]] = {k: [] for k in (*PER_EPISODE, *ZONE_EPISODE)}
     for r in evaluation_rollouts(  # the final evaluation's own rounds, replayed
         policy,
         lambda n: factory.make_env(cfg, num_envs=n, training=False),
@@ -74,7 +76,25 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
         rows = torch.arange(done.shape[0])
         won = (r["next", keys.SUCCESS].squeeze(-1) & before).any(-1)
         term = r["next", keys.TERMINATED].squeeze(-1)[rows, last] & done[rows, last]
-        parts["outcome"].append(torch.where(won, 0, torch.where(term, 1, 2)))
+        outcome = torch.where(won, 0, torch.where(term, 1, 2))
+        if zones:
+            hit = r["next", "state", "collided"].squeeze(-1)[rows, last] & term & ~won
+            outcome = torch.where(hit, 3, outcome)
+            # a zone across the straight line from the start to the first goal
+            start, goal, disc = (
+                r[keys.STATE_POSITION][:, 0],
+                r[goal_key][:, 0],
+                r["state", "obstacles"][:, 0],
+            )
+            across = segment_hits_circle(
+                start[:, :1], start[:, 1:], goal[:, :1], goal[:, 1:],
+                disc[..., 0], disc[..., 1], disc[..., 2],
+            ).any(-1)  # fmt: skip
+            parts["blocked"].append(across)
+            end = r["next", *keys.STATE_POSITION][rows, last]
+            parts["end_to_goal"].append((end - goal).norm(dim=-1))
+            parts["end_from_start"].append((end - start).norm(dim=-1))
+        parts["outcome"].append(outcome)
         parts["carrying"].append(
             r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last]
             if relay
@@ -97,20 +117,24 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
         else:
             q0 = agent.loss.action_values(r[:, 0], target=networks == "target")
             parts["value"].append(q0.amax(-1).double())
-    out: dict[str, Any] = {k: torch.cat(v)[:episodes] for k, v in parts.items()}
+    out: dict[str, Any] = {k: torch.cat(v)[:episodes] for k, v in parts.items() if v}
     stored = json.loads((run_dir / "eval.json").read_text())
     score = stored["by_networks"][networks]["success_rate"] if "by_networks" in stored else None
     success = float((out["outcome"] == 0).double().mean())
     if score is not None and abs(success - score) > 1e-9:
         raise RuntimeError(f"{run_dir.name}: replayed success {success} != eval.json {score}")
     out.update(
-        success=success, task=cfg.env.name, seed=cfg.seed, training=training_summary(run_dir)
-    )
+        success=success, task=cfg.env.name, seed=cfg.seed, training=training_summary(run_dir),
+        zones=zones,
+    )  # fmt: skip
     out["supply_edge"] = out["goal_edge"]  # the relay task's first goal: its supply
     return out
 
 
 PER_EPISODE = ("outcome", "carrying", "goal_edge", "start_distance", "closest", "value", "return")
+ZONE_EPISODE = ("blocked", "end_to_goal", "end_from_start")
+"""With no-fly zones: a zone across the straight line from the start to the first goal, and
+where the episode ended, measured from the first goal and from the start."""
 
 
 def training_summary(run_dir: Path) -> dict[str, Any]:
@@ -178,6 +202,9 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         "tenth) | TD error (last tenth) | best periodic eval (episode) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    zoned = [r for r in results.values() if r["zones"]]
+    if zoned:
+        lines += ["", *zone_table(zoned), ""]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
         o, c, t = r["outcome"], r["carrying"], r["training"]
         bias = float((r["value"] - r["return"]).mean())
@@ -189,6 +216,36 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
             f"| {bias:+.2f} | {t['grad_norm_qvalue']:.2f} / {t['grad_norm_actor']:.3f} "
             f"| {t['td_error']:.3f} | {best[1]:.2f} ({best[0]}) |"
         )
+    return lines
+
+
+def zone_table(runs: list[dict[str, Any]]) -> list[str]:
+    """Outcomes by whether a zone lay across the straight line to the first goal, and where the
+    collisions happened."""
+    cat = {k: torch.cat([r[k] for r in runs]) for k in ("outcome", *ZONE_EPISODE)}
+    outcome, blocked = cat["outcome"], cat["blocked"]
+    lines = [
+        "| a no-fly zone across the straight line to the first goal | episodes | success | "
+        "entered a zone | left the arena | time-out |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, sel in (("no", ~blocked), ("yes", blocked), ("all", torch.ones_like(blocked))):
+        m = int(sel.sum())
+        share = [
+            float((outcome[sel] == k).double().mean()) if m else float("nan") for k in (0, 3, 1, 2)
+        ]
+        lines.append(f"| {name} | {m} | " + " | ".join(f"{x:.3f}" for x in share) + " |")
+    hit = outcome == 3
+    if int(hit.sum()):
+        near = cat["end_to_goal"][hit] < 0.2
+        lines += [
+            "",
+            f"Collisions: {int(hit.sum())} episodes, {float(blocked[hit].double().mean()):.1%} of "
+            "them with a zone across the straight line to the first goal; where they happened: "
+            f"{float(cat['end_to_goal'][hit].median()):.3f} from the first goal and "
+            f"{float(cat['end_from_start'][hit].median()):.3f} from the start (medians), "
+            f"{float(near.double().mean()):.1%} within 0.2 of the first goal.",
+        ]
     return lines
 
 
