@@ -252,3 +252,38 @@ def test_real_tiny_plan_end_to_end(tmp_path: Path, monkeypatch) -> None:
     assert relay_failures.table({run.name: res})[-1].startswith(
         f"| {run.name} | {ev['success_rate']:.3f} |"
     )
+
+
+def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
+    """On a task with zones every episode is classified once (collisions apart from arena
+    exits, as eval.json counts them), with whether a zone lay across its straight path."""
+    from hydra import compose, initialize_config_dir
+
+    from benchmarks import relay_failures
+    from hermpdqn.app.config import register_configs
+    from hermpdqn.app.trainer import run_training
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose(
+            "config",
+            overrides=[
+                "env=direct_obstacles", "experiment=paper", "logger=none", "progress=false",
+                "episodes=3", "num_envs=2", "eval_episodes=40", "eval.interval_episodes=0",
+                "optim.updates_per_episode=2", "optim.learning_starts=32",
+                "optim.batch_size=32", "replay.capacity=1000",
+            ],
+        )  # fmt: skip
+    run = tmp_path / "run"
+    run_training(cfg, run_dir=run)
+    ev = json.loads((run / "eval.json").read_text())
+    res = relay_failures.classify_run(run)
+    assert res["zones"] and res["outcome"].shape == res["blocked"].shape == (40,)
+    collided = float((res["outcome"] == 3).double().mean())
+    assert collided == pytest.approx(ev["collision_rate"])
+    left = float((res["outcome"] == 1).double().mean())
+    assert left + collided == pytest.approx(ev["failure_rate"])
+    lines = relay_failures.zone_table([res])
+    assert lines[-1].startswith("Collisions:") or collided == 0
+    (everything,) = [ln for ln in lines if ln.startswith("| all |")]
+    assert everything.startswith("| all | 40 |")
