@@ -124,7 +124,8 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     if score is not None and abs(success - score) > 1e-9:
         raise RuntimeError(f"{run_dir.name}: replayed success {success} != eval.json {score}")
     out.update(
-        success=success, task=cfg.env.name, seed=cfg.seed, training=training_summary(run_dir),
+        success=success, task=cfg.env.name, preset=cfg.env.preset, seed=cfg.seed,
+        training=training_summary(run_dir),
         zones=zones,
     )  # fmt: skip
     out["supply_edge"] = out["goal_edge"]  # the relay task's first goal: its supply
@@ -160,7 +161,7 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
     """One row per (outcome, carrying) class over all runs' episodes, plus per-run rows."""
     cat = {k: torch.cat([r[k] for r in results.values()]) for k in PER_EPISODE}
     outcome, carrying, edge = cat["outcome"], cat["carrying"], cat["goal_edge"]
-    relay = any(r["task"] == "relay" for r in results.values())
+    relay = any(r["task"] in ("relay", "relay_multi") for r in results.values())
     goal = "supply" if relay else "target"
     n = outcome.numel()
     lines = [
@@ -304,7 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     if not results:
         print("error: no finished runs under " + " ".join(map(str, args.runs)), file=sys.stderr)
         return 1
-    tasks = sorted({r["task"] for r in results.values()})
+    # the env preset names the task (direct_obstacles, relay_multi, ...), as the run folders do
+    tasks = sorted({r["preset"] for r in results.values()})
     body = [
         f"The {len(results)} finished runs of {', '.join(str(p) for p in args.runs)}: each run's "
         "final evaluation replayed exactly (its networks of `eval.networks`, the evaluation seed, "
@@ -318,8 +320,9 @@ def main(argv: list[str] | None = None) -> int:
         *table(results),
     ]
     name = f"seed_failures_{'_'.join(tasks)}" + (f"_{args.section_tag}" if args.section_tag else "")
-    fig = plot_curves(results, ROOT / "benchmarks" / "figures" / f"{name}.png")
-    body += ["", f"Periodic evaluations of every run: `{fig.relative_to(ROOT)}`."]
+    if not args.no_write:  # the figure too: --no-write leaves the repository as it was
+        fig = plot_curves(results, ROOT / "benchmarks" / "figures" / f"{name}.png")
+        body += ["", f"Periodic evaluations of every run: `{fig.relative_to(ROOT)}`."]
     text = "\n".join(body)
     print(text)
     if not args.no_write:
