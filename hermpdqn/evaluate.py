@@ -137,6 +137,9 @@ def run(args: EvaluateArgs) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    if not Path(args.checkpoint).exists():  # before torch loads: the answer is at once
+        print(f"error: checkpoint {args.checkpoint!r} does not exist", file=sys.stderr)
+        return 1
     from hermpdqn.app.checkpoint import CheckpointError
     from hermpdqn.app.evaluation import describe_evaluation
 

@@ -150,6 +150,8 @@ def test_evaluate_is_a_hydra_app_that_writes_nothing_unasked(tmp_path: Path) -> 
     assert missing.returncode == 2 and "checkpoint=PATH is required" in missing.stderr
     typo = cli("checkpoint=x.pt", "episods=3")
     assert typo.returncode != 0 and "episods" in typo.stderr
+    absent = cli("checkpoint=absent.pt")
+    assert absent.returncode == 1 and "checkpoint 'absent.pt' does not exist" in absent.stderr
     assert list(tmp_path.iterdir()) == []  # no run folder, no log file
     # torch loads only once an evaluation runs: --help and a bad key answer at once
     probe = subprocess.run(
