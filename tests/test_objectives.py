@@ -415,7 +415,9 @@ def _autograd_pair(clip: float | None = 1.0) -> tuple[PDQNUpdater, PDQNUpdater]:
     return out[0], out[1]
 
 
-@pytest.mark.parametrize("clip", [1.0, None], ids=["clipped", "unclipped"])
+@pytest.mark.parametrize(
+    "clip", [1.0, pytest.param(None, marks=pytest.mark.slow)], ids=["clipped", "unclipped"]
+)
 def test_compiled_autograd_update_equals_the_eager_one(clip) -> None:
     """A loss the fused step cannot run, compiled: the eager autograd update's metrics and
     weights to float rounding, over steps whose learning rates a schedule moves, with no

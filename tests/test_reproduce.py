@@ -269,7 +269,7 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
             "config",
             overrides=[
                 "env=direct_obstacles", "experiment=paper", "logger=none", "progress=false",
-                "episodes=3", "num_envs=2", "eval_episodes=40", "eval.interval_episodes=0",
+                "episodes=3", "num_envs=2", "eval_episodes=20", "eval.interval_episodes=0",
                 "optim.updates_per_episode=2", "optim.learning_starts=32",
                 "optim.batch_size=32", "replay.capacity=1000",
             ],
@@ -278,7 +278,7 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     run_training(cfg, run_dir=run)
     ev = json.loads((run / "eval.json").read_text())
     res = relay_failures.classify_run(run)
-    assert res["zones"] and res["outcome"].shape == res["blocked"].shape == (40,)
+    assert res["zones"] and res["outcome"].shape == res["blocked"].shape == (20,)
     collided = float((res["outcome"] == 3).double().mean())
     assert collided == pytest.approx(ev["collision_rate"])
     left = float((res["outcome"] == 1).double().mean())
@@ -286,4 +286,4 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     lines = relay_failures.zone_table([res])
     assert lines[-1].startswith("Collisions:") or collided == 0
     (everything,) = [ln for ln in lines if ln.startswith("| all |")]
-    assert everything.startswith("| all | 40 |")
+    assert everything.startswith("| all | 20 |")

@@ -133,6 +133,15 @@ def test_type_only_keys_refuse_another_type(key: str) -> None:
     ],
 )
 def test_a_class_that_does_not_import_is_one_line(override: str, key: str, tmp_path) -> None:
+    """Every key through the check the run makes before building anything; the first through
+    the real CLI too (the same ConfigError becomes its one line)."""
+    from hermpdqn.app.factory import check_classes
+
+    with pytest.raises(ConfigError, match="must name an importable class") as err:
+        check_classes(validate(compose_config(overrides=[*TINY, override])))
+    assert str(err.value).startswith(f"invalid config value {key}=")
+    if key != "loss._target_":
+        return
     run_dir = tmp_path / "run"
     proc = run_cli("hermpdqn.train", *TINY, override, f"hydra.run.dir={run_dir}", cwd=tmp_path)
     assert proc.returncode == 2
