@@ -40,3 +40,18 @@ def start_cli(module: str, *args: str, cwd: Path, **env: str) -> subprocess.Pope
         [sys.executable, "-m", module, *args], cwd=cwd, env=cli_env(**env),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
+
+
+def train_in_process(run_dir: Path, *overrides: str):
+    """``python -m hermpdqn.train overrides... hydra.run.dir=run_dir`` in this process (the
+    same composition and ``run_training``, without paying the CLI's imports): for a test whose
+    subject is not the CLI itself. Returns the run's ``TrainResult``."""
+    from hydra import compose, initialize_config_dir
+
+    from hermpdqn.app.config import register_configs
+    from hermpdqn.app.trainer import run_training
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = compose("config", overrides=list(overrides))
+    return run_training(cfg, run_dir=run_dir)

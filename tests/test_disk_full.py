@@ -6,7 +6,7 @@ from __future__ import annotations
 import subprocess
 from pathlib import Path
 
-from tests.cli import TINY, run_cli
+from tests.cli import TINY, run_cli, train_in_process
 
 # Loaded at interpreter start-up (sitecustomize): torch.save fails as a full disk does.
 ENOSPC_HOOK = """
@@ -29,7 +29,7 @@ def test_a_full_disk_gives_one_line_and_keeps_the_previous_checkpoint(tmp_path: 
     (tmp_path / "hook").mkdir()
     (tmp_path / "hook" / "sitecustomize.py").write_text(ENOSPC_HOOK)
     run_dir = tmp_path / "run"
-    assert _cli(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    train_in_process(run_dir, *TINY)
     before = (run_dir / "checkpoints" / "last.pt").read_bytes()
     proc = _cli(
         *TINY, "episodes=8", f"hydra.run.dir={run_dir}", cwd=tmp_path, HERMPDQN_TEST_ENOSPC="1"

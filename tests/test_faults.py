@@ -36,7 +36,9 @@ def test_a_kill_at_a_random_time_resumes_to_the_straight_run(
 
 
 @pytest.mark.parametrize(
-    ("phase", "sig"), [("export", signal.SIGINT), ("plotting", signal.SIGTERM)]
+    ("phase", "sig"),
+    # every phase and both signals: benchmarks/faults.py; one phase after training by default
+    [pytest.param("export", signal.SIGINT, marks=pytest.mark.slow), ("plotting", signal.SIGTERM)],
 )
 def test_a_signal_after_training_stops_the_run_and_it_resumes(
     straight: tuple[float, dict], tmp_path: Path, phase: str, sig: signal.Signals

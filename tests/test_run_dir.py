@@ -24,6 +24,7 @@ from hermpdqn.app.run_dir import (
     remove_stale_temp_files,
     truncate_metrics,
 )
+from tests.cli import train_in_process
 
 ROOT = Path(__file__).resolve().parent.parent
 register_configs()
@@ -76,7 +77,7 @@ def test_two_processes_on_one_run_directory(tmp_path: Path) -> None:
 
 def test_resume_refuses_an_override_that_changes_the_run(tmp_path: Path) -> None:
     run_dir = tmp_path / "run"
-    assert _cli(*TINY, f"hydra.run.dir={run_dir}", cwd=tmp_path).returncode == 0
+    train_in_process(run_dir, *TINY)
     before = (run_dir / "metrics.jsonl").read_text()
     # The CLI's one line, once; every refused key through the check the CLI runs.
     proc = _cli(f"resume={run_dir}", "env=relay", "logger=none", cwd=tmp_path)
@@ -98,8 +99,7 @@ def test_resume_refuses_an_override_that_changes_the_run(tmp_path: Path) -> None
         assert shown in str(err.value)
     assert (run_dir / "metrics.jsonl").read_text() == before
     # Resumable keys may change: a longer budget continues the run.
-    proc = _cli(*TINY, "episodes=6", f"hydra.run.dir={run_dir}", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    train_in_process(run_dir, *TINY, "episodes=6")
     episodes = [
         json.loads(x)["episode"] for x in (run_dir / "metrics.jsonl").read_text().splitlines()
     ]
@@ -114,8 +114,7 @@ def test_a_fresh_run_never_appends_to_another_runs_records(tmp_path: Path) -> No
     assert proc.returncode == 1 and "already holds a run" in proc.stderr
     assert "overwrite=true" in proc.stderr
     assert (run_dir / "metrics.jsonl").read_text() == '{"episode": 10}\n'
-    proc = _cli(*TINY, "overwrite=true", f"hydra.run.dir={run_dir}", cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    train_in_process(run_dir, *TINY, "overwrite=true")
     first = json.loads((run_dir / "metrics.jsonl").read_text().splitlines()[0])
     assert first["episode"] != 10 or "train/success_rate_10" in first
 
