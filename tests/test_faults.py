@@ -27,6 +27,9 @@ def test_a_kill_inside_the_first_checkpoint_write_resumes_to_the_straight_run(
     assert case["finished"] and case["equal_to_straight"], case
 
 
+# a kill held inside a checkpoint write is the default case; kills at random times: -m slow and
+# benchmarks/faults.py
+@pytest.mark.slow
 def test_a_kill_at_a_random_time_resumes_to_the_straight_run(
     straight: tuple[float, dict], tmp_path: Path
 ) -> None:

@@ -98,10 +98,10 @@ ALL_ALGOS = "hermpdqn,herpdqn,mpdqn,pdqn"
 @pytest.mark.parametrize(
     ("envs", "algos"),
     [
-        # Two halves of the grid: every env with two algorithms and every algorithm with two
-        # envs, each task with and without hindsight; the whole grid is the slow case.
+        # Halves of the grid (the first by default: a task of each dynamics, with and without
+        # hindsight); the second half and the whole grid are slow cases.
         ("direct,relay_original", "hermpdqn,mpdqn"),
-        ("relay,direct_original", "herpdqn,pdqn"),
+        pytest.param("relay,direct_original", "herpdqn,pdqn", marks=pytest.mark.slow),
         pytest.param(ALL_ENVS, ALL_ALGOS, marks=pytest.mark.slow),
     ],
 )
@@ -157,6 +157,8 @@ def test_future_work_tasks_through_the_entry_point(tmp_path: Path) -> None:
     assert proc.returncode == 0 and "max_steps: 300" in proc.stdout, proc.stderr[-2000:]
 
 
+# The user's range through the real entry point runs by default in tests/test_user_command.py.
+@pytest.mark.slow
 def test_inclusive_seed_range_multirun(tmp_path: Path) -> None:
     proc = _cli(
         "seed=0..2", "-m", *TINY, "episodes=2", f"hydra.sweep.dir={tmp_path}/s", cwd=tmp_path
