@@ -37,6 +37,10 @@ from typing import TYPE_CHECKING, Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
+
+# Not public API, deliberately: Inductor's partitioner choice has no public knob, and its default
+# (min-cut) is what makes the compiled forward slower than eager on CPU (module docstring).
+# ``torch.compile(options={"custom_partitioner_fn": ...})`` is the documented way to pass one in.
 from torch._functorch.partitioners import default_partition
 from torch._inductor.custom_graph_pass import CustomPartitionerFn
 from torch.optim.adam import adam as functional_adam
