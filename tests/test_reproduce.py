@@ -257,25 +257,16 @@ def test_real_tiny_plan_end_to_end(tmp_path: Path, monkeypatch) -> None:
 def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     """On a task with zones every episode is classified once (collisions apart from arena
     exits, as eval.json counts them), with whether a zone lay across its straight path."""
-    from hydra import compose, initialize_config_dir
-
     from benchmarks import relay_failures
-    from hermpdqn.app.config import register_configs
-    from hermpdqn.app.trainer import run_training
+    from tests.cli import train_in_process
 
-    register_configs()
-    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
-        cfg = compose(
-            "config",
-            overrides=[
-                "env=direct_obstacles", "experiment=paper", "logger=none", "progress=false",
-                "episodes=3", "num_envs=2", "eval_episodes=20", "eval.interval_episodes=0",
-                "optim.updates_per_episode=2", "optim.learning_starts=32",
-                "optim.batch_size=32", "replay.capacity=1000",
-            ],
-        )  # fmt: skip
     run = tmp_path / "run"
-    run_training(cfg, run_dir=run)
+    train_in_process(
+        run, "env=direct_obstacles", "experiment=paper", "logger=none", "progress=false",
+        "episodes=3", "num_envs=2", "eval_episodes=20", "eval.interval_episodes=0",
+        "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
+        "replay.capacity=1000",
+    )  # fmt: skip
     ev = json.loads((run / "eval.json").read_text())
     res = relay_failures.classify_run(run)
     assert res["zones"] and res["outcome"].shape == res["blocked"].shape == (20,)

@@ -173,7 +173,7 @@ class CompiledAutogradStep:
         params = (up.qvalue_params, up.actor_params)
         try:
             total, out = self._forward_fn(batch)
-            for p in (*params[0], *params[1]):
+            for p in (*params[0], *params[1]):  # as zero_grad(set_to_none=True) on the eager path
                 p.grad = None
             total.backward()
             norms = self._apply_fn(
@@ -195,8 +195,6 @@ class CompiledAutogradStep:
         ]
         for name, norm in zip(names, norms, strict=True):
             metrics[f"grad_norm_{name}"] = norm
-        for p in (*params[0], *params[1]):
-            p.grad = None
         if first:
             self.compile_seconds = time.perf_counter() - t0
         return TensorDict(metrics, batch_size=[])
