@@ -149,7 +149,12 @@ def test_check_fresh_run_dir_overwrite_clears_the_records(tmp_path: Path) -> Non
     check_fresh_run_dir(tmp_path, overwrite=False)  # an empty folder is fine
 
 
-def test_only_hydras_own_files_are_removed(tmp_path: Path) -> None:
+def test_only_hydras_own_files_are_removed(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(tmp_path)
+    nested = tmp_path / "outputs" / "hermpdqn-relay" / "seed0"
+    (nested / ".hydra").mkdir(parents=True)
+    assert remove_if_only_hydra_files(nested)
+    assert list(tmp_path.iterdir()) == []  # its empty parents too, not the current directory
     refused = tmp_path / "refused"
     (refused / ".hydra").mkdir(parents=True)
     (refused / ".hydra" / "config.yaml").write_text("seed: 0\n")

@@ -100,7 +100,8 @@ def remove_stale_temp_files(run_dir: str | os.PathLike[str]) -> list[Path]:
 
 def remove_if_only_hydra_files(run_dir: str | os.PathLike[str]) -> bool:
     """Remove ``run_dir`` if it holds nothing but what Hydra writes at a job's start (its
-    ``.hydra/`` folder and an empty ``train.log``): a run refused before it began leaves no
+    ``.hydra/`` folder and an empty ``train.log``), and the parents this leaves empty below the
+    current directory (``outputs/<algo>-<task>/``): a run refused before it began leaves no
     folder behind. Returns whether it was removed; any other content keeps the folder."""
     import shutil
 
@@ -114,6 +115,11 @@ def remove_if_only_hydra_files(run_dir: str | os.PathLike[str]) -> bool:
             continue
         return False
     shutil.rmtree(path)
+    cwd = Path.cwd().resolve()
+    parent = path.resolve().parent
+    while parent != cwd and cwd in parent.parents and not any(parent.iterdir()):
+        parent.rmdir()
+        parent = parent.parent
     return True
 
 
