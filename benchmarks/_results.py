@@ -13,10 +13,12 @@ import platform
 import shlex
 import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 from omegaconf import OmegaConf
+
+from hermpdqn.app.run_dir import write_text_atomic
+from hermpdqn.objectives.precision import cpu_flags
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "conf" / "experiment"
@@ -60,13 +62,12 @@ def cpu_model(cpuinfo: str | None = None) -> str:
             cpuinfo = Path("/proc/cpuinfo").read_text()
         except OSError:
             return platform.processor() or "unknown CPU"
-    name, flags = "unknown CPU", set()
-    for line in cpuinfo.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "model name" and name == "unknown CPU":
-            name = value.strip()
-        elif key.strip() == "flags" and not flags:
-            flags = set(value.split())
+    names = [
+        v
+        for k, _, v in (ln.partition(":") for ln in cpuinfo.splitlines())
+        if k.strip() == "model name"
+    ]
+    name, flags = names[0].strip() if names else "unknown CPU", cpu_flags(cpuinfo)
     have = [f for f in MATMUL_FLAGS if f in flags]
     return f"{name} ({', '.join(have)})" if have else name
 
@@ -83,15 +84,6 @@ def provenance() -> str:
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file beside it and a rename, so that a
-    reader (or a kill) never sees half a file."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
 
 
 def check_section_tag(tag: str | None) -> None:

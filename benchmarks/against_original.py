@@ -67,30 +67,22 @@ def setup(original: Path, gym_hybrid: Path, work: Path) -> Path:
     )
     hybrid = _materialise(gym_hybrid, work / "gym-hybrid")
     # gym-hybrid registers the Moving/Sliding envs of the authors' env.py.
-    shutil.copy(
-        code / "src" / "gym-simple-task" / "env.py", hybrid / "gym_hybrid" / "environments.py"
-    )
+    shutil.copy(code / "src/gym-simple-task/env.py", hybrid / "gym_hybrid/environments.py")
     venv = work / "venv-original"
     python = venv / "bin" / "python"
     if not python.exists():
         subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
-    subprocess.run([str(python), "-m", "pip", "install", "-q", *ORIGINAL_PACKAGES], check=True)
-    subprocess.run(
-        [str(python), "-m", "pip", "install", "-q", "--no-deps", str(hybrid)], check=True
-    )
+    pip = [str(python), "-m", "pip", "install", "-q"]
+    subprocess.run([*pip, *ORIGINAL_PACKAGES], check=True)
+    subprocess.run([*pip, "--no-deps", str(hybrid)], check=True)
     # Shim 1: the script runs 100 steps and the env reports done at the 101st, so gym's Monitor
     # would raise on the first time-out; it records the episode instead.
     recorder = next(
         venv.glob("lib/python*/site-packages/gym/wrappers/monitoring/stats_recorder.py")
     )
-    rec = recorder.read_text()
+    not_done = r"^(\s*)\S.*Tried to reset environment which is not done.*$"
     recorder.write_text(
-        re.sub(
-            r"^(\s*)\S.*Tried to reset environment which is not done.*$",
-            r"\1self.save_complete()",
-            rec,
-            flags=re.M,
-        )
+        re.sub(not_done, r"\1self.save_complete()", recorder.read_text(), flags=re.M)
     )
     return python
 
@@ -114,13 +106,9 @@ def run_ours(work: Path, seed: int, cache: Path, label: str) -> dict[str, object
     wall, _ = _timed(cmd, ROOT, env, work / f"ours-{label}.log")
     ev = json.loads((run_dir / "eval.json").read_text())
     run = json.loads((run_dir / "run.json").read_text())
-    return {
-        "process": f"ours, defaults, {label} inductor cache",
-        "wall_s": wall,
-        "train_s": run["wall_train_s"],
-        "compile_s": run["wall_compile_s"],
-        "success_rate": ev["success_rate"],
-    }
+    return {"process": f"ours, defaults, {label} inductor cache", "wall_s": wall,
+            "train_s": run["wall_train_s"], "compile_s": run["wall_compile_s"],
+            "success_rate": ev["success_rate"]}  # fmt: skip
 
 
 def run_original(python: Path, work: Path, seed: int, episodes: int) -> dict[str, object]:
@@ -131,13 +119,9 @@ def run_original(python: Path, work: Path, seed: int, episodes: int) -> dict[str
     tail = out.split("Evaluating agent over", 1)[-1].splitlines()
     success = float(tail[1]) if len(tail) > 1 else float("nan")
     train = re.search(r"Training time: ([\d.]+) seconds", out)
-    return {
-        "process": "the authors' code (1 thread)",
-        "wall_s": wall,
-        "train_s": float(train.group(1)) if train else None,
-        "compile_s": None,
-        "success_rate": success,
-    }
+    return {"process": "the authors' code (1 thread)", "wall_s": wall,
+            "train_s": float(train.group(1)) if train else None, "compile_s": None,
+            "success_rate": success}  # fmt: skip
 
 
 def _table(rows: list[dict[str, object]]) -> str:
@@ -162,9 +146,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--gym-hybrid", type=Path, required=True, help="gym-hybrid checkout or git dir")
     p.add_argument("--work", type=Path, default=ROOT / "benchmarks" / "runs" / "against_original")
     p.add_argument("--setup", action="store_true", help="build the authors' venv and shims first")
-    p.add_argument(
-        "--setup-only", action="store_true", help="build the venv and shims, run nothing"
-    )
+    p.add_argument("--setup-only", action="store_true", help="build them, run nothing")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=2000, help="the authors' training episodes")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the runs")

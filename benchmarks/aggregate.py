@@ -5,20 +5,10 @@ preset, seed and draw tag; what an experiment is (its label) and what it is meas
 (``compare_to``) come from its ``conf/experiment/<name>.yaml``. The statistics are those of the
 sweep summary (:func:`hermpdqn.stats.score_summary`).
 
-Reads the finished runs under ``--runs-dir`` (default ``benchmarks/runs/reproduce``, written by
-reproduce.py: ``<draw>/<run>/{run.json,eval.json,metrics.jsonl}``) and the committed records
-``results/*.json`` of runs whose folders are not on this machine. Writes, under ``--out-dir``
-(default ``benchmarks/``):
-
-- ``results/<run>.json`` for every finished run folder: identity, eval.json, counters and
-  wall-clock, and its training curves thinned to at most 500 points;
-- ``RESULTS.md`` section ``reproduction``: per env preset, every configuration's success rate
-  (mean ± std, IQM with its 95 % bootstrap interval over seeds) beside the paper's Tables 1-2;
-  every experiment against the one it is compared to, paired by seed; the paper's ordering of
-  the algorithms; the wall-clock of every run;
-- ``figures/fig5_<env>.png`` (direct) / ``figures/fig6_<env>.png`` (relay): training curves of
-  the paper's protocol, mean and ±1 std band over seeds, per algorithm.
-
+Reads the finished runs under ``--runs-dir`` (reproduce.py's ``<draw>/<run>/``) and the committed
+records ``results/*.json``; writes ``results/<run>.json`` for every run folder (identity,
+eval.json, counters, wall-clock, curves thinned to 500 points), the ``reproduction`` section of
+RESULTS.md (what benchmarks/README.md lists) and the paper's Figs. 5-6 under ``figures/``.
 Draws of one configuration are tabled apart; ``--pool-draws`` pools them.
 """
 
@@ -145,22 +135,12 @@ def record_from_run_dir(run_dir: Path) -> Record | None:
 
 
 def record_from_json(rec: dict[str, Any]) -> Record:
-    """A committed ``results/<run>.json``. Records from before experiments and draws were part
-    of a run's identity carry a plan label instead: ``<algo>`` for the paper's protocol (on an
-    ``*_original`` preset: ``experiment=original``), ``<algo>-<experiment>`` otherwise."""
-    experiment = rec.get("experiment")
-    if experiment is None:
-        label, algo = rec["label"], rec["algo"]
-        experiment = label[len(algo) + 1 :] if label != algo else "paper"
-        if experiment == "paper" and rec["env"].endswith("_original"):
-            experiment = "original"
-    num_envs = rec.get("num_envs")
-    if num_envs is None and rec["name"].rsplit("-", 1)[-1][:2] == "ne":
-        num_envs = int(rec["name"].rsplit("-", 1)[-1][2:])
+    """A committed ``results/<run>.json`` (records from before run identities carried an
+    experiment and a draw keep their plan ``label`` beside the two, and the draw ``first``)."""
     return Record(
-        name=rec["name"], experiment=experiment, algo=rec["algo"], env=rec["env"],
-        seed=int(rec["seed"]), draw=rec.get("draw", LEGACY_DRAW),
-        budget=int(rec["budget_episodes"]), num_envs=num_envs, eval=rec["eval"],
+        name=rec["name"], experiment=rec["experiment"], algo=rec["algo"], env=rec["env"],
+        seed=int(rec["seed"]), draw=rec["draw"],
+        budget=int(rec["budget_episodes"]), num_envs=rec.get("num_envs"), eval=rec["eval"],
         run=rec.get("run") or {}, commits=list(rec.get("code_commits", [])),
         curves=rec.get("curves") or {},
     )  # fmt: skip
@@ -263,14 +243,8 @@ def comparisons(groups: dict[GroupKey, list[Record]], meta: dict[str, dict]) -> 
             continue
         seeds = {r.seed for r in groups[k]}
 
-        ref = max(
-            cands,
-            key=lambda c, k=k, seeds=seeds: (
-                c[5] == k[5],
-                c[4] == k[4],
-                len(seeds & {r.seed for r in groups[c]}),
-            ),
-        )
+        ref = max(cands, key=lambda c, k=k, seeds=seeds: (
+            c[5] == k[5], c[4] == k[4], len(seeds & {r.seed for r in groups[c]})))  # fmt: skip
         a = {r.seed: r.success for r in groups[k]}
         b = {r.seed: r.success for r in groups[ref]}
         shared = sorted(set(a) & set(b))
@@ -316,12 +290,8 @@ def ordering(groups: dict[GroupKey, list[Record]]) -> str:
                 f"{DISPLAY[lo_algo]} | {statistics.fmean(xa) - statistics.fmean(xb):+.3f} "
                 f"[{lo:+.3f}, {hi:+.3f}] | {paper:+.3f} | {verdict} |"
             )
-    head = (
-        "| env | experiment | difference | ours [95 % CI] | the paper's | verdict |\n"
-        + "|---" * 6
-        + "|"
-    )
-    return head + "\n" + "\n".join(rows)
+    head = "| env | experiment | difference | ours [95 % CI] | the paper's | verdict |"
+    return head + "\n" + "|---" * 6 + "|\n" + "\n".join(rows)
 
 
 def networks(groups: dict[GroupKey, list[Record]]) -> str:
@@ -359,12 +329,8 @@ def wall_clock(records: Sequence[Record]) -> str:
             if train
             else f"| {r.name} | {r.success:.3f} | — | — | — | `unrecorded` |"
         )
-    return (
-        "| run | success | train (s) | updates | ms / update | code |\n"
-        + "|---" * 6
-        + "|\n"
-        + "\n".join(rows)
-    )
+    head = "| run | success | train (s) | updates | ms / update | code |"
+    return head + "\n" + "|---" * 6 + "|\n" + "\n".join(rows)
 
 
 # ----------------------------------------------------------------------------------- figures

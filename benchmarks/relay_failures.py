@@ -1,21 +1,13 @@
 """How trained agents fail, on both tasks: how episodes end, where the goal lay, what the
 networks expected, and how the training went.
 
-For each finished run (run folders or sweep folders, direct or relay), the final
-evaluation is replayed exactly (same networks, same evaluation seed, same rounds of
-``eval.num_envs`` episodes, first episode of each environment; its success rate is checked
-against the run's ``eval.json``), and every episode is classified by how it ended (success,
-left the arena, time-out) and, on the relay task, whether the UAV was carrying the supply then.
-For each class it reports the mean distance from the arena's centre, in the max-norm, of the
-first goal (the relay task's supply, the direct task's target; the arena is [-1, 1]^2 and they
-are drawn from [-0.9, 0.9]^2), and the value diagnostic: the acting networks' greedy value at the
-episode's first step, max_k Q(s0, k, x_k(s0)) (PDQNLoss.action_values), beside the episode's
-discounted return. Per run it adds the gradient norms and TD error of the last tenth of training
-(metrics.jsonl) and, with ``--runs``, a figure of every run's periodic evaluations.
-
-Why: with the paper text's dynamics leaving the arena ends an episode, and the relay agents'
-failures (5-10 % of the evaluation episodes) are what keeps them from 0.95; with the original
-code's dynamics (no boundary) the same agent reaches 0.978.
+Each finished run's final evaluation is replayed exactly (same networks, evaluation seed and
+rounds; the success rate is checked against ``eval.json``) and every episode is classified by how
+it ended and, on relay tasks, whether the UAV carried the supply then; with no-fly zones, also by
+whether a zone lies across the straight line to the first goal. Per class: where the first goal
+lay (max-norm from the arena's centre), the acting networks' greedy value at the first step
+(``PDQNLoss.action_values``) beside the discounted return; per run: the gradient norms and TD
+error of the last tenth of training, and a figure of the periodic evaluations.
 
 Run: ``python benchmarks/relay_failures.py SWEEP_OR_RUN_DIR ... [--section-tag NAME]`` (section
 ``seed_failures_<task>_<NAME>``; the sections ``relay_failures*`` came from its earlier form,
@@ -171,31 +163,32 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         "at the first step, mean | discounted return, mean |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+
+    def row(name: str, carry: str, sel: torch.Tensor) -> str:
+        m = int(sel.sum())
+        return (
+            f"| {name} | {carry} | {m} | {m / n:.1%} | {float(edge[sel].mean()):.3f} "
+            f"| {float((edge[sel] > 0.8).double().mean()):.1%} "
+            f"| {float(cat['start_distance'][sel].mean()):.3f} "
+            f"| {float(cat['closest'][sel].median()):.3f} "
+            f"| {float(cat['value'][sel].mean()):.2f} | {float(cat['return'][sel].mean()):.2f} |"
+        )
+
     for k, name in enumerate(OUTCOMES):
         for carry in (False, True):
             sel = (outcome == k) & (carrying == carry)
-            m = int(sel.sum())
-            if m == 0:
-                continue
-            lines.append(
-                f"| {name} | {('yes' if carry else 'no') if relay else '—'} | {m} | {m / n:.1%} "
-                f"| {float(edge[sel].mean()):.3f} | {float((edge[sel] > 0.8).double().mean()):.1%} "
-                f"| {float(cat['start_distance'][sel].mean()):.3f} "
-                f"| {float(cat['closest'][sel].median()):.3f} "
-                f"| {float(cat['value'][sel].mean()):.2f} | {float(cat['return'][sel].mean()):.2f} |"
-            )
-    lines.append(
-        f"| all episodes | | {n} | 100 % | {float(edge.mean()):.3f} | "
-        f"{float((edge > 0.8).double().mean()):.1%} | {float(cat['start_distance'].mean()):.3f} "
-        f"| {float(cat['closest'].median()):.3f} | {float(cat['value'].mean()):.2f} "
-        f"| {float(cat['return'].mean()):.2f} |"
-    )
+            if int(sel.sum()):
+                lines.append(row(name, ("yes" if carry else "no") if relay else "—", sel))
+    lines.append(row("all episodes", "", torch.ones_like(outcome, dtype=torch.bool)))
     lines += ["", f"| {goal}'s distance from the centre (max-norm) | episodes | success rate |"]
     lines.append("|---|---|---|")
     for name, sel in (("at most 0.8", edge <= 0.8), ("beyond 0.8 (up to 0.9)", edge > 0.8)):
         m = int(sel.sum())
         rate = float((outcome[sel] == 0).double().mean()) if m else float("nan")
         lines.append(f"| {name} | {m} | {rate:.3f} |")
+    zoned = [r for r in results.values() if r["zones"]]
+    if zoned:  # before the per-run table, which must stay one block
+        lines += ["", *zone_table(zoned)]
     lines += [
         "",
         "| run | success | left the arena before the catch | left after | time-out | start "
@@ -203,9 +196,6 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         "tenth) | TD error (last tenth) | best periodic eval (episode) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    zoned = [r for r in results.values() if r["zones"]]
-    if zoned:
-        lines += ["", *zone_table(zoned), ""]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
         o, c, t = r["outcome"], r["carrying"], r["training"]
         bias = float((r["value"] - r["return"]).mean())
@@ -255,39 +245,28 @@ def _mean(x: torch.Tensor) -> str:
 
 
 def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Every run's periodic evaluations against training episodes, the worst run in red."""
-    import matplotlib
+    """Every run's periodic evaluations against training episodes, one line per run, worst first
+    in the legend (hermpdqn.plotting.plot_seed_bands, one seed per line)."""
+    import numpy as np
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from hermpdqn.plotting import plot_seed_bands
 
-    fig, ax = plt.subplots(figsize=(7, 4))
-    worst = min(results, key=lambda k: results[k]["success"])
-    for name, r in sorted(results.items()):
-        ev = r["training"]["evals"]
-        if not ev:
-            continue
-        xs, ys = zip(*ev, strict=True)
-        ax.plot(xs, ys, color="tab:red" if name == worst else "0.6", lw=1.5 if name == worst else 1,
-                label=f"seed {r['seed']} (final {r['success']:.3f})")  # fmt: skip
-    ax.set_xlabel("training episode")
-    ax.set_ylabel("periodic greedy success rate")
-    ax.set_ylim(0, 1.02)
-    ax.legend(fontsize=7, loc="lower right")
+    lines = {
+        f"seed {r['seed']} (final {r['success']:.3f})": [
+            np.asarray(r["training"]["evals"], float).T
+        ]
+        for r in sorted(results.values(), key=lambda r: r["success"])
+        if r["training"]["evals"]
+    }
+    episodes = max(int(c[0][0][-1]) for c in lines.values()) if lines else 1
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return plot_seed_bands(path, [("periodic greedy success rate", lines)], episodes=episodes)
 
 
 def _run_dirs(paths: list[Path]) -> list[Path]:
-    out = []
-    for p in paths:
-        out += (
-            [p] if (p / "eval.json").is_file() else sorted(d.parent for d in p.glob("*/eval.json"))
-        )
-    return out
+    """Finished run folders: the paths that are one, and those inside the others."""
+    return [d for p in paths for d in ([p] if (p / "eval.json").is_file() else sorted(
+        e.parent for e in p.glob("*/eval.json")))]  # fmt: skip
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,23 +1,17 @@
-"""Gradient steps per second of the P-DQN/MP-DQN update, against an original-style baseline.
+"""Gradient steps per second of the P-DQN/MP-DQN update paths, against an original-style update.
 
-Measured in the same run, one thread, batch 128, both networks (Q + actor-parameter) and soft
-target updates, for the direct (128, 64) and relay (256, 128, 64) sizes:
-- ours: ``PDQNUpdater.step`` on a replay-shaped TensorDict (default: the fused,
-  hand-differentiated update of ``hermpdqn.objectives._fused``), and the same updater with
-  ``hand_differentiated=False`` (autograd through ``PDQNLoss.forward`` + ``torch.optim.Adam``, the previous path);
-- baseline: a plain-PyTorch update in the style of the original code (separate nn.Modules,
-  Q forward on the K-fold repeated input, Q step, then a fresh actor forward and actor step
-  through the updated Q, default Adam, per-parameter Python soft-update loop);
-- the cost of one multi-pass forward against K separate passes.
-
-Timings of the variants are interleaved (one block of each per repeat) so that load from other
-processes on the shared cores hits them alike. ``--compile`` adds, for both Q-networks,
-``compile_step=True`` on the fused path and on the compiled autograd path (the built-in loss),
-a research subclass that overrides ``losses`` (compiled autograd, and eager) and one with its own
-target only (``examples/double_q_loss.py``, which the fused step runs).
+One thread, batch 128, both networks and soft target updates, at the direct (128, 64) and relay
+(256, 128, 64) sizes, both Q-networks: ``PDQNUpdater.step`` fused (``hermpdqn.objectives._fused``)
+and autograd (``hand_differentiated=False``); a plain-PyTorch update written as the original code
+writes it (K-fold repeated Q input, Q step, actor step through the updated Q with inverted
+gradients, per-parameter soft-update loop). ``--compile`` adds the compiled fused step, the
+compiled autograd step of the built-in loss, a research loss overriding ``losses`` (compiled and
+eager) and one overriding ``td_target`` (``examples/double_q_loss.py``, fused). The variants'
+timings are interleaved, so load from other processes hits them alike.
 
 Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md
-section.
+section. (Its earlier form also timed one multi-pass forward against K separate passes: that
+table stays in the section's history, commit ``7034561``.)
 """
 
 from __future__ import annotations
@@ -36,28 +30,19 @@ from torch import nn
 
 from benchmarks._results import update_section
 from examples.double_q_loss import DoubleQLoss
-from hermpdqn.modules import MultiPassQNet, make_agent
+from hermpdqn.modules import make_agent
 from hermpdqn.objectives import PDQNLoss, PDQNUpdater
 
 SETUPS = {
     "direct": {"slots": ((0,), (1,)), "obs_dim": 9, "hidden": (128, 64), "lr": (1e-3, 1e-2)},
-    "relay": {
-        "slots": ((0,), (1,), ()),
-        "obs_dim": 10,
-        "hidden": (256, 128, 64),
-        "lr": (1e-5, 1e-3),
-    },
-}
+    "relay": {"slots": ((0,), (1,), ()), "obs_dim": 10, "hidden": (256, 128, 64), "lr": (1e-5, 1e-3)},
+}  # fmt: skip
 BATCH = 128
 
 
-def timeit(fn: Callable[[], object], n: int, repeats: int) -> float:
-    """Median seconds per call over ``repeats`` blocks of ``n`` calls (after a warm-up block)."""
-    return timeit_many([fn], n, repeats)[0]
-
-
 def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[float]:
-    """Like :func:`timeit` for several functions, their blocks interleaved within each repeat."""
+    """Median seconds per call of each function over ``repeats`` blocks of ``n`` calls (after a
+    warm-up block), their blocks interleaved within each repeat."""
     for fn in fns:
         for _ in range(max(n // 4, 3)):
             fn()
@@ -79,12 +64,9 @@ def make_updater(
     cfg = SETUPS[task]
     torch.manual_seed(0)
     agent = make_agent(
-        obs_dim=cfg["obs_dim"],
-        num_actions=len(cfg["slots"]),
-        action_param_slots=cfg["slots"],
-        hidden_sizes=cfg["hidden"],
-        qnet_kind=qnet_kind,
-    )
+        obs_dim=cfg["obs_dim"], num_actions=len(cfg["slots"]), action_param_slots=cfg["slots"],
+        hidden_sizes=cfg["hidden"], qnet_kind=qnet_kind,
+    )  # fmt: skip
     lr_a, lr_q = cfg["lr"]
     return PDQNUpdater(loss_class(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
 
@@ -187,47 +169,26 @@ class OriginalStyleUpdate:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short run (fewer repeats)")
-    parser.add_argument(
-        "--compile", action="store_true", help="also time compile_step=True (slow to compile)"
-    )
+    parser.add_argument("--compile", action="store_true", help="also time compile_step=True")
     args = parser.parse_args()
     torch.set_num_threads(1)
     torch.manual_seed(0)
     n, repeats = (30, 3) if args.quick else (200, 7)
 
     rows = []
-    fwd_rows = []
     for task, cfg in SETUPS.items():
-        slots, obs_dim, hidden, (lr_a, lr_q) = (
-            cfg["slots"],
-            cfg["obs_dim"],
-            cfg["hidden"],
-            cfg["lr"],
-        )
-        k = len(slots)
-        batch = make_batch(BATCH, obs_dim, k)
-        s = torch.cat([batch["observation"], batch["achieved_goal"], batch["desired_goal"]], 1)
-        s2 = torch.cat(
-            [
-                batch["next", "observation"],
-                batch["next", "achieved_goal"],
-                batch["next", "desired_goal"],
-            ],
-            1,
-        )
-        args_orig = (
-            s,
-            batch["action", "action_type"],
-            batch["action", "action_params"],
-            batch["next", "reward"].squeeze(1),
-            s2,
-            batch["next", "terminated"].squeeze(1).float(),
-        )
+        slots, obs_dim, hidden, lrs = cfg["slots"], cfg["obs_dim"], cfg["hidden"], cfg["lr"]
+        batch = make_batch(BATCH, obs_dim, len(slots))
+        obs_keys = ("observation", "achieved_goal", "desired_goal")
+        s = torch.cat([batch[k] for k in obs_keys], 1)
+        s2 = torch.cat([batch["next", k] for k in obs_keys], 1)
+        act, nxt = batch["action"], batch["next"]
+        args_orig = (s, act["action_type"], act["action_params"], nxt["reward"].squeeze(1), s2,
+                     nxt["terminated"].squeeze(1).float())  # fmt: skip
         for kind in ("multipass", "singlepass"):
             variants: dict[str, dict[str, object]] = {
-                "fast": {},
-                "autograd": {"hand_differentiated": False},
-            }
+                "fast": {}, "autograd": {"hand_differentiated": False},
+            }  # fmt: skip
             if args.compile:
                 variants |= {
                     "compiled": {"compile_step": True},
@@ -247,32 +208,11 @@ def main() -> None:
                     up.step(batch)
                     t_compile[name] = time.perf_counter() - t0
             paths = {name: up.update_path for name, up in updaters.items()}
-            base = OriginalStyleUpdate(
-                obs_dim, slots, hidden, (lr_a, lr_q), multipass=kind == "multipass"
-            )
+            base = OriginalStyleUpdate(obs_dim, slots, hidden, lrs, multipass=kind == "multipass")
             fns = [lambda u=u, bt=batch: u.step(bt) for u in updaters.values()]
             fns.append(lambda b=base, a=args_orig: b.step(*a))
             ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
             rows.append((task, kind, ts, t_compile, paths))
-
-        net = MultiPassQNet(obs_dim + 5, 2, slots, hidden)
-        f = torch.randn(BATCH, obs_dim + 5)
-        p = torch.rand(BATCH, 2) * 2 - 1
-        masks = [net.param_mask[j] for j in range(k)]
-
-        def separate(net=net, f=f, p=p, masks=masks) -> torch.Tensor:
-            return torch.stack(
-                [
-                    net.out(net.hidden_with(net.weights(), torch.cat([f, p * m], 1)))[:, j]
-                    for j, m in enumerate(masks)
-                ],
-                1,
-            )
-
-        with torch.no_grad():
-            t_mp = timeit(lambda net=net, f=f, p=p: net(f, p), n, repeats)
-            t_sep = timeit(separate, n, repeats)
-        fwd_rows.append((task, t_mp, t_sep))
 
     lines = [
         "Batch 128, one thread; ms per gradient step (Q + actor-parameter net + soft updates), "
@@ -319,15 +259,6 @@ def main() -> None:
                 f"| {ts['research-target'] * 1e3:.3f} "
                 f"| {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
             )
-    lines += [
-        "",
-        "One Q forward (no grad), batch 128: the batched multi-pass forward vs K separate passes.",
-        "",
-        "| task | multi-pass (ms) | K separate passes (ms) | ratio |",
-        "|---|---|---|---|",
-    ]
-    for task, t_mp, t_sep in fwd_rows:
-        lines.append(f"| {task} | {t_mp * 1e3:.3f} | {t_sep * 1e3:.3f} | {t_sep / t_mp:.2f}x |")
     body = "\n".join(lines)
     print(body)
     update_section("update_throughput", "P-DQN / MP-DQN update throughput", body)

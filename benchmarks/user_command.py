@@ -194,11 +194,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--scratch", type=Path, default=ROOT / "benchmarks" / "runs" / "user_command")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the sweep")
     p.add_argument("--section-tag", help="suffix of the section name (a second CPU, say)")
-    p.add_argument(
-        "--keep-policies",
-        action="store_true",
-        help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)",
-    )
+    p.add_argument("--keep-policies", action="store_true",
+                   help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)")  # fmt: skip
     args = p.parse_args(argv)
     try:
         check_section_tag(args.section_tag)

@@ -156,9 +156,9 @@ def run(args: EvaluateArgs) -> int:
     if args.output:
         dest = Path(args.output)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dest.with_name(f".{dest.name}.tmp")
-        tmp.write_text(json.dumps(result, indent=2) + "\n")
-        tmp.replace(dest)
+        from hermpdqn.app.run_dir import write_text_atomic
+
+        write_text_atomic(dest, json.dumps(result, indent=2) + "\n")
         print(f"results written to {dest}")
     if out["png"]:
         print(f"trajectories drawn to {out['png']}")

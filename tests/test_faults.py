@@ -1,7 +1,7 @@
-"""Fault injection through the real entry point (benchmarks/faults.py runs the whole campaign):
-a SIGKILL inside a checkpoint write and at a random time, and signals in the phases after
-training, each followed by re-running the command, which must end with the straight run's
-records."""
+"""Fault injection through the real entry point (the harness: tests/fault_injection.py; the
+whole campaign: benchmarks/faults.py): a SIGKILL inside a checkpoint write and at a random time,
+and signals in the phases after training, each followed by re-running the command, which must end
+with the straight run's records."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks import faults
+import tests.fault_injection as faults
 
 
 @pytest.fixture(scope="module")

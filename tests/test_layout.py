@@ -83,3 +83,11 @@ def test_no_import_cycle() -> None:
     graph = import_graph()
     assert "benchmarks._results" in graph["benchmarks.aggregate"] & graph["benchmarks.reproduce"]
     assert find_cycle(graph) is None, " -> ".join(find_cycle(graph) or [])
+
+
+def test_benchmarks_stay_a_small_set_of_scripts() -> None:
+    """benchmarks/ holds scripts that write RESULTS.md, not a second library: at most 2,000 lines
+    of Python in all, none over 500 (the machinery the test suite shares lives in tests/)."""
+    sizes = {p.name: len(p.read_text().splitlines()) for p in (ROOT / "benchmarks").glob("*.py")}
+    assert sum(sizes.values()) <= 2000, sizes
+    assert max(sizes.values()) <= 500, sizes

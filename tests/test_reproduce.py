@@ -106,16 +106,19 @@ def _write(results: Path, *recs: dict) -> None:
         (results / f"{r['name']}.json").write_text(json.dumps(r))
 
 
-def test_legacy_records_map_their_label_to_an_experiment() -> None:
-    legacy = {"name": "hermpdqn-nogsm-relay-seed0-ne8", "label": "hermpdqn-nogsm",
-              "algo": "hermpdqn", "env": "relay", "seed": 0, "budget_episodes": 30000,
-              "eval": {"success_rate": 0.1, "mean_reward": -90.0}}  # fmt: skip
-    r = agg.record_from_json(legacy)
-    assert (r.experiment, r.algo, r.draw, r.num_envs) == ("nogsm", "hermpdqn", "first", 8)
-    paper = agg.record_from_json({**legacy, "label": "hermpdqn", "name": "x-seed0"})
-    assert paper.experiment == "paper" and paper.num_envs is None
-    original = agg.record_from_json({**legacy, "label": "hermpdqn", "env": "relay_original"})
-    assert original.experiment == "original" and original.task == "relay"
+def test_every_committed_record_names_its_experiment_draw_and_width() -> None:
+    """The committed records carry their run's identity (those from before draw tags: ``first``),
+    and each names an experiment that exists, so any row reruns by name."""
+    meta = experiment_metadata()
+    paths = sorted((ROOT / "benchmarks" / "results").glob("*.json"))
+    assert len(paths) > 100
+    for path in paths:
+        rec = json.loads(path.read_text())
+        r = agg.record_from_json(rec)
+        assert r.experiment in meta and r.draw and r.algo in agg.PAPER_ALGOS, path.name
+        assert r.num_envs is None or r.num_envs >= 1, path.name
+    with pytest.raises(KeyError):  # a record without its identity is refused, not guessed
+        agg.record_from_json({k: v for k, v in rec.items() if k != "experiment"})
 
 
 def test_tables_compare_each_experiment_to_its_reference_paired_by_seed(tmp_path: Path) -> None:
@@ -278,3 +281,9 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     assert lines[-1].startswith("Collisions:") or collided == 0
     (everything,) = [ln for ln in lines if ln.startswith("| all |")]
     assert everything.startswith("| all | 20 |")
+    # The whole table: the per-run table stays one block (its rows follow its header), after the
+    # zone table.
+    full = relay_failures.table({run.name: res})
+    head = next(i for i, ln in enumerate(full) if ln.startswith("| run | success |"))
+    assert full[head + 2].startswith(f"| {run.name} | ")
+    assert head > full.index(next(ln for ln in full if ln.startswith("| all |")))

@@ -86,6 +86,17 @@ class RunDirLock:
             self._fd = None
 
 
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Write ``text`` to ``path`` through ``.<name>.tmp`` beside it and a rename, so that a reader
+    (or a kill) never sees half a file; a kill leaves at most the temporary file, which
+    :func:`remove_stale_temp_files` removes at the next start."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+    return path
+
+
 def remove_stale_temp_files(run_dir: str | os.PathLike[str]) -> list[Path]:
     """Delete ``.<name>.*tmp`` files of interrupted writes in the run directory and its
     ``checkpoints/`` (call with the lock held: no other process is writing them)."""
@@ -163,9 +174,7 @@ def truncate_metrics(run_dir: str | os.PathLike[str], episode: int) -> int:
         else:
             removed += 1
     if removed:
-        tmp = path.with_name(f".{path.name}.tmp")
-        tmp.write_text("".join(f"{line}\n" for line in kept))
-        os.replace(tmp, path)
+        write_text_atomic(path, "".join(f"{line}\n" for line in kept))
     return removed
 
 

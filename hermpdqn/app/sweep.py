@@ -29,12 +29,11 @@ last_summary: dict[str, Any] | None = None
 
 def write_job_status(run_dir: str | os.PathLike[str], status: dict[str, Any]) -> Path:
     """Write ``job.json`` (atomically) into ``run_dir``."""
+    from hermpdqn.app.run_dir import write_text_atomic
+
     path = Path(run_dir) / JOB_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(status, indent=2) + "\n")
-    os.replace(tmp, path)
-    return path
+    return write_text_atomic(path, json.dumps(status, indent=2) + "\n")
 
 
 def _overrides(job_dir: Path) -> list[str]:
@@ -133,15 +132,15 @@ def summary_markdown(summary: dict[str, Any]) -> str:
 
 def write_summary(sweep_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Summarise ``sweep_dir`` and write its ``summary.json`` and ``summary.md``."""
+    from hermpdqn.app.run_dir import write_text_atomic
+
     summary = summarize_sweep(sweep_dir)
     sweep_dir = Path(sweep_dir)
     for name, text in (
         ("summary.json", json.dumps(summary, indent=2) + "\n"),
         ("summary.md", summary_markdown(summary)),
     ):
-        tmp = sweep_dir / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, sweep_dir / name)
+        write_text_atomic(sweep_dir / name, text)
     return summary
 
 

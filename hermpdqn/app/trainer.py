@@ -59,6 +59,7 @@ from hermpdqn.app.run_dir import (
     check_resume_overrides,
     remove_stale_temp_files,
     truncate_metrics,
+    write_text_atomic,
 )
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 from hermpdqn.data.protocol import check_replay_buffer
@@ -698,9 +699,7 @@ def _rounded(x: float | None) -> float | None:
 
 
 def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
+    write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 __all__ = [
