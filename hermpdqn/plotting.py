@@ -435,7 +435,8 @@ def plot_seed_bands(
         ax = fig.add_subplot(1, len(panels), i + 1)
         for label, curves in lines.items():
             mean, std = mean_band(curves, grid)
-            (line,) = ax.plot(grid, mean, label=f"{label} ({len(curves)} seeds)")
+            seeds = f"{len(curves)} seed" + ("s" if len(curves) != 1 else "")
+            (line,) = ax.plot(grid, mean, label=f"{label} ({seeds})")
             lo, hi = np.clip(mean - std, 0, 1), np.clip(mean + std, 0, 1)
             ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
         ax.set(xlabel="training episode", ylabel=ylabel, ylim=(-0.02, 1.02))
