@@ -76,10 +76,8 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         job.setdefault("ended_at", job_file.stat().st_mtime)
         jobs[job["seed"]] = job
     span = max(j["ended_at"] for j in jobs.values()) - min(j["started_at"] for j in jobs.values())
-    if wall is None:
-        wall_text = f"{span:.0f} s from the first job's start to the last job's end"
-    else:
-        wall_text = f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)"
+    wall_text = (f"{span:.0f} s from the first job's start to the last job's end" if wall is None
+                 else f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)")  # fmt: skip
     runs = [j["run"] for j in jobs.values() if j["run"]]
     paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products" for r in runs})
     # The overrides the sweep was started with beyond the command (hydra.* included), so that
@@ -94,11 +92,8 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         if not o.startswith(("hydra.sweep.dir=", "hydra.mode="))
     ]
     added += [o for o in recorded.get("task", []) if o.split("=", 1)[0] not in _COMMAND_KEYS]
-    launcher = (
-        "one job at a time, one torch thread"
-        if "hydra.launcher.n_jobs=1" in added
-        else "the default launcher (one job per core, one torch thread each)"
-    )
+    launcher = "one job at a time, one torch thread" if "hydra.launcher.n_jobs=1" in added else (
+        "the default launcher (one job per core, one torch thread each)")  # fmt: skip
     extra = f" plus `{' '.join(added)}`" if added else ", nothing else"
     lines = [
         f"`{command}`{extra}: {len(jobs)} jobs on {cpu_model()}, "
@@ -109,6 +104,7 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         "|---|---|---|---|---|",
     ]
     ends: dict[str, list[float]] = {}
+    by_stage: list[dict[str, float]] = []  # eval.json's failures by stage, per seed
     for seed, j in sorted(jobs.items()):
         if j["status"] != "completed":
             lines.append(f"| {seed} | {j['status']}: {j.get('error')} | — | — | — |")
@@ -117,6 +113,7 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         for key in ("failure_rate", "collision_rate", "timeout_rate", "mean_pairs_delivered"):
             if key in ev:
                 ends.setdefault(key, []).append(ev[key])
+        by_stage += [ev["failures_by_stage"]] if "failures_by_stage" in ev else []
         online = ev["by_networks"].get("online", {}).get("success_rate")
         compile_s = j["run"].get("wall_compile_s")
         lines.append(
@@ -145,9 +142,11 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
             )
         parts.append(f"time-outs {mean('timeout_rate'):.3f}")
         if "mean_pairs_delivered" in ends:
-            parts.append(
-                f"supply-target pairs delivered per episode {mean('mean_pairs_delivered'):.2f}"
-            )
+            parts.append(f"pairs delivered per episode {mean('mean_pairs_delivered'):.2f}")
+        stages = sorted({k for d in by_stage for k in d}, key=int)
+        if stages:  # the share of episodes failed in each stage (0: before the first catch)
+            shares = {k: sum(d.get(k, 0.0) for d in by_stage) / len(by_stage) for k in stages}
+            parts.append("failed by stage " + ", ".join(f"{k}: {x:.3f}" for k, x in shares.items()))
         lines += ["", "How the episodes ended, mean over the seeds: " + ", ".join(parts) + "."]
     return "\n".join(lines) + "\n"
 

@@ -58,3 +58,35 @@ def test_seed_selection_pools_and_judges_the_goals(tmp_path: Path) -> None:
     body = section_body("relay", {}, {17501: 0.95}, None, draw="confirmation_2")
     assert "`confirmation_2` of benchmarks/seeds.json" in body
     assert "| confirmation | 1 (missing 196571, 526836, 530277, 608094, 637262, 765911) |" in body
+
+
+def test_user_command_section_averages_how_episodes_ended_over_the_seeds(tmp_path: Path) -> None:
+    """The section's rows are the sweep's own records, and its last line averages eval.json's
+    failure accounting, the failures by stage included, over the seeds (a stage a seed never
+    failed in counts 0 for it)."""
+    from benchmarks.user_command import section_body as user_section
+
+    sweep = tmp_path / "sweep"
+    evals = {
+        0: {"failure_rate": 0.10, "collision_rate": 0.0, "timeout_rate": 0.02,
+            "mean_pairs_delivered": 1.8, "failures_by_stage": {"0": 0.06, "2": 0.04}},
+        1: {"failure_rate": 0.20, "collision_rate": 0.0, "timeout_rate": 0.04,
+            "mean_pairs_delivered": 1.6, "failures_by_stage": {"0": 0.10, "1": 0.14}},
+    }  # fmt: skip
+    for seed, ev in evals.items():
+        run = sweep / f"hermpdqn-relay_multi-seed{seed}"
+        (run / ".hydra").mkdir(parents=True)
+        (run / ".hydra" / "config.yaml").write_text("{}\n")
+        job = {"status": "completed", "seed": seed, "algo": "hermpdqn", "task": "relay_multi",
+               "experiment": "default", "success_rate": 0.88 - 0.1 * seed, "mean_reward": -70.0,
+               "wall_s": 100.0 + seed, "started_at": 0.0, "ended_at": 100.0 + seed}  # fmt: skip
+        (run / "job.json").write_text(json.dumps(job))
+        (run / "run.json").write_text(json.dumps({"update_path": "fused-compiled",
+                                                  "matmul_precision": "float32"}))  # fmt: skip
+        (run / "eval.json").write_text(json.dumps({**ev, "by_networks": {}}))
+    body = user_section(sweep, "python -m hermpdqn.train env=relay_multi seed=0..1 -m", None, "")
+    assert "| 0 | 0.880 | — | 100 | — |" in body and "| 1 | 0.780 | — | 101 | — |" in body
+    assert "**0.830 ± 0.071**" in body  # mean and sample std of 0.88, 0.78
+    assert "terminal failures 0.150, time-outs 0.030, pairs delivered per episode 1.70" in body
+    assert "failed by stage 0: 0.080, 1: 0.070, 2: 0.020." in body
+    assert "101 s from the first job's start to the last job's end" in body
