@@ -42,7 +42,7 @@ OUTCOMES = ("success", "left the arena", "time-out", "entered a no-fly zone")
 
 @torch.no_grad()
 def classify_run(run_dir: Path) -> dict[str, Any]:
-    """Replay ``run_dir``'s final evaluation; per episode: outcome, carrying at the end, the first
+    """Replay ``run_dir``'s final evaluation; per episode: outcome, stage at the end, the first
     goal's distance from the centre, the greedy value at the first step and the return."""
     state = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     cfg = validate(OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"]))
@@ -87,11 +87,11 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
             parts["end_to_goal"].append((end - goal).norm(dim=-1))
             parts["end_from_start"].append((end - start).norm(dim=-1))
         parts["outcome"].append(outcome)
-        parts["carrying"].append(
-            r["next", *keys.STATE_CARRYING].squeeze(-1)[rows, last]
-            if relay
-            else torch.zeros_like(won)
-        )
+        # the goal-switching stage at the end (0: before the first catch; the relay task's
+        # stage is whether the UAV carries the supply)
+        stage = ("state", "stage") if cfg.env.name == "relay_multi" else keys.STATE_CARRYING
+        at_end = r["next", *stage].squeeze(-1)[rows, last] if relay else torch.zeros_like(won)
+        parts["stage"].append(at_end.long())
         parts["goal_edge"].append(r[goal_key][:, 0].abs().amax(-1))
         gap = (r[keys.STATE_POSITION] - r[goal_key]).norm(dim=-1)  # [N, T] UAV to first goal
         parts["start_distance"].append(gap[:, 0])
@@ -124,7 +124,7 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     return out
 
 
-PER_EPISODE = ("outcome", "carrying", "goal_edge", "start_distance", "closest", "value", "return")
+PER_EPISODE = ("outcome", "stage", "goal_edge", "start_distance", "closest", "value", "return")
 ZONE_EPISODE = ("blocked", "end_to_goal", "end_from_start")
 """With no-fly zones: a zone across the straight line from the start to the first goal, and
 where the episode ended, measured from the first goal and from the start."""
@@ -150,24 +150,24 @@ def training_summary(run_dir: Path) -> dict[str, Any]:
 
 
 def table(results: dict[str, dict[str, Any]]) -> list[str]:
-    """One row per (outcome, carrying) class over all runs' episodes, plus per-run rows."""
+    """One row per (outcome, stage at the end) class over all runs' episodes, plus per-run rows."""
     cat = {k: torch.cat([r[k] for r in results.values()]) for k in PER_EPISODE}
-    outcome, carrying, edge = cat["outcome"], cat["carrying"], cat["goal_edge"]
+    outcome, stage, edge = cat["outcome"], cat["stage"], cat["goal_edge"]
     relay = any(r["task"] in ("relay", "relay_multi") for r in results.values())
     goal = "supply" if relay else "target"
     n = outcome.numel()
     lines = [
-        f"| how the episode ended | carrying the supply then | episodes | share | {goal}'s "
+        f"| how the episode ended | stage then (0: before the first catch) | episodes | share | {goal}'s "
         f"distance from the centre (max-norm), mean | share with the {goal} beyond 0.8 | UAV's "
         f"distance to the {goal} at the start, mean | closest approach, median | greedy value "
         "at the first step, mean | discounted return, mean |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
 
-    def row(name: str, carry: str, sel: torch.Tensor) -> str:
+    def row(name: str, at: str, sel: torch.Tensor) -> str:
         m = int(sel.sum())
         return (
-            f"| {name} | {carry} | {m} | {m / n:.1%} | {float(edge[sel].mean()):.3f} "
+            f"| {name} | {at} | {m} | {m / n:.1%} | {float(edge[sel].mean()):.3f} "
             f"| {float((edge[sel] > 0.8).double().mean()):.1%} "
             f"| {float(cat['start_distance'][sel].mean()):.3f} "
             f"| {float(cat['closest'][sel].median()):.3f} "
@@ -175,10 +175,10 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         )
 
     for k, name in enumerate(OUTCOMES):
-        for carry in (False, True):
-            sel = (outcome == k) & (carrying == carry)
+        for at in sorted(set(stage.tolist())):
+            sel = (outcome == k) & (stage == at)
             if int(sel.sum()):
-                lines.append(row(name, ("yes" if carry else "no") if relay else "—", sel))
+                lines.append(row(name, str(at) if relay else "—", sel))
     lines.append(row("all episodes", "", torch.ones_like(outcome, dtype=torch.bool)))
     lines += ["", f"| {goal}'s distance from the centre (max-norm) | episodes | success rate |"]
     lines.append("|---|---|---|")
@@ -191,13 +191,13 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
         lines += ["", *zone_table(zoned)]
     lines += [
         "",
-        "| run | success | left the arena before the catch | left after | time-out | start "
+        "| run | success | left the arena before the first catch | left after | time-out | start "
         "distance: successes / time-outs | value − return, mean | grad norm Q / actor (last "
         "tenth) | TD error (last tenth) | best periodic eval (episode) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
-        o, c, t = r["outcome"], r["carrying"], r["training"]
+        o, c, t = r["outcome"], r["stage"] > 0, r["training"]
         bias = float((r["value"] - r["return"]).mean())
         best = max(t["evals"], key=lambda e: e[1]) if t["evals"] else (None, float("nan"))
         lines.append(

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from tests.cli import cli_env
 
@@ -287,3 +288,26 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     head = next(i for i, ln in enumerate(full) if ln.startswith("| run | success |"))
     assert full[head + 2].startswith(f"| {run.name} | ")
     assert head > full.index(next(ln for ln in full if ln.startswith("| all |")))
+
+
+def test_multi_stage_failures_are_broken_down_by_stage(tmp_path: Path) -> None:
+    """On the multi-stage relay task each episode's stage at its end is one of the 2K stages,
+    and the class table has a row per stage reached (not a carrying flag)."""
+    from benchmarks import relay_failures
+    from tests.cli import train_in_process
+
+    run = tmp_path / "run"
+    train_in_process(
+        run, "env=relay_multi", "experiment=paper", "logger=none", "progress=false",
+        "episodes=2", "num_envs=2", "eval_episodes=10", "eval.interval_episodes=0",
+        "optim.updates_per_episode=1", "optim.learning_starts=32", "optim.batch_size=32",
+        "replay.capacity=2000",
+    )  # fmt: skip
+    res = relay_failures.classify_run(run)
+    stages = set(res["stage"].tolist())
+    assert stages <= set(range(4)) and res["stage"].dtype == torch.long
+    lines = relay_failures.table({run.name: res})
+    assert "stage then (0: before the first catch)" in lines[0]
+    first = lines[: lines.index("")]  # the class table, up to its blank line
+    rows = [ln.split(" | ") for ln in first[2:] if not ln.startswith("| all episodes")]
+    assert {int(cells[1]) for cells in rows} == stages
