@@ -211,6 +211,17 @@ def test_experiment_original_is_the_original_preset_under_the_paper_protocol(env
     assert via_experiment.optim == via_preset.optim and via_experiment.num_envs == 8
 
 
+def test_experiment_pairs3_is_the_defaults_with_three_pairs() -> None:
+    """``experiment=pairs3`` is the default experiment on relay_multi with env.pairs=3: the same
+    run as ``env.pairs=3`` on the defaults, under its own name."""
+    named = _compose("env=relay_multi", "experiment=pairs3")
+    by_hand = _compose("env=relay_multi", "env.pairs=3")
+    assert named.env.pairs == 3 and named.env.max_steps == 300
+    assert named.experiment.name == "pairs3" and by_hand.experiment.name == "default"
+    for key in ("env", "agent", "optim", "replay", "loss", "num_envs", "episodes", "eval"):
+        assert getattr(named, key) == getattr(by_hand, key), key
+
+
 def test_an_unknown_experiment_is_refused() -> None:
     with pytest.raises(MissingConfigException, match="experiment"):
         _compose("experiment=papr")
