@@ -335,13 +335,14 @@ def wall_clock(records: Sequence[Record]) -> str:
 
 # ----------------------------------------------------------------------------------- figures
 def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list[Path]:
-    """The paper's Figs. 5 (direct) and 6 (relay), both panels, for the paper's protocol: one
+    """The paper's Figs. 5 (direct) and 6 (relay), both panels, for the paper's protocol, and the
+    same figures of the defaults on the tasks beyond the paper (docs/beyond_the_paper.md): one
     figure per env preset, UAVs and draw, one line per algorithm (hermpdqn.plotting)."""
     from hermpdqn.plotting import plot_seed_bands
 
     figs: dict[tuple, dict[str, list[Record]]] = {}
     for (exp, algo, env, budget, num_envs, draw), runs in groups.items():
-        if exp in ("paper", "original"):
+        if exp in ("paper", "original") or (exp == "default" and env not in ("direct", "relay")):
             figs.setdefault((env, budget, num_envs, draw), {})[algo] = runs
     out = []
     for (env, budget, num_envs, draw), by_algo in sorted(figs.items(), key=str):
@@ -370,7 +371,8 @@ def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list
         if not any(lines for _, lines in panels):
             continue
         figures_dir.mkdir(parents=True, exist_ok=True)
-        title = f"{env}: training success (paper Fig. {number}), mean ± std over seeds"
+        like = "as " if env.endswith(("_obstacles", "_multi")) else ""  # a task beyond the paper
+        title = f"{env}: training success ({like}paper Fig. {number}), mean ± std over seeds"
         out.append(plot_seed_bands(path, panels, episodes=budget, title=title))
     return out
 
