@@ -277,6 +277,14 @@ def test_real_tiny_plan_end_to_end(tmp_path: Path, monkeypatch) -> None:
     )
 
 
+TINY_RUN = (
+    "experiment=paper", "logger=none", "progress=false", "num_envs=2", "eval.interval_episodes=0",
+    "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
+    "replay.capacity=2000",
+)  # fmt: skip
+"""A training run of a few episodes, for the failure analyses to replay."""
+
+
 def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     """On a task with zones every episode is classified once (collisions apart from arena
     exits, as eval.json counts them), with whether a zone lay across its straight path."""
@@ -284,12 +292,7 @@ def test_failures_with_no_fly_zones_are_broken_down(tmp_path: Path) -> None:
     from tests.cli import train_in_process
 
     run = tmp_path / "run"
-    train_in_process(
-        run, "env=direct_obstacles", "experiment=paper", "logger=none", "progress=false",
-        "episodes=3", "num_envs=2", "eval_episodes=20", "eval.interval_episodes=0",
-        "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
-        "replay.capacity=1000",
-    )  # fmt: skip
+    train_in_process(run, "env=direct_obstacles", *TINY_RUN, "episodes=3", "eval_episodes=20")
     ev = json.loads((run / "eval.json").read_text())
     res = relay_failures.classify_run(run)
     assert res["zones"] and res["outcome"].shape == res["blocked"].shape == (20,)
@@ -316,12 +319,7 @@ def test_multi_stage_failures_are_broken_down_by_stage(tmp_path: Path) -> None:
     from tests.cli import train_in_process
 
     run = tmp_path / "run"
-    train_in_process(
-        run, "env=relay_multi", "experiment=paper", "logger=none", "progress=false",
-        "episodes=2", "num_envs=2", "eval_episodes=10", "eval.interval_episodes=0",
-        "optim.updates_per_episode=1", "optim.learning_starts=32", "optim.batch_size=32",
-        "replay.capacity=2000",
-    )  # fmt: skip
+    train_in_process(run, "env=relay_multi", *TINY_RUN, "episodes=2", "eval_episodes=10")
     res = relay_failures.classify_run(run)
     stages = set(res["stage"].tolist())
     assert stages <= set(range(4)) and res["stage"].dtype == torch.long
