@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))  # `python benchmarks/aggregate.py` finds the benc
 
 from benchmarks import _results  # noqa: E402
 from benchmarks._results import DEFAULT_RUNS, PAPER_SEEDS, experiment_metadata  # noqa: E402
+from hermpdqn.app.run_dir import write_text_atomic  # noqa: E402
 from hermpdqn.stats import bootstrap_difference_ci, paired_difference_ci, score_summary  # noqa: E402
 
 SECTION = "reproduction"
@@ -428,7 +429,7 @@ def aggregate(runs_dir: Path, out_dir: Path, *, pool_draws: bool = False) -> dic
     results_dir.mkdir(parents=True, exist_ok=True)
     for r in fresh:
         text = json.dumps(r.to_json(), indent=1) + "\n"
-        _results.write_text_atomic(results_dir / f"{r.name}.json", text)
+        write_text_atomic(results_dir / f"{r.name}.json", text)
     meta = experiment_metadata()
     groups = group_runs(records, pool_draws)
     figures = plot_curves(groups, out_dir / "figures")

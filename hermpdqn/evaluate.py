@@ -12,7 +12,6 @@ chooses the acting weights of a training checkpoint (default: the run's ``eval.n
 
 from __future__ import annotations
 
-import json
 import logging
 import sys
 from dataclasses import dataclass
@@ -156,9 +155,9 @@ def run(args: EvaluateArgs) -> int:
     if args.output:
         dest = Path(args.output)
         dest.parent.mkdir(parents=True, exist_ok=True)
-        from hermpdqn.app.run_dir import write_text_atomic
+        from hermpdqn.app.run_dir import write_json_atomic
 
-        write_text_atomic(dest, json.dumps(result, indent=2) + "\n")
+        write_json_atomic(dest, result)
         print(f"results written to {dest}")
     if out["png"]:
         print(f"trajectories drawn to {out['png']}")

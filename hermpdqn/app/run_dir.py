@@ -97,6 +97,11 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     return path
 
 
+def write_json_atomic(path: str | os.PathLike[str], obj: Any) -> Path:
+    """:func:`write_text_atomic` of ``obj`` as indented JSON (the run folder's records)."""
+    return write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
+
+
 def remove_stale_temp_files(run_dir: str | os.PathLike[str]) -> list[Path]:
     """Delete ``.<name>.*tmp`` files of interrupted writes in the run directory and its
     ``checkpoints/`` (call with the lock held: no other process is writing them)."""

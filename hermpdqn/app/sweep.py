@@ -17,6 +17,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from hermpdqn.app.run_dir import write_json_atomic, write_text_atomic
 from hermpdqn.stats import mean_std, score_summary
 
 JOB_FILE = "job.json"
@@ -29,11 +30,9 @@ last_summary: dict[str, Any] | None = None
 
 def write_job_status(run_dir: str | os.PathLike[str], status: dict[str, Any]) -> Path:
     """Write ``job.json`` (atomically) into ``run_dir``."""
-    from hermpdqn.app.run_dir import write_text_atomic
-
     path = Path(run_dir) / JOB_FILE
     path.parent.mkdir(parents=True, exist_ok=True)
-    return write_text_atomic(path, json.dumps(status, indent=2) + "\n")
+    return write_json_atomic(path, status)
 
 
 def _overrides(job_dir: Path) -> list[str]:
@@ -132,15 +131,10 @@ def summary_markdown(summary: dict[str, Any]) -> str:
 
 def write_summary(sweep_dir: str | os.PathLike[str]) -> dict[str, Any]:
     """Summarise ``sweep_dir`` and write its ``summary.json`` and ``summary.md``."""
-    from hermpdqn.app.run_dir import write_text_atomic
-
     summary = summarize_sweep(sweep_dir)
     sweep_dir = Path(sweep_dir)
-    for name, text in (
-        ("summary.json", json.dumps(summary, indent=2) + "\n"),
-        ("summary.md", summary_markdown(summary)),
-    ):
-        write_text_atomic(sweep_dir / name, text)
+    write_json_atomic(sweep_dir / "summary.json", summary)
+    write_text_atomic(sweep_dir / "summary.md", summary_markdown(summary))
     return summary
 
 

@@ -59,7 +59,7 @@ from hermpdqn.app.run_dir import (
     check_resume_overrides,
     remove_stale_temp_files,
     truncate_metrics,
-    write_text_atomic,
+    write_json_atomic,
 )
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 from hermpdqn.data.protocol import check_replay_buffer
@@ -609,9 +609,9 @@ def _run_training(
                     "final/networks": final["networks"],
                 }
             )
-            _write_json_atomic(run_dir / "eval.json", final)
+            write_json_atomic(run_dir / "eval.json", final)
             result.final_eval = final
-        _write_json_atomic(
+        write_json_atomic(
             run_dir / "run.json",
             {
                 "algo": schema.algo,
@@ -696,10 +696,6 @@ def _draw_run_plots(run_dir: Path, episodes: list[Any], cfg: TrainConfig) -> lis
 
 def _rounded(x: float | None) -> float | None:
     return None if x is None else round(x, 3)
-
-
-def _write_json_atomic(path: Path, obj: dict[str, Any]) -> None:
-    write_text_atomic(path, json.dumps(obj, indent=2) + "\n")
 
 
 __all__ = [
