@@ -46,7 +46,8 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
     goal's distance from the centre, the greedy value at the first step and the return."""
     state = load_checkpoint(run_dir / "checkpoints" / "last.pt")
     cfg = validate(OmegaConf.merge(OmegaConf.structured(TrainConfig), state["config"]))
-    agent = Agent.from_config(cfg, factory.make_env(cfg, num_envs=1, training=True))
+    env = factory.make_env(cfg, num_envs=1, training=True)
+    agent = Agent.from_config(cfg, env)
     agent.load_state_dict(state["agent"])
     networks = cfg.eval.networks
     policy = agent.greedy_policy(networks)
@@ -87,10 +88,8 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
             parts["end_to_goal"].append((end - goal).norm(dim=-1))
             parts["end_from_start"].append((end - start).norm(dim=-1))
         parts["outcome"].append(outcome)
-        # the goal-switching stage at the end (0: before the first catch; the relay task's
-        # stage is whether the UAV carries the supply)
-        stage = ("state", "stage") if cfg.env.name == "relay_multi" else keys.STATE_CARRYING
-        at_end = r["next", *stage].squeeze(-1)[rows, last] if relay else torch.zeros_like(won)
+        # the goal-switching stage at the end, at the env's stage_key (0: before the first catch)
+        at_end = r["next", *env.stage_key].squeeze(-1)[rows, last] if relay else 0 * won
         parts["stage"].append(at_end.long())
         parts["goal_edge"].append(r[goal_key][:, 0].abs().amax(-1))
         gap = (r[keys.STATE_POSITION] - r[goal_key]).norm(dim=-1)  # [N, T] UAV to first goal
