@@ -393,26 +393,49 @@ class _HalvedActorLoss(PDQNLoss):
         return out
 
 
-def _autograd_pair(clip: float | None = 1.0) -> tuple[PDQNUpdater, PDQNUpdater]:
-    """A research-loss updater with the compiled autograd update, and the same one eager."""
+def _autograd_pair(
+    clip: float | None = 1.0, *, steps_per_call: int = 1, generic: bool = False
+) -> tuple[PDQNUpdater, PDQNUpdater]:
+    """A research-loss updater with the compiled autograd update, and the same one eager.
+    ``generic``: the losses run their networks as TensorDictModules (as for networks without
+    ``forward_with``), not through ``PDQNLoss._weights``."""
     out = []
     for compiled in (True, False):
         torch.manual_seed(1)
         agent = make_agent(obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8))
         torch.nn.init.normal_(agent.qnet.module.out.weight, std=1.0)
         torch.nn.init.normal_(agent.actor.module.out.weight, std=1.0)
+        loss = _HalvedActorLoss(agent.actor, agent.qnet)
+        if generic:
+            loss._actor_fn = loss._q_fn = loss._q_taken_fn = None
         out.append(
             PDQNUpdater(
-                _HalvedActorLoss(agent.actor, agent.qnet),
+                loss,
                 actor_lr=1e-2,
                 qvalue_lr=1e-2,
                 tau=0.1,
                 actor_max_grad_norm=clip,
                 qvalue_max_grad_norm=clip,
                 compile_step=compiled,
+                steps_per_call=steps_per_call,
             )
         )
     return out[0], out[1]
+
+
+def _assert_same_training(compiled: PDQNUpdater, eager: PDQNUpdater) -> None:
+    """Weights, targets and Adam state (what a checkpoint saves) equal to float rounding."""
+    for key, value in eager.loss.state_dict().items():
+        torch.testing.assert_close(compiled.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    for a, b in (
+        (compiled.qvalue_optim, eager.qvalue_optim),
+        (compiled.actor_optim, eager.actor_optim),
+    ):
+        for pa, pb in zip(a.param_groups[0]["params"], b.param_groups[0]["params"], strict=True):
+            for name in ("exp_avg", "exp_avg_sq", "step"):
+                torch.testing.assert_close(
+                    a.state[pa][name], b.state[pb][name], rtol=1e-4, atol=1e-6
+                )
 
 
 @pytest.mark.parametrize(
@@ -441,18 +464,48 @@ def test_compiled_autograd_update_equals_the_eager_one(clip) -> None:
             torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
     assert compiled.compile_seconds is not None and eager.compile_seconds is None
-    for key, value in eager.loss.state_dict().items():
-        torch.testing.assert_close(compiled.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
+    # a loss over the built-in networks: the whole update is one graph per call
+    assert compiled._compiled_autograd.graphs == 1
     # The optimisers keep the state a checkpoint saves: eager Adam continues from it.
-    for a, b in (
-        (compiled.qvalue_optim, eager.qvalue_optim),
-        (compiled.actor_optim, eager.actor_optim),
-    ):
-        for pa, pb in zip(a.param_groups[0]["params"], b.param_groups[0]["params"], strict=True):
-            for name in ("exp_avg", "exp_avg_sq", "step"):
-                torch.testing.assert_close(
-                    a.state[pa][name], b.state[pb][name], rtol=1e-4, atol=1e-6
-                )
+    _assert_same_training(compiled, eager)
+
+
+def test_compiled_autograd_runs_steps_per_call_in_one_graph() -> None:
+    """``steps_per_call=3``: seven steps through ``step_many`` (two calls of the three-step
+    graph, one of the one-step graph) are the eager loop's updates; later calls reuse both
+    graphs."""
+    compiled, eager = _autograd_pair(steps_per_call=3)
+    batches = [_batch(32, 5, 3, seed=i) for i in range(7)]
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    mc = compiled.step_many(batches)
+    for b in batches:
+        me = eager.step(b)
+    assert compiled._compiled_autograd.graphs == 1
+    assert compiled._compiled_autograd._graphs_run == {1, 3}
+    for key in sorted(me.keys()):
+        torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
+    _assert_same_training(compiled, eager)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
+    compiled.step_many(batches[:4])
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
+
+
+def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(caplog) -> None:
+    """Networks run as TensorDictModules (a network of one's own) bypass ``PDQNLoss._weights``:
+    the first batch's check sees their parameters receive gradients, so the update takes the
+    two-graph form, still the eager update to float rounding."""
+    compiled, eager = _autograd_pair(generic=True)
+    with caplog.at_level("INFO"):
+        for i in range(3):
+            b = _batch(32, 5, 3, seed=i)
+            mc, me = compiled.step(b), eager.step(b)
+    assert compiled._compiled_autograd.graphs == 2
+    assert "two graphs per step" in caplog.text
+    assert compiled.update_path == "autograd-compiled"
+    for key in sorted(me.keys()):
+        torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
+    _assert_same_training(compiled, eager)
 
 
 def test_compiled_autograd_update_falls_back_to_eager(monkeypatch, caplog) -> None:
@@ -467,6 +520,8 @@ def test_compiled_autograd_update_falls_back_to_eager(monkeypatch, caplog) -> No
     b = _batch(32, 5, 3)
     with caplog.at_level("WARNING"):
         mc, me = compiled.step(b), eager.step(b)
+    # one graph failed, then two graphs: the eager step, with one warning each
+    assert "torch.compile of the autograd update as one graph failed" in caplog.text
     assert "torch.compile of the autograd update failed" in caplog.text
     assert compiled.update_path == "autograd-eager" and compiled.compile_seconds is None
     for key in sorted(me.keys()):

@@ -378,10 +378,10 @@ class PDQNUpdater:
         matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
             matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
             hand-differentiated path only, a ValueError otherwise).
-        steps_per_call: with ``compile_step`` on the fused path, :meth:`step_many` runs this many
-            consecutive gradient steps per call of one compiled graph (default 1: one step per
-            call). The autograd path runs the same steps one per call (its backward runs
-            between its two graphs, so steps cannot share one).
+        steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
+            gradient steps per call of one compiled graph (default 1: one step per call): on the
+            fused path, and on the autograd path where its update is one graph (a loss over the
+            built-in networks, :mod:`hermpdqn.objectives._compiled`). The same updates either way.
     """
 
     def __init__(
@@ -443,7 +443,7 @@ class PDQNUpdater:
         #: the compiled autograd update of a loss or network the fused step cannot run
         self._compiled_autograd: CompiledAutogradStep | None = None
         if compile_step and self._fused is None:
-            self._compiled_autograd = CompiledAutogradStep(self)
+            self._compiled_autograd = CompiledAutogradStep(self, steps_per_call=steps_per_call)
         #: Polyak average of the online weights for evaluation only (None: not kept).
         self.average: PolyakAverage | None = None
         if average_tau is not None:
@@ -508,16 +508,19 @@ class PDQNUpdater:
     def step_many(self, batches: Sequence[TensorDictBase]) -> TensorDict | None:
         """:meth:`step` on each of ``batches`` in order; the last step's metrics (None if none).
 
-        The same updates as the loop. With a compiled fused step and ``steps_per_call`` n > 1,
-        runs of n steps go through one compiled graph each (less per-call overhead); with the
-        evaluation average kept (``average_tau``), which is updated after every step, in a
-        subclass that overrides ``step`` or ``_step``, or on any other path, it is the loop.
+        The same updates as the loop. With a compiled fused step, or a compiled autograd update
+        in one graph, and ``steps_per_call`` n > 1, runs of n steps go through one compiled
+        graph each (less per-call overhead); with the evaluation average kept (``average_tau``),
+        which is updated after every step, in a subclass that overrides ``step`` or ``_step``, or on any other path, it is the loop.
         """
         customised = type(self).step is not PDQNUpdater.step or (
             type(self)._step is not PDQNUpdater._step
         )
-        if self._fused is not None and self.average is None and not customised:
-            return self._fused.step_many(batches)
+        if self.average is None and not customised:
+            if self._fused is not None:
+                return self._fused.step_many(batches)
+            if self._compiled_autograd is not None:
+                return self._compiled_autograd.step_many(batches)
         metrics = None
         for batch in batches:
             metrics = self.step(batch)
