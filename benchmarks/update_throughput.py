@@ -6,12 +6,10 @@ and autograd (``hand_differentiated=False``); a plain-PyTorch update written as 
 writes it (K-fold repeated Q input, Q step, actor step through the updated Q with inverted
 gradients, per-parameter soft-update loop). ``--compile`` adds the compiled fused step, the
 compiled autograd step of the built-in loss, a research loss overriding ``losses`` (compiled and
-eager) and one overriding ``td_target`` (``examples/double_q_loss.py``, fused). The variants'
-timings are interleaved, so load from other processes hits them alike.
+eager, and four steps per call) and one overriding ``td_target`` (``examples/double_q_loss.py``,
+fused). The variants' timings are interleaved, so load from other processes hits them alike.
 
-Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md
-section. (Its earlier form also timed one multi-pass forward against K separate passes: that
-table stays in the section's history, commit ``7034561``.)
+Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md section.
 """
 
 from __future__ import annotations
@@ -82,11 +80,8 @@ class HalvedActorLoss(PDQNLoss):
 
 def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
     def obs() -> dict[str, torch.Tensor]:
-        return {
-            "observation": torch.randn(n, obs_dim),
-            "achieved_goal": torch.rand(n, 2) * 2 - 1,
-            "desired_goal": torch.rand(n, 2) * 2 - 1,
-        }
+        g = {f"{k}_goal": torch.rand(n, 2) * 2 - 1 for k in ("achieved", "desired")}
+        return {"observation": torch.randn(n, obs_dim), **g}
 
     nxt = obs()
     nxt["reward"] = -torch.ones(n, 1)
@@ -95,17 +90,12 @@ def make_batch(n: int, obs_dim: int, k: int) -> TensorDict:
     return TensorDict({**obs(), "action": action, "next": nxt}, [n])
 
 
-class _OrigMLP(nn.Module):
-    def __init__(self, n_in: int, n_out: int, hidden: tuple[int, ...]) -> None:
-        super().__init__()
-        sizes = (n_in, *hidden)
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in itertools.pairwise(sizes))
-        self.out = nn.Linear(sizes[-1], n_out)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for layer in self.layers:
-            x = F.leaky_relu(layer(x), 0.01)
-        return self.out(x)
+def _orig_mlp(n_in: int, n_out: int, hidden: tuple[int, ...]) -> nn.Module:
+    sizes = (n_in, *hidden)
+    layers = [
+        m for a, b in itertools.pairwise(sizes) for m in (nn.Linear(a, b), nn.LeakyReLU(0.01))
+    ]
+    return nn.Sequential(*layers, nn.Linear(sizes[-1], n_out))
 
 
 class OriginalStyleUpdate:
@@ -116,8 +106,8 @@ class OriginalStyleUpdate:
     ):
         self.k = len(slots)
         self.in_dim = obs_dim + 4  # observation + goal as in the original (no extra features)
-        self.actor = _OrigMLP(self.in_dim, 2, hidden)
-        self.q = _OrigMLP(self.in_dim + 2, self.k, hidden)
+        self.actor = _orig_mlp(self.in_dim, 2, hidden)
+        self.q = _orig_mlp(self.in_dim + 2, self.k, hidden)
         self.actor_t, self.q_t = copy.deepcopy(self.actor), copy.deepcopy(self.q)
         self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=lrs[0])
         self.opt_q = torch.optim.Adam(self.q.parameters(), lr=lrs[1])
@@ -199,19 +189,24 @@ def main() -> None:
                     "research-eager": {"loss_class": HalvedActorLoss},
                     # one with its own target only (examples/double_q_loss.py): the fused step
                     "research-target": {"compile_step": True, "loss_class": DoubleQLoss},
-                }
+                    "compiled-spc4": {"compile_step": True, "steps_per_call": 4},
+                    "research-spc4": {"compile_step": True, "loss_class": HalvedActorLoss, "steps_per_call": 4},
+                }  # fmt: skip
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
             t_compile = {}
-            for name, up in updaters.items():
+            # per call: one step, or four through step_many (timed per step below)
+            fns = [(lambda u=u, b=batch: u.step_many([b] * 4)) if "spc4" in name else
+                   (lambda u=u, b=batch: u.step(b)) for name, u in updaters.items()]  # fmt: skip
+            for name, fn in zip(updaters, fns, strict=False):
                 if "compile_step" in variants[name]:
                     t0 = time.perf_counter()
-                    up.step(batch)
+                    fn()
                     t_compile[name] = time.perf_counter() - t0
             paths = {name: up.update_path for name, up in updaters.items()}
             base = OriginalStyleUpdate(obs_dim, slots, hidden, lrs, multipass=kind == "multipass")
-            fns = [lambda u=u, bt=batch: u.step(bt) for u in updaters.values()]
             fns.append(lambda b=base, a=args_orig: b.step(*a))
             ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
+            ts = {k: t / 4 if "spc4" in k else t for k, t in ts.items()}
             rows.append((task, kind, ts, t_compile, paths))
 
     lines = [
@@ -240,16 +235,18 @@ def main() -> None:
             "overriding `losses` (halved actor loss), which only autograd can run, compiled and "
             "eager; *research, target*: a subclass overriding `td_target` (double-Q), which the "
             "fused step runs. Goal: research compiled / built-in compiled <= 1.5x. The first "
-            "step's time includes the compilation.",
+            "step's time includes the compilation. *4 per call*: `steps_per_call=4` (the app's "
+            "default), four steps per `step_many` call, ms per step.",
             "",
             "| task | Q-net | fused compiled | autograd compiled | autograd compiled / fused "
             "| research compiled | research eager | research compiled / built-in compiled "
-            "| research, target, compiled | first step (s): fused, autograd |",
-            "|---|---|---|---|---|---|---|---|---|---|",
+            "| research, target, compiled | 4 per call: fused, research, research / fused "
+            "| first step (s): fused, autograd |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for task, kind, ts, tc, paths in rows:
             assert paths["research"] == paths["autograd-compiled"] == "autograd-compiled", paths
-            assert paths["research-target"] == "fused-compiled", paths
+            assert paths["research-target"] == paths["compiled-spc4"] == "fused-compiled", paths
             lines.append(
                 f"| {task} | {kind} | {ts['compiled'] * 1e3:.3f} "
                 f"| {ts['autograd-compiled'] * 1e3:.3f} "
@@ -257,6 +254,8 @@ def main() -> None:
                 f"| {ts['research'] * 1e3:.3f} | {ts['research-eager'] * 1e3:.3f} "
                 f"| {ts['research'] / ts['compiled']:.2f}x "
                 f"| {ts['research-target'] * 1e3:.3f} "
+                f"| {ts['compiled-spc4'] * 1e3:.3f}, {ts['research-spc4'] * 1e3:.3f}, "
+                f"{ts['research-spc4'] / ts['compiled-spc4']:.2f}x "
                 f"| {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
             )
     body = "\n".join(lines)
