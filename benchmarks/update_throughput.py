@@ -192,6 +192,7 @@ def main() -> None:
                     "compiled-spc4": {"compile_step": True, "steps_per_call": 4},
                     "research-spc4": {"compile_step": True, "loss_class": HalvedActorLoss, "steps_per_call": 4},
                 }  # fmt: skip
+            torch._dynamo.reset()  # each setup's graphs afresh: dynamo's recompile limit is per function
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
             t_compile = {}
             # per call: one step, or four through step_many (timed per step below)
@@ -202,7 +203,7 @@ def main() -> None:
                     t0 = time.perf_counter()
                     fn()
                     t_compile[name] = time.perf_counter() - t0
-            paths = {name: up.update_path for name, up in updaters.items()}
+            paths = {n: (u.update_path, getattr(u._compiled_autograd, "graphs", None)) for n, u in updaters.items()}  # fmt: skip
             base = OriginalStyleUpdate(obs_dim, slots, hidden, lrs, multipass=kind == "multipass")
             fns.append(lambda b=base, a=args_orig: b.step(*a))
             ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
@@ -245,8 +246,9 @@ def main() -> None:
             "|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for task, kind, ts, tc, paths in rows:
-            assert paths["research"] == paths["autograd-compiled"] == "autograd-compiled", paths
-            assert paths["research-target"] == paths["compiled-spc4"] == "fused-compiled", paths
+            ag, fused = ("autograd-compiled", 1), ("fused-compiled", None)  # (path, graphs)
+            assert paths["research"] == paths["research-spc4"] == paths["autograd-compiled"] == ag
+            assert paths["research-target"] == paths["compiled-spc4"] == fused, paths
             lines.append(
                 f"| {task} | {kind} | {ts['compiled'] * 1e3:.3f} "
                 f"| {ts['autograd-compiled'] * 1e3:.3f} "
