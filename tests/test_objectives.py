@@ -465,7 +465,7 @@ def test_compiled_autograd_update_equals_the_eager_one(clip) -> None:
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs  # no recompile
     assert compiled.compile_seconds is not None and eager.compile_seconds is None
     # a loss over the built-in networks: the whole update is one graph per call
-    assert compiled._compiled_autograd.graphs == 1
+    assert compiled.update_graphs == 1
     # The optimisers keep the state a checkpoint saves: eager Adam continues from it.
     _assert_same_training(compiled, eager)
 
@@ -475,13 +475,17 @@ def test_compiled_autograd_runs_steps_per_call_in_one_graph() -> None:
     graph, one of the one-step graph) are the eager loop's updates; later calls reuse both
     graphs."""
     compiled, eager = _autograd_pair(steps_per_call=3)
+    assert (compiled.update_graphs, eager.update_graphs) == (None, None)  # chosen at step 1
+    fused, _ = _updater_pair("multipass", RELAY)
+    assert fused.update_graphs is None
+    assert PDQNUpdater(fused.loss, compile_step=True).update_graphs == 1  # compiles lazily
     batches = [_batch(32, 5, 3, seed=i) for i in range(7)]
     torch._dynamo.reset()
     torch._dynamo.utils.counters.clear()
     mc = compiled.step_many(batches)
     for b in batches:
         me = eager.step(b)
-    assert compiled._compiled_autograd.graphs == 1
+    assert compiled.update_graphs == 1
     assert compiled._compiled_autograd._graphs_run == {1, 3}
     for key in sorted(me.keys()):
         torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
@@ -500,7 +504,7 @@ def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(
         for i in range(3):
             b = _batch(32, 5, 3, seed=i)
             mc, me = compiled.step(b), eager.step(b)
-    assert compiled._compiled_autograd.graphs == 2
+    assert compiled.update_graphs == 2
     assert "two graphs per step" in caplog.text
     assert compiled.update_path == "autograd-compiled"
     for key in sorted(me.keys()):

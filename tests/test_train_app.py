@@ -600,6 +600,7 @@ def test_lean_samples_train_exactly_as_full_samples(tmp_path: Path, env: str) ->
     assert lean.run_dir.is_dir()
     info = json.loads((tmp_path / "lean" / "run.json").read_text())
     assert info["wall_compile_s"] is None  # this budget runs the eager update
+    assert info["update_path"] == "fused-eager" and info["update_graphs"] is None
 
 
 def test_trainer_restricts_samples_to_the_loss_keys(tmp_path: Path) -> None:

@@ -626,6 +626,7 @@ def _run_training(
                 "num_envs": schema.num_envs,
                 # What the update ran (auto choices resolved on this machine).
                 "update_path": trainer.agent.updater.update_path,
+                "update_graphs": trainer.agent.updater.update_graphs,
                 "matmul_precision": trainer.agent.updater.matmul_precision,
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):

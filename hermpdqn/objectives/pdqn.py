@@ -480,6 +480,16 @@ class PDQNUpdater:
         return "fused-compiled" if self._compiled else "fused-eager"
 
     @property
+    def update_graphs(self) -> int | None:
+        """Compiled graphs per update call: 1 (the fused step; the compiled autograd update in
+        its one-graph form), 2 (its two-graph form), None on an eager path or before the
+        compiled autograd update's first step has chosen its form."""
+        if self._fused is not None:
+            return 1 if self._compiled else None
+        ca = self._compiled_autograd
+        return ca.graphs if ca is not None and ca.compiled else None
+
+    @property
     def matmul_precision(self) -> str:
         """The precision of the update's large matrix products (float32 on the autograd path)."""
         return "float32" if self._fused is None else self._fused.matmul_precision
