@@ -153,13 +153,25 @@ def test_failures_by_stage_hand_case(monkeypatch) -> None:
         batch_size=[4, 3],
     )
     monkeypatch.setattr(evaluation, "evaluation_rollouts", lambda *a, **k: iter([rollout]))
-    ev = evaluation.evaluate_policy(None, None, episodes=4, seed=0, num_envs=4)
+    ev = evaluation.evaluate_policy(
+        None, None, episodes=4, seed=0, num_envs=4, stage_key=("state", "carrying")
+    )
     assert ev["success_rate"] == 0.25 and ev["failure_rate"] == 0.5 and ev["timeout_rate"] == 0.25
     assert ev[evaluation.STAGE_BREAKDOWN_KEY] == {"0": 0.25, "1": 0.5}
     assert sum(ev[evaluation.STAGE_BREAKDOWN_KEY].values()) == pytest.approx(
         ev["failure_rate"] + ev["timeout_rate"]
     )
     assert "stage 0 0.250" in evaluation.describe_evaluation(ev)
+    # the breakdown reads the stage where the key says, whatever its name; without a key (and
+    # no env whose stage_key it could read) there is none
+    renamed = rollout.rename_key_(("state", "carrying"), ("state", "phase"))
+    renamed.rename_key_(("next", "state", "carrying"), ("next", "state", "phase"))
+    ev = evaluation.evaluate_policy(
+        None, None, episodes=4, seed=0, num_envs=4, stage_key=("state", "phase")
+    )
+    assert ev[evaluation.STAGE_BREAKDOWN_KEY] == {"0": 0.25, "1": 0.5}
+    ev = evaluation.evaluate_policy(None, None, episodes=4, seed=0, num_envs=4)
+    assert evaluation.STAGE_BREAKDOWN_KEY not in ev
 
 
 def test_failures_by_stage_of_a_real_relay_evaluation_add_up() -> None:

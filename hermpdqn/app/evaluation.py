@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import NestedKey, TensorDictBase
 from torchrl.envs import EnvBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -82,6 +82,7 @@ def evaluate_policy(
     num_envs: int = 100,
     return_trajectories: int = 0,
     on_round: Callable[[int], None] | None = None,
+    stage_key: NestedKey | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` greedy episodes; return success rate, mean reward and mean length.
 
@@ -96,6 +97,9 @@ def evaluate_policy(
             for plots of trajectories (paper Fig. 7).
         on_round: called after each round of episodes run side by side with the number of
             episodes scored so far (a progress display).
+        stage_key: the state entry that holds each step's stage, for ``STAGE_BREAKDOWN_KEY``;
+            default: the env's own ``stage_key`` (the relay tasks'), none for an env without
+            one.
 
     Returns:
         ``{"success_rate", "failure_rate", "collision_rate", "timeout_rate", "mean_reward",
@@ -114,8 +118,14 @@ def evaluate_policy(
     failed_in_stage: dict[int, float] | None = None  # a dict once the rollouts show stages
     scored = 0
     trajectories: list[Episode] = []
+    built: list[EnvBase] = []  # the env the rounds run in, for its stage key
+
+    def build(n: int) -> EnvBase:
+        built.append(make_env(n))
+        return built[-1]
+
     for rollout in evaluation_rollouts(
-        policy, make_env, episodes=episodes, seed=seed, num_envs=num_envs
+        policy, build, episodes=episodes, seed=seed, num_envs=num_envs
     ):
         take = min(rollout.shape[0], episodes - scored)  # the last round may run more envs
         done = rollout["next", keys.DONE].squeeze(-1)[:take]  # [N, T]
@@ -131,11 +141,12 @@ def evaluate_policy(
         totals["failure"] += float(((first_done & terminated).any(-1) & ~won).double().sum())
         totals["timeout"] += float(((first_done & ~terminated).any(-1) & ~won).double().sum())
         nxt_state = rollout["next", "state"]
-        stage_key = "stage" if "stage" in nxt_state else "carrying"
-        if stage_key in nxt_state:
+        if stage_key is None and built:
+            stage_key = getattr(built[0], "stage_key", None)
+        if stage_key is not None:
             # the stage of each failed episode at its last step (the step itself, its t)
             failed_in_stage = {} if failed_in_stage is None else failed_in_stage
-            at = rollout["state", stage_key].squeeze(-1)[:take].long()
+            at = rollout.get(stage_key).squeeze(-1)[:take].long()
             last = (at * first_done).sum(-1)[~won]
             for stage, count in zip(*torch.unique(last, return_counts=True), strict=True):
                 failed_in_stage[int(stage)] = failed_in_stage.get(int(stage), 0.0) + float(count)
