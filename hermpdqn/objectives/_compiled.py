@@ -129,8 +129,8 @@ class CompiledAutogradStep:
 
     # ------------------------------------------------------------------ one graph per call
     def _weight_lists(self) -> tuple[list[Tensor], ...]:
-        """The four weight sets in ``PDQNLoss._weights`` order (online Q, online actor, their
-        targets), and each online set's positions in its optimiser's parameter list."""
+        """The four weight sets (online Q, online actor, their targets), each in the order
+        ``PDQNLoss._weights`` hands them to the networks."""
         loss = self.updater.loss
         wkeys = (loss._q_wkeys, loss._actor_wkeys, loss._q_wkeys, loss._actor_wkeys)
         return tuple(
