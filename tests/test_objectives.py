@@ -495,11 +495,29 @@ def test_compiled_autograd_runs_steps_per_call_in_one_graph() -> None:
     assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == graphs
 
 
-def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(caplog) -> None:
-    """Networks run as TensorDictModules (a network of one's own) bypass ``PDQNLoss._weights``:
-    the first batch's check sees their parameters receive gradients, so the update takes the
-    two-graph form, still the eager update to float rounding."""
-    compiled, eager = _autograd_pair(generic=True)
+class _RegularisedActorLoss(_HalvedActorLoss):
+    """A loss that also calls its actor module directly (an L2 penalty on its output), so its
+    gradient does not all flow through ``PDQNLoss._weights``."""
+
+    def losses(self, features, *args, **kwargs):
+        out = super().losses(features, *args, **kwargs)
+        penalty = self.actor_network.module(features).pow(2).mean()
+        out["loss_actor"] = out["loss_actor"] + 1e-2 * penalty
+        return out
+
+
+@pytest.mark.parametrize("generic", [False, True], ids=["forward_with", "generic"])
+def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(
+    caplog, generic
+) -> None:
+    """A loss that calls a network with its own parameters bypasses ``PDQNLoss._weights``: the
+    first batch's check sees those parameters receive gradients, so the update takes the
+    two-graph form, still the eager update to float rounding. Networks without
+    ``forward_with`` (``generic``), run through ``_weights`` as TensorDictModules, do not."""
+    pair = _autograd_pair(generic=generic)
+    for up in pair:
+        up.loss.__class__ = _RegularisedActorLoss
+    compiled, eager = pair
     with caplog.at_level("INFO"):
         for i in range(3):
             b = _batch(32, 5, 3, seed=i)
@@ -507,6 +525,20 @@ def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(
     assert compiled.update_graphs == 2
     assert "two graphs per step" in caplog.text
     assert compiled.update_path == "autograd-compiled"
+    for key in sorted(me.keys()):
+        torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
+    _assert_same_training(compiled, eager)
+
+
+def test_compiled_autograd_runs_networks_without_forward_with_in_one_graph() -> None:
+    """Networks run as TensorDictModules (no ``forward_with``, as a network of one's own) take
+    the one-graph form through ``torch.func.functional_call``, equal to the eager update."""
+    compiled, eager = _autograd_pair(generic=True, steps_per_call=2)
+    batches = [_batch(32, 5, 3, seed=i) for i in range(5)]
+    mc = compiled.step_many(batches)
+    for b in batches:
+        me = eager.step(b)
+    assert compiled.update_graphs == 1
     for key in sorted(me.keys()):
         torch.testing.assert_close(mc[key], me[key], rtol=1e-4, atol=1e-5)
     _assert_same_training(compiled, eager)

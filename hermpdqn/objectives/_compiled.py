@@ -8,15 +8,17 @@ this module, in the spirit of TorchRL's ``compile_with_warmup``: the same loss, 
 clipping, Adam and soft update as the eager autograd path, in one of two forms.
 
 **One graph per call** (``graphs == 1``), where the loss evaluates the networks through
-:meth:`PDQNLoss._weights` (any loss over the built-in networks, which read their weights there):
+:meth:`PDQNLoss._weights` (any loss that calls ``_actor``, ``_qvalues`` or ``_taken_qvalue``
+with its weight sets, as the built-in losses do; over the built-in networks or networks of one's
+own, which run through ``torch.func.functional_call`` then):
 ``torch.func.grad`` of the loss with respect to the online weights, handed to the loss as plain
 tensors (``PDQNLoss._weight_views``), then clipping, both Adam steps and the soft update of both
 targets, all in one ``fullgraph`` graph, ``steps_per_call`` consecutive steps unrolled in it. No
 autograd engine runs between graphs and the per-call cost (dynamo's guards, the runtime
 wrappers) is paid once per call. Whether the loss qualifies is checked on the first batch, once,
 eagerly: the loss runs with the weights replaced by fresh leaves, and if any real parameter
-still receives a gradient (the loss reads a network some other way, e.g. calling a network of
-its own with its parameters), the update takes the second form, so no gradient is ever lost.
+still receives a gradient (the loss calls a network some other way, e.g. a module directly
+with its own parameters), the update takes the second form, so no gradient is ever lost.
 
 **Two graphs per step** (``graphs == 2``) for every other loss and network:
 

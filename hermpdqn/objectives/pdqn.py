@@ -149,18 +149,40 @@ class PDQNLoss(LossModule):
     _weight_views: dict[str, list[Tensor]] | None = None
 
     def _weights(self, params: TensorDictBase, wkeys: Sequence[tuple[str, ...]]) -> list[Tensor]:
+        views = self._views_of(params)
+        return views if views is not None else [params.get(k) for k in wkeys]
+
+    def _views_of(self, params: TensorDictBase) -> list[Tensor] | None:
+        """The plain views standing in for ``params`` (see ``_weight_views``), None if none."""
         if self._weight_views is not None:
             for name, views in self._weight_views.items():
                 if params is getattr(self, name):
                     return views
-        return [params.get(k) for k in wkeys]
+        return None
+
+    def _run_module(
+        self,
+        network: TensorDictModule,
+        params: TensorDictBase,
+        wkeys: Sequence[tuple[str, ...]],
+        td: TensorDictBase,
+    ) -> TensorDictBase:
+        """A network without ``forward_with`` on ``td`` with the weights ``params``: through
+        ``torch.func.functional_call`` with the views standing in for them where set (the
+        compiled autograd update differentiates those), else ``params.to_module``."""
+        views = self._views_of(params)
+        if views is not None:
+            named = {".".join(k): v for k, v in zip(wkeys, views, strict=True)}
+            return torch.func.functional_call(network, named, (td,))
+        with params.to_module(network, preserve_module_state=False):
+            return network(td)
 
     def _actor(self, params: TensorDictBase, features: Tensor) -> Tensor:
         if self._actor_fn is not None:
             return self._actor_fn(self._weights(params, self._actor_wkeys), features)
         td = TensorDict({self.actor_network.in_keys[0]: features}, batch_size=features.shape[:-1])
-        with params.to_module(self.actor_network, preserve_module_state=False):
-            return self.actor_network(td).get(self.actor_network.out_keys[0])
+        out = self._run_module(self.actor_network, params, self._actor_wkeys, td)
+        return out.get(self.actor_network.out_keys[0])
 
     def _qvalues(
         self,
@@ -174,12 +196,17 @@ class PDQNLoss(LossModule):
             if frozen:
                 weights = [w.detach() for w in weights]
             return self._q_fn(weights, features, action_params)
-        if frozen:
-            params = params.detach()
         in_f, in_p = self.qvalue_network.in_keys[:2]
         td = TensorDict({in_f: features, in_p: action_params}, batch_size=features.shape[:-1])
-        with params.to_module(self.qvalue_network, preserve_module_state=False):
-            return self.qvalue_network(td).get(self.qvalue_network.out_keys[0])
+        views = self._views_of(params)
+        if frozen and views is not None:
+            named = {".".join(k): v.detach() for k, v in zip(self._q_wkeys, views, strict=True)}
+            out = torch.func.functional_call(self.qvalue_network, named, (td,))
+        else:
+            out = self._run_module(
+                self.qvalue_network, params.detach() if frozen else params, self._q_wkeys, td
+            )
+        return out.get(self.qvalue_network.out_keys[0])
 
     def _taken_qvalue(
         self, params: TensorDictBase, features: Tensor, action_params: Tensor, action_type: Tensor
