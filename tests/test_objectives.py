@@ -506,7 +506,9 @@ class _RegularisedActorLoss(_HalvedActorLoss):
         return out
 
 
-@pytest.mark.parametrize("generic", [False, True], ids=["forward_with", "generic"])
+@pytest.mark.parametrize(
+    "generic", [False, pytest.param(True, marks=pytest.mark.slow)], ids=["forward_with", "generic"]
+)
 def test_compiled_autograd_takes_two_graphs_where_the_loss_reads_weights_itself(
     caplog, generic
 ) -> None:
