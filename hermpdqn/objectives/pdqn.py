@@ -166,15 +166,21 @@ class PDQNLoss(LossModule):
         params: TensorDictBase,
         wkeys: Sequence[tuple[str, ...]],
         td: TensorDictBase,
+        frozen: bool = False,
     ) -> TensorDictBase:
-        """A network without ``forward_with`` on ``td`` with the weights ``params``: through
-        ``torch.func.functional_call`` with the views standing in for them where set (the
-        compiled autograd update differentiates those), else ``params.to_module``."""
+        """A network without ``forward_with`` on ``td`` with the weights ``params`` (detached
+        if ``frozen``): through ``torch.func.functional_call`` with the views standing in for
+        them where set (the compiled autograd update differentiates those), else
+        ``params.to_module``."""
         views = self._views_of(params)
         if views is not None:
-            named = {".".join(k): v for k, v in zip(wkeys, views, strict=True)}
+            named = {
+                ".".join(k): v.detach() if frozen else v for k, v in zip(wkeys, views, strict=True)
+            }
             return torch.func.functional_call(network, named, (td,))
-        with params.to_module(network, preserve_module_state=False):
+        with (params.detach() if frozen else params).to_module(
+            network, preserve_module_state=False
+        ):
             return network(td)
 
     def _actor(self, params: TensorDictBase, features: Tensor) -> Tensor:
@@ -198,14 +204,7 @@ class PDQNLoss(LossModule):
             return self._q_fn(weights, features, action_params)
         in_f, in_p = self.qvalue_network.in_keys[:2]
         td = TensorDict({in_f: features, in_p: action_params}, batch_size=features.shape[:-1])
-        views = self._views_of(params)
-        if frozen and views is not None:
-            named = {".".join(k): v.detach() for k, v in zip(self._q_wkeys, views, strict=True)}
-            out = torch.func.functional_call(self.qvalue_network, named, (td,))
-        else:
-            out = self._run_module(
-                self.qvalue_network, params.detach() if frozen else params, self._q_wkeys, td
-            )
+        out = self._run_module(self.qvalue_network, params, self._q_wkeys, td, frozen=frozen)
         return out.get(self.qvalue_network.out_keys[0])
 
     def _taken_qvalue(
@@ -407,8 +406,9 @@ class PDQNUpdater:
             hand-differentiated path only, a ValueError otherwise).
         steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
             gradient steps per call of one compiled graph (default 1: one step per call): on the
-            fused path, and on the autograd path where its update is one graph (a loss over the
-            built-in networks, :mod:`hermpdqn.objectives._compiled`). The same updates either way.
+            fused path, and on the autograd path where its update is one graph (a loss that
+            evaluates its networks through ``_actor`` / ``_qvalues``,
+            :mod:`hermpdqn.objectives._compiled`). The same updates either way.
     """
 
     def __init__(
