@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
-from hermpdqn.modules import PDQNExploration, PDQNPolicy, make_agent
+from hermpdqn.modules import GoalFeatures, PDQNExploration, PDQNPolicy, make_agent
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
 from hermpdqn.objectives.precision import has_large_products, resolve_matmul_precision
@@ -73,15 +73,22 @@ class Agent:
         self.actor, self.qnet, self.exploration = actor, qnet, exploration
         self.loss, self.updater = loss, updater
         self.lr_schedule = lr_schedule
+        # The policies read the goal features the loss trains on, where they are the built-in ones.
+        gf = getattr(loss, "goal_features", None)
+        self._goal_features = gf if isinstance(gf, GoalFeatures) and gf.zones else None
         #: greedy policy (evaluation): goal features -> params -> Q -> argmax
-        self.policy = PDQNPolicy(actor, qnet)
+        self.policy = PDQNPolicy(actor, qnet, goal_features=self._goal_features)
         #: acting policy of training: the greedy one followed by ε-greedy exploration
-        self.exploration_policy = PDQNPolicy(actor, qnet, exploration=exploration)
+        self.exploration_policy = PDQNPolicy(
+            actor, qnet, goal_features=self._goal_features, exploration=exploration
+        )
 
     @classmethod
     def from_config(cls, cfg: TrainConfig, env: EnvBase) -> Agent:
         """Build every part from ``cfg`` for ``env``'s dimensions (seed the global RNG first)."""
         ex = cfg.exploration
+        # The config check makes sure of env.obstacles > 0 here (TrainConfig).
+        zones = cfg.env.obstacles if cfg.agent.zone_features else 0
         parts = make_agent(
             obs_dim=env.obs_dim,
             num_actions=env.num_actions,
@@ -104,6 +111,7 @@ class Agent:
             param_noise=ex.param_noise,
             noise_sigma=ex.noise_sigma,
             seed=cfg.seed + 2,
+            zones=zones,
         )
         actor, qnet, exploration = parts.actor, parts.qnet, parts.exploration
         hidden = list(cfg.agent.hidden_sizes)
@@ -114,6 +122,8 @@ class Agent:
             loss_function=_LOSS_FUNCTIONS[cfg.loss.loss_function],
             clamp_target=cfg.loss.clamp_target,
             failure_value=-1.0 / (1.0 - cfg.loss.gamma) if cfg.loss.absorbing_failure else None,
+            # only when asked for, so that a loss class of one's own need not take it
+            **({"goal_features": GoalFeatures(zones=zones)} if zones else {}),
         )
         clip = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else None
         updater = PDQNUpdater(
@@ -235,7 +245,7 @@ class Agent:
         or of the evaluation-only ``average`` (``eval.networks=average``)."""
         if networks == "online":
             return self.policy
-        return PDQNPolicy(*self._snapshot_networks(networks))
+        return PDQNPolicy(*self._snapshot_networks(networks), goal_features=self._goal_features)
 
     def _snapshot_networks(self, networks: str) -> tuple[TensorDictModule, TensorDictModule]:
         """Copies of the actor and Q-network carrying the ``target`` or ``average`` weights."""

@@ -89,6 +89,7 @@ ALLOWED: dict[str, str] = {
     "agent.hidden_sizes": "must be a non-empty list of positive layer sizes",
     "agent.param_bounds": _one_of(PARAM_BOUNDS),
     "agent.layer_norm": "must be true or false",
+    "agent.zone_features": "must be true or false, and true only with no-fly zones (env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
     # loss
     "loss._target_": _CLASS,
     "loss.gamma": "must be in [0, 1)",
@@ -221,6 +222,8 @@ class AgentConfig:
     """How the actor keeps parameters in [-1, 1]: invert_gradients (original) or tanh."""
     layer_norm: bool = False
     """LayerNorm (no learned scale or shift) before each hidden activation of the Q-network, beyond the paper; keeps the fused update."""
+    zone_features: bool = False
+    """Goal features add, per no-fly zone, how it lies across the straight path to the goal (clearance, side, along); needs an env with obstacles."""
 
     def __post_init__(self) -> None:
         _check(
@@ -546,6 +549,12 @@ class TrainConfig:
         _check(self.env.eval_max_steps > 0, "env.eval_max_steps", self.env.eval_max_steps)
         _check(1 <= self.env.pairs <= 4, "env.pairs", self.env.pairs)
         _check(0 <= self.env.obstacles <= 8, "env.obstacles", self.env.obstacles)
+        _check(
+            not self.agent.zone_features or self.env.obstacles > 0,
+            "agent.zone_features",
+            self.agent.zone_features,
+            f"; env.obstacles is {self.env.obstacles}",
+        )
         _check(
             self.replay.capacity >= self.optim.batch_size,
             "replay.capacity",

@@ -3,7 +3,13 @@ actor-parameter network, multi-pass / single-pass Q-networks, greedy selection, 
 
 from __future__ import annotations
 
-from hermpdqn.modules.goal_features import GoalFeatures, goal_features, goal_features_dim
+from hermpdqn.modules.goal_features import (
+    GoalFeatures,
+    feature_fn,
+    goal_features,
+    goal_features_dim,
+    zone_path_features,
+)
 from hermpdqn.modules.networks import (
     HIDDEN_PRESETS,
     ActorParamNet,
@@ -34,10 +40,12 @@ __all__ = [
     "PDQNExploration",
     "PDQNPolicy",
     "SinglePassQNet",
+    "feature_fn",
     "goal_features",
     "goal_features_dim",
     "make_actor",
     "make_agent",
     "make_qnet",
     "resolve_hidden_sizes",
+    "zone_path_features",
 ]

@@ -20,7 +20,12 @@ from torch import Tensor, nn
 from torchrl.envs.utils import ExplorationType, exploration_type
 
 from hermpdqn import keys
-from hermpdqn.modules.goal_features import goal_features, goal_features_dim
+from hermpdqn.modules.goal_features import (
+    GoalFeatures,
+    feature_fn,
+    goal_features,
+    goal_features_dim,
+)
 from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
@@ -175,15 +180,19 @@ def make_actor(
     param_dim: int = 2,
     hidden_sizes: Sequence[int] | str = "direct",
     network: type[nn.Module] = ActorParamNet,
+    zones: int = 0,
     **network_kwargs: Any,
 ) -> TensorDictModule:
     """Actor-parameter network as a TensorDictModule: ``"goal_features"`` -> action params.
 
-    ``network`` is built as ``network(in_features, param_dim, hidden_sizes, **network_kwargs)``
-    (:class:`ActorParamNet` takes ``bound``, ``low``, ``high``, ``negative_slope``,
+    ``zones``: the no-fly zones whose path geometry the goal features carry
+    (:class:`GoalFeatures`), which sets the input width. ``network`` is built as
+    ``network(in_features, param_dim, hidden_sizes, **network_kwargs)`` (:class:`ActorParamNet` takes ``bound``, ``low``, ``high``, ``negative_slope``,
     ``output_init_std``); a research network with that signature plugs in the same way.
     """
-    net = network(goal_features_dim(obs_dim, goal_dim), param_dim, hidden_sizes, **network_kwargs)
+    net = network(
+        goal_features_dim(obs_dim, goal_dim, zones), param_dim, hidden_sizes, **network_kwargs
+    )
     return TensorDictModule(net, in_keys=[keys.GOAL_FEATURES], out_keys=[keys.ACTION_PARAMS])
 
 
@@ -199,11 +208,12 @@ def make_qnet(
     param_dim: int = 2,
     kind: str | type[nn.Module] = "multipass",
     hidden_sizes: Sequence[int] | str = "direct",
+    zones: int = 0,
     **network_kwargs: Any,
 ) -> TensorDictModule:
     """Q-network as a TensorDictModule: goal features + action params -> ``"action_value"``.
 
-    ``kind`` is a name of :data:`QNET_KINDS` or a network class, built as
+    ``zones`` as in :func:`make_actor`. ``kind`` is a name of :data:`QNET_KINDS` or a network class, built as
     ``kind(in_features, param_dim, action_param_slots, hidden_sizes, **network_kwargs)``.
     """
     if isinstance(kind, str):
@@ -211,7 +221,7 @@ def make_qnet(
             raise ValueError(f"kind must be one of {sorted(QNET_KINDS)}, got {kind!r}")
         kind = QNET_KINDS[kind]
     net = kind(
-        goal_features_dim(obs_dim, goal_dim),
+        goal_features_dim(obs_dim, goal_dim, zones),
         param_dim,
         action_param_slots,
         hidden_sizes,
@@ -241,8 +251,9 @@ class PDQNPolicy(TensorDictModuleBase):
             (features, params) -> Q values.
         goal_features: the features the networks read; ``None`` (default) is the built-in
             :func:`~hermpdqn.modules.goal_features` of (observation, achieved, desired goal).
-            A TensorDictModule writing ``"goal_features"`` (the loss's ``goal_features``, say)
-            replaces it.
+            A :class:`GoalFeatures` (with ``zones``, say) is called on the three tensors, as
+            the loss calls it; any other TensorDictModule writing ``"goal_features"`` (the
+            loss's ``goal_features``, say) replaces it.
         low, high: parameter bounds used by the clamp.
         exploration: optional :class:`PDQNExploration` applied after the greedy choice.
     """
@@ -273,12 +284,10 @@ class PDQNPolicy(TensorDictModuleBase):
         self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if self.goal_features is None:
-            features = goal_features(
-                tensordict.get(keys.OBSERVATION),
-                tensordict.get(keys.ACHIEVED_GOAL),
-                tensordict.get(keys.DESIRED_GOAL),
-            )
+        fn = goal_features if self.goal_features is None else feature_fn(self.goal_features)
+        if fn is not None:
+            # On tensors: writing "goal_features" into the collector's TensorDict would store it.
+            features = fn(*(tensordict.get(k) for k in self.in_keys))
         else:
             features = self.goal_features(tensordict).get(keys.GOAL_FEATURES)
         params = torch.maximum(torch.minimum(self.actor_net(features), self.high), self.low)
@@ -322,6 +331,7 @@ def make_agent(
     param_noise: Literal["none", "gaussian", "ou"] = "none",
     noise_sigma: float = 0.1,
     seed: int | None = None,
+    zones: int = 0,
 ) -> PDQNAgent:
     """The one agent builder: Q-net (MP-DQN ``"multipass"``, P-DQN ``"singlepass"`` or a
     class), actor, exploration and the exploring policy.
@@ -330,7 +340,9 @@ def make_agent(
     ``num_actions`` must equal ``len(action_param_slots)`` (checked). The Q-network is built
     first, then the actor: seed the network initialisation with ``torch.manual_seed``
     beforehand; ``seed`` seeds the exploration draws. ``qnet_kwargs`` / ``actor_kwargs`` go to
-    the network classes (the actor also gets ``bound``, ``low``, ``high``).
+    the network classes (the actor also gets ``bound``, ``low``, ``high``). ``zones`` = M > 0:
+    the goal features add the path geometry of the M no-fly zones that end the observation
+    (:class:`GoalFeatures`); pass the loss ``goal_features=GoalFeatures(zones=M)`` too.
     """
     if num_actions != len(action_param_slots):
         raise ValueError(
@@ -346,6 +358,7 @@ def make_agent(
         param_dim=param_dim,
         kind=qnet_kind,
         hidden_sizes=hidden_sizes,
+        zones=zones,
         **(qnet_kwargs or {}),
     )
     actor = make_actor(
@@ -354,6 +367,7 @@ def make_agent(
         param_dim=param_dim,
         hidden_sizes=actor_hidden_sizes if actor_hidden_sizes is not None else hidden_sizes,
         network=actor_network,
+        zones=zones,
         bound=bound,
         low=low,
         high=high,
@@ -371,5 +385,12 @@ def make_agent(
         noise_sigma=noise_sigma,
         seed=seed,
     )
-    policy = PDQNPolicy(actor, qnet, low=low, high=high, exploration=exploration)
+    policy = PDQNPolicy(
+        actor,
+        qnet,
+        goal_features=GoalFeatures(zones=zones) if zones else None,
+        low=low,
+        high=high,
+        exploration=exploration,
+    )
     return PDQNAgent(actor=actor, qnet=qnet, policy=policy, exploration=exploration)

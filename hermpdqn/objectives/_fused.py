@@ -32,7 +32,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase
 from torch import Tensor, nn
 
-from hermpdqn.modules.goal_features import GoalFeatures
+from hermpdqn.modules.goal_features import feature_fn
 from hermpdqn.modules.networks import ActorParamNet
 from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 
@@ -515,7 +515,7 @@ class FusedPDQNStep:
         built-in :class:`GoalFeatures`, which then run inside the graph too.
         """
         if isinstance(feats, tuple):
-            gf = self.loss.goal_features.module
+            gf = feature_fn(self.loss.goal_features)
             feats, next_feats = gf(*feats), gf(*next_feats)
         metrics = self._compute(feats, next_feats, reward, terminated, action_type, stored_params)
         for name, grad, max_norm in (
@@ -600,7 +600,7 @@ class FusedPDQNStep:
         """The compiled graph's per-step arguments (learning rates excluded)."""
         loss = self.loss
         nxt = batch.get("next")
-        if isinstance(loss.goal_features, GoalFeatures):
+        if feature_fn(loss.goal_features) is not None:
             # Raw goal tensors: the features are computed inside the compiled graph.
             feats, next_feats = loss._goal_inputs(batch), loss._goal_inputs(nxt)
         else:

@@ -35,7 +35,7 @@ from torch import Tensor, nn
 from torchrl.objectives import LossModule, SoftUpdate
 
 from hermpdqn import keys
-from hermpdqn.modules.goal_features import GoalFeatures
+from hermpdqn.modules.goal_features import GoalFeatures, feature_fn
 from hermpdqn.objectives._compiled import CompiledAutogradStep
 from hermpdqn.objectives._fused import (
     FusedPDQNStep,
@@ -244,9 +244,10 @@ class PDQNLoss(LossModule):
         if self.goal_features is None:
             return td.get(k.goal_features)
         gf = self.goal_features
-        if isinstance(gf, GoalFeatures):
+        fn = feature_fn(gf)
+        if fn is not None:
             # Call the feature function on tensors; rebinding the keys of the batch is not needed.
-            return gf.module(*self._goal_inputs(td))
+            return fn(*self._goal_inputs(td))
         return gf(td.select(*gf.in_keys).clone(False)).get(gf.out_keys[0])
 
     def _goal_inputs(self, td: TensorDictBase) -> tuple[Tensor, Tensor, Tensor]:
