@@ -236,3 +236,87 @@ def test_evaluation_counts_collisions_among_failures() -> None:
 def test_bad_obstacle_counts_are_named(bad) -> None:
     with pytest.raises(ValueError, match="obstacles must be an int in 0..8"):
         DirectNavigationEnv(2, obstacles=bad)
+
+
+# ---------------------------------------------------------------- zone path features
+
+
+def test_zone_path_features_hand_computed() -> None:
+    """UAV at the origin, goal at (1, 0): a zone across the path, one behind, one beyond."""
+    from hermpdqn.modules import zone_path_features
+
+    zones = T([[0.5, 0.05, 0.1, -0.3, 0.0, 0.1, 1.5, -0.2, 0.1]])
+    out = zone_path_features(zones, T([[1.0, 0.0]])).view(3, 3)
+    # across: nearest point (0.5, 0) at 0.05 from the centre, inside the radius; left side
+    assert out[0].tolist() == pytest.approx([0.05 - 0.1, 0.05, 0.5])
+    # behind the UAV: the nearest point is the UAV itself
+    assert out[1].tolist() == pytest.approx([0.3 - 0.1, 0.0, 0.0])
+    # beyond the goal, right side: the nearest point is the goal
+    assert out[2].tolist() == pytest.approx([math.hypot(0.5, 0.2) - 0.1, -0.2, 1.0])
+    # a goal reached (zero path) is finite: the clearance is the distance to the zone's edge
+    still = zone_path_features(zones, T([[0.0, 0.0]])).view(3, 3)
+    assert torch.isfinite(still).all()
+    assert still[:, 0].tolist() == pytest.approx(
+        [math.hypot(0.5, 0.05) - 0.1, 0.2, math.hypot(1.5, 0.2) - 0.1]
+    )
+
+
+@pytest.mark.parametrize("env_class", [DirectNavigationEnv, RelayNavigationEnv])
+def test_negative_clearance_is_exactly_a_straight_path_through_a_zone(env_class) -> None:
+    """Against the env's own collision geometry, from the observation the networks get: the
+    clearance of a zone is negative exactly where the straight flight from the UAV to the
+    (here: random, as relabelled) goal would enter it."""
+    from hermpdqn.modules import GoalFeatures, goal_features_dim
+
+    env = env_class(2048, obstacles=3, seed=4)
+    td = env.reset()
+    goal = torch.empty(2048, 2).uniform_(-1.0, 1.0, generator=torch.Generator().manual_seed(0))
+    td.set(keys.DESIRED_GOAL, goal)
+    out = GoalFeatures(zones=3)(td.clone())[keys.GOAL_FEATURES]
+    obs_dim = td[keys.OBSERVATION].shape[-1]
+    assert out.shape == (2048, goal_features_dim(obs_dim, 2, 3))
+    # without zones the layout is the built-in one, which the zone block extends
+    plain = GoalFeatures()(td.clone())[keys.GOAL_FEATURES]
+    assert torch.equal(out[:, : plain.shape[-1]], plain)
+    clearance = out[:, plain.shape[-1] :].view(2048, 3, 3)[..., 0]
+    ag, zones = td[keys.ACHIEVED_GOAL], td["state", "obstacles"]
+    hit = torch.stack(
+        [
+            segment_hits_circle(ag[:, 0], ag[:, 1], goal[:, 0], goal[:, 1], *zones[:, i].unbind(-1))
+            for i in range(3)
+        ],
+        -1,
+    )
+    crossed = clearance < 0
+    clear = (clearance.abs() > 1e-5).all(-1)  # rows with no zone grazing the path
+    assert torch.equal(crossed.sum(-1)[clear], hit.sum(-1)[clear])
+    assert clear.double().mean() > 0.99
+    assert 0.02 < crossed.any(-1).double().mean() < 0.6  # both cases occur
+
+
+def test_zone_features_need_zones_and_widen_the_networks(tmp_path) -> None:
+    """``agent.zone_features=true``: one line on a task without zones; on one with zones the
+    networks read the wider features, the exported policy acts with them, and reloads."""
+    import hermpdqn
+    from hermpdqn.api import compose_config
+    from hermpdqn.app.config import ConfigError, validate
+    from hermpdqn.modules import goal_features_dim
+    from tests.cli import train_in_process
+
+    with pytest.raises(ConfigError, match=r"agent.zone_features=True: .*env.obstacles is 0"):
+        validate(compose_config("direct", overrides=["agent.zone_features=true"]))
+    tiny = (
+        "logger=none", "progress=false", "num_envs=2", "eval.interval_episodes=0",
+        "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
+        "replay.capacity=2000", "episodes=3", "eval_episodes=20",
+    )  # fmt: skip
+    run = tmp_path / "run"
+    train_in_process(run, "env=direct_obstacles", "agent.zone_features=true", *tiny)
+    policy = hermpdqn.load_policy(run / "policy.pt")
+    width = goal_features_dim(DirectNavigationEnv(1, obstacles=3).obs_dim, 2, 3)
+    assert policy.actor_net.hidden[0].in_features == width
+    assert policy.goal_features is not None and policy.goal_features.zones == 3
+    first = hermpdqn.evaluate_policy(policy, episodes=20)
+    again = hermpdqn.evaluate_policy(hermpdqn.load_policy(run / "policy.pt"), episodes=20)
+    assert first["success_rate"] == again["success_rate"]
+    assert first["mean_reward"] == again["mean_reward"]
