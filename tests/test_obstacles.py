@@ -242,23 +242,41 @@ def test_bad_obstacle_counts_are_named(bad) -> None:
 
 
 def test_zone_path_features_hand_computed() -> None:
-    """UAV at the origin, goal at (1, 0): a zone across the path, one behind, one beyond."""
+    """UAV at the origin, goal at (1, 0), heading +y: a zone across the path, one behind, one
+    beyond the goal; the heading ray points into none but the second's side."""
     from hermpdqn.modules import zone_path_features
 
     zones = T([[0.5, 0.05, 0.1, -0.3, 0.0, 0.1, 1.5, -0.2, 0.1]])
-    out = zone_path_features(zones, T([[1.0, 0.0]])).view(3, 3)
-    # across: nearest point (0.5, 0) at 0.05 from the centre, inside the radius; left side
-    assert out[0].tolist() == pytest.approx([0.05 - 0.1, 0.05, 0.5])
-    # behind the UAV: the nearest point is the UAV itself
-    assert out[1].tolist() == pytest.approx([0.3 - 0.1, 0.0, 0.0])
-    # beyond the goal, right side: the nearest point is the goal
-    assert out[2].tolist() == pytest.approx([math.hypot(0.5, 0.2) - 0.1, -0.2, 1.0])
+    up = T([[0.0, 1.0]])
+    out = zone_path_features(zones, T([[1.0, 0.0]]), up).view(3, 5)
+    # across: nearest point (0.5, 0) at 0.05 from the centre, inside the radius; left side;
+    # the ray x = 0 passes 0.5 from the centre, 0.05 ahead of the UAV
+    assert out[0].tolist() == pytest.approx([0.05 - 0.1, 0.05, 0.5, 0.5 - 0.1, 0.05])
+    # behind the UAV: the nearest point is the UAV itself; the ray passes 0.3 from the centre
+    assert out[1].tolist() == pytest.approx([0.3 - 0.1, 0.0, 0.0, 0.3 - 0.1, 0.0])
+    # beyond the goal, right side: the nearest point is the goal; the centre is 0.2 behind
+    assert out[2].tolist() == pytest.approx([math.hypot(0.5, 0.2) - 0.1, -0.2, 1.0, 1.4, -0.2])
+    # headed at the first zone's centre: the ray goes through it
+    at_it = zone_path_features(zones, T([[1.0, 0.0]]), T([[0.5, 0.05]]) / math.hypot(0.5, 0.05))
+    assert at_it.view(3, 5)[0, 3:].tolist() == pytest.approx([-0.1, math.hypot(0.5, 0.05)])
     # a goal reached (zero path) is finite: the clearance is the distance to the zone's edge
-    still = zone_path_features(zones, T([[0.0, 0.0]])).view(3, 3)
+    still = zone_path_features(zones, T([[0.0, 0.0]]), up).view(3, 5)
     assert torch.isfinite(still).all()
     assert still[:, 0].tolist() == pytest.approx(
         [math.hypot(0.5, 0.05) - 0.1, 0.2, math.hypot(1.5, 0.2) - 0.1]
     )
+
+
+@pytest.mark.parametrize("env_class", [DirectNavigationEnv, RelayNavigationEnv])
+def test_the_heading_is_where_the_zone_features_read_it(env_class) -> None:
+    from hermpdqn.modules.goal_features import HEADING
+
+    env = env_class(64, obstacles=3, seed=1)
+    td = env.reset()
+    td = env.rand_step(td)["next"]  # turns and moves: a heading that is not the initial one
+    theta = td["state", "heading"].squeeze(-1)
+    obs = td[keys.OBSERVATION]
+    assert torch.allclose(obs[:, HEADING], torch.stack((theta.cos(), theta.sin()), -1), atol=1e-6)
 
 
 @pytest.mark.parametrize("env_class", [DirectNavigationEnv, RelayNavigationEnv])
@@ -278,19 +296,30 @@ def test_negative_clearance_is_exactly_a_straight_path_through_a_zone(env_class)
     # without zones the layout is the built-in one, which the zone block extends
     plain = GoalFeatures()(td.clone())[keys.GOAL_FEATURES]
     assert torch.equal(out[:, : plain.shape[-1]], plain)
-    clearance = out[:, plain.shape[-1] :].view(2048, 3, 3)[..., 0]
+    zf = out[:, plain.shape[-1] :].view(2048, 3, 5)
     ag, zones = td[keys.ACHIEVED_GOAL], td["state", "obstacles"]
-    hit = torch.stack(
-        [
-            segment_hits_circle(ag[:, 0], ag[:, 1], goal[:, 0], goal[:, 1], *zones[:, i].unbind(-1))
-            for i in range(3)
-        ],
-        -1,
-    )
-    crossed = clearance < 0
-    clear = (clearance.abs() > 1e-5).all(-1)  # rows with no zone grazing the path
-    assert torch.equal(crossed.sum(-1)[clear], hit.sum(-1)[clear])
+    heading = td[keys.OBSERVATION][:, 3:5]
+    far = ag + 4.0 * heading  # beyond the arena: the heading ray
+
+    def hit(end: torch.Tensor) -> torch.Tensor:
+        return torch.stack(
+            [
+                segment_hits_circle(
+                    ag[:, 0], ag[:, 1], end[:, 0], end[:, 1], *zones[:, i].unbind(-1)
+                )
+                for i in range(3)
+            ],
+            -1,
+        )
+
+    crossed = zf[..., 0] < 0
+    clear = (zf[..., 0].abs() > 1e-5).all(-1)  # rows with no zone grazing the path
+    assert torch.equal(crossed.sum(-1)[clear], hit(goal).sum(-1)[clear])
     assert clear.double().mean() > 0.99
+    headed = (zf[..., 3] < 0) & (zf[..., 4] > 0)
+    clear = (zf[..., 3].abs() > 1e-5).all(-1)
+    assert torch.equal(headed.sum(-1)[clear], hit(far).sum(-1)[clear])
+    assert 0.02 < headed.any(-1).double().mean() < 0.6
     assert 0.02 < crossed.any(-1).double().mean() < 0.6  # both cases occur
 
 

@@ -223,7 +223,7 @@ class AgentConfig:
     layer_norm: bool = False
     """LayerNorm (no learned scale or shift) before each hidden activation of the Q-network, beyond the paper; keeps the fused update."""
     zone_features: bool = False
-    """Goal features add, per no-fly zone, how it lies across the straight path to the goal (clearance, side, along); needs an env with obstacles."""
+    """Goal features add, per no-fly zone, how it lies across the straight path to the goal and across the UAV's heading (zone_path_features); needs an env with obstacles."""
 
     def __post_init__(self) -> None:
         _check(

@@ -14,32 +14,44 @@ from torch import Tensor, nn
 
 from hermpdqn import keys
 
+#: Where the navigation tasks' observations ``[x, y, v, cos θ, sin θ, …]`` hold the heading.
+HEADING = slice(3, 5)
+#: Features per no-fly zone written by :func:`zone_path_features`.
+ZONE_FEATURES = 5
+
 
 def goal_features_dim(obs_dim: int, goal_dim: int = 2, zones: int = 0) -> int:
     """Width F of the features written by :class:`GoalFeatures`: obs_dim + 2·goal_dim + 1, plus
-    3 per no-fly zone with ``zones`` (:func:`zone_path_features`)."""
+    :data:`ZONE_FEATURES` per no-fly zone with ``zones`` (:func:`zone_path_features`)."""
     if obs_dim < 0 or goal_dim < 1 or zones < 0:
         raise ValueError(
             f"obs_dim and zones must be >= 0 and goal_dim >= 1, got {obs_dim=}, {goal_dim=}, "
             f"{zones=}"
         )
-    return obs_dim + 2 * goal_dim + 1 + 3 * zones
+    return obs_dim + 2 * goal_dim + 1 + ZONE_FEATURES * zones
 
 
-def zone_path_features(zone_block: Tensor, delta: Tensor) -> Tensor:
-    """``[*, 3·M]``: per no-fly zone, how it lies across the straight path to the goal.
+def zone_path_features(zone_block: Tensor, delta: Tensor, heading: Tensor) -> Tensor:
+    """``[*, 5·M]``: per no-fly zone, how it lies across the straight path to the goal and
+    across the UAV's heading.
 
     ``zone_block`` is the observation's last ``3·M`` features, ``(cx − x, cy − y, r)`` per zone
     relative to the UAV (:meth:`NavigationEnvBase._zone_features`); ``delta`` is desired −
-    achieved goal, the path from the UAV (the achieved goal of both navigation tasks). Per zone:
-    the clearance (distance from the zone's centre to the nearest point of the path, minus its
-    radius: negative where the straight path enters the zone), the signed distance of the centre
-    from the path's line (which side to pass it on) and how far along the path the nearest point
-    lies (0 at the UAV, 1 at the goal).
+    achieved goal, the path from the UAV (the achieved goal of both navigation tasks);
+    ``heading`` is ``(cos θ, sin θ)``. Per zone, for the path: the clearance (distance from the
+    zone's centre to the nearest point of the path, minus its radius: negative where the
+    straight path enters the zone), the signed distance of the centre from the path's line
+    (which side to pass it on) and how far along the path the nearest point lies (0 at the UAV,
+    1 at the goal); for the heading ray: the clearance of the line the UAV flies on now
+    (negative where it points into the zone) and how far ahead its nearest approach lies
+    (negative: behind).
 
     Why: a collision depends on the goal as much as on the zones, and the goal is relabelled in
-    replay, so this geometry cannot be stored in the observation; derived here, it is read by
-    both networks for every relabelled goal, instead of being learned from sparse collisions.
+    replay, so the path's geometry cannot be stored in the observation; derived here, it is read
+    by both networks for every relabelled goal, instead of being learned from sparse
+    collisions. The heading ray says where the UAV goes if it keeps flying: a MOVE or TURN
+    changes speed or heading, never both, so a UAV that is headed into a zone needs its turns
+    before it needs speed.
     """
     zones = zone_block.unflatten(-1, (-1, 3))  # [*, M, 3]
     centre, radius = zones[..., :2], zones[..., 2]
@@ -48,7 +60,10 @@ def zone_path_features(zone_block: Tensor, delta: Tensor) -> Tensor:
     along = ((centre * d).sum(-1) / length_sq).clamp(0.0, 1.0)
     clearance = torch.linalg.vector_norm(centre - along.unsqueeze(-1) * d, dim=-1) - radius
     side = (d[..., 0] * centre[..., 1] - d[..., 1] * centre[..., 0]) / length_sq.sqrt()
-    return torch.stack((clearance, side, along), -1).flatten(-2)
+    u = heading.unsqueeze(-2)  # [*, 1, 2], unit
+    ahead = (centre * u).sum(-1)
+    ray_clearance = (u[..., 0] * centre[..., 1] - u[..., 1] * centre[..., 0]).abs() - radius
+    return torch.stack((clearance, side, along, ray_clearance, ahead), -1).flatten(-2)
 
 
 def goal_features(
@@ -66,7 +81,8 @@ def goal_features(
     dist = torch.linalg.vector_norm(delta, dim=-1, keepdim=True)
     parts = [observation, desired_goal, delta, dist]
     if zones:
-        parts.append(zone_path_features(observation[..., -3 * zones :], delta))
+        zone_block = observation[..., -3 * zones :]
+        parts.append(zone_path_features(zone_block, delta, observation[..., HEADING]))
     return torch.cat(parts, dim=-1)
 
 
