@@ -35,6 +35,7 @@ BAD: dict[str, list[typing.Any]] = {
     "env.obstacles": [-1, 9],
     "agent.hidden_sizes": [[], [64, 0]],
     "agent.param_bounds": ["clip"],
+    "agent.zone_features": [True],  # on the direct task, which has no zones
     "loss.gamma": [1.0, -0.1],
     "loss.loss_function": ["l1"],
     "optim.lr_qvalue": [0.0, -1.0, math.inf],
