@@ -29,7 +29,7 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
-from hermpdqn.modules import GoalFeatures, PDQNExploration, PDQNPolicy, make_agent
+from hermpdqn.modules import GoalFeatures, PDQNExploration, PDQNPolicy, feature_fn, make_agent
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
 from hermpdqn.objectives.precision import has_large_products, resolve_matmul_precision
@@ -75,7 +75,7 @@ class Agent:
         self.lr_schedule = lr_schedule
         # The policies read the goal features the loss trains on, where they are the built-in ones.
         gf = getattr(loss, "goal_features", None)
-        self._goal_features = gf if isinstance(gf, GoalFeatures) and gf.zones else None
+        self._goal_features = gf if feature_fn(gf) is not None else None
         #: greedy policy (evaluation): goal features -> params -> Q -> argmax
         self.policy = PDQNPolicy(actor, qnet, goal_features=self._goal_features)
         #: acting policy of training: the greedy one followed by ε-greedy exploration

@@ -187,8 +187,9 @@ def make_actor(
 
     ``zones``: the no-fly zones whose path geometry the goal features carry
     (:class:`GoalFeatures`), which sets the input width. ``network`` is built as
-    ``network(in_features, param_dim, hidden_sizes, **network_kwargs)`` (:class:`ActorParamNet` takes ``bound``, ``low``, ``high``, ``negative_slope``,
-    ``output_init_std``); a research network with that signature plugs in the same way.
+    ``network(in_features, param_dim, hidden_sizes, **network_kwargs)`` (:class:`ActorParamNet`
+    takes ``bound``, ``low``, ``high``, ``negative_slope``, ``output_init_std``); a research
+    network with that signature plugs in the same way.
     """
     net = network(
         goal_features_dim(obs_dim, goal_dim, zones), param_dim, hidden_sizes, **network_kwargs
@@ -213,8 +214,8 @@ def make_qnet(
 ) -> TensorDictModule:
     """Q-network as a TensorDictModule: goal features + action params -> ``"action_value"``.
 
-    ``zones`` as in :func:`make_actor`. ``kind`` is a name of :data:`QNET_KINDS` or a network class, built as
-    ``kind(in_features, param_dim, action_param_slots, hidden_sizes, **network_kwargs)``.
+    ``zones`` as in :func:`make_actor`. ``kind`` is a name of :data:`QNET_KINDS` or a network
+    class, built as ``kind(in_features, param_dim, action_param_slots, hidden_sizes, **network_kwargs)``.
     """
     if isinstance(kind, str):
         if kind not in QNET_KINDS:
@@ -272,6 +273,8 @@ class PDQNPolicy(TensorDictModuleBase):
         self.actor_net = actor.module
         self.qnet_net = qnet.module
         self.goal_features = goal_features
+        # Decided once, not per call: the collector calls the policy at every env step.
+        self._on_tensors = goal_features is None or feature_fn(goal_features) is not None
         param_dim = int(getattr(actor.module, "param_dim", 1))
         self.register_buffer("low", _as_bounds(low, param_dim))
         self.register_buffer("high", _as_bounds(high, param_dim))
@@ -284,10 +287,11 @@ class PDQNPolicy(TensorDictModuleBase):
         self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        fn = goal_features if self.goal_features is None else feature_fn(self.goal_features)
-        if fn is not None:
+        if self._on_tensors:
             # On tensors: writing "goal_features" into the collector's TensorDict would store it.
-            features = fn(*(tensordict.get(k) for k in self.in_keys))
+            inputs = [tensordict.get(k) for k in self.in_keys]
+            gf = self.goal_features
+            features = goal_features(*inputs) if gf is None else gf.module(*inputs)
         else:
             features = self.goal_features(tensordict).get(keys.GOAL_FEATURES)
         params = torch.maximum(torch.minimum(self.actor_net(features), self.high), self.low)
