@@ -72,6 +72,12 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     return f"{name} ({', '.join(have)})" if have else name
 
 
+def vector_tag(cpuinfo: str | None = None) -> str:
+    """The first of MATMUL_FLAGS this CPU has (``generic``: none), a RESULTS.md section suffix."""
+    flags = cpu_flags(cpuinfo)
+    return next((f for f in MATMUL_FLAGS if f in flags), "generic")
+
+
 def provenance() -> str:
     """Commit, date, machine and command of the current run, as a Markdown list."""
     commit = git_commit()

@@ -1,19 +1,16 @@
 """Our default direct run beside the authors' code: whole process against whole process.
 
-Given a checkout of the authors' code (the public repository No-human-is-limited/HER-MPDQN) and
-of gym-hybrid (thomashirtz/gym-hybrid), each a work tree or a bare git directory, this script
-
+Given checkouts (work trees or bare git directories) of the authors' code (the public repository
+No-human-is-limited/HER-MPDQN) and of gym-hybrid (thomashirtz/gym-hybrid), this script
 1. ``--setup``: builds a separate virtual environment for the authors' code the way
    ``shared/reference/original-implementation.md`` describes (torch 2.13.0 CPU, numpy < 2,
    gym 0.17.1, click, gym-hybrid with the authors' ``env.py``) and applies its two shims: gym's
-   Monitor no longer raises at the script's 101st step, and the script no longer loads a
-   checkpoint that is not in the repository;
+   Monitor no longer raises at the 101st step, and the script loads no absent checkpoint;
 2. runs, one after another on the otherwise idle machine, ``python -m hermpdqn.train`` on the
    defaults (seed 0, W&B off) with a cold and then a warm inductor cache, and the authors'
    ``HER_MPDQN_simple_task.py --seed 0 --episodes 2000 --evaluation-episodes 1000``;
-3. writes each process's wall-clock and final greedy success rate, and the ratio of the authors'
-   time to ours, into its RESULTS.md section (``against_original``), naming the CPU's vector
-   features.
+3. writes each process's wall-clock, final greedy success rate and the authors' time over ours
+   into the RESULTS.md section of the CPU's vector features (``against_original_avx2``, ...).
 
 Run: ``python benchmarks/against_original.py --original DIR --gym-hybrid DIR --setup``.
 """
@@ -35,7 +32,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._results import cpu_model, update_section  # noqa: E402
+from benchmarks._results import cpu_model, update_section, vector_tag  # noqa: E402
 
 SCRIPT = "HER_MPDQN_simple_task.py"
 ORIGINAL_PACKAGES = ("torch==2.13.0", "numpy==1.26.4", "gym==0.17.1", "click")
@@ -77,10 +74,8 @@ def setup(original: Path, gym_hybrid: Path, work: Path) -> Path:
     subprocess.run([*pip, "--no-deps", str(hybrid)], check=True)
     # Shim 1: the script runs 100 steps and the env reports done at the 101st, so gym's Monitor
     # would raise on the first time-out; it records the episode instead.
-    recorder = next(
-        venv.glob("lib/python*/site-packages/gym/wrappers/monitoring/stats_recorder.py")
-    )
-    not_done = r"^(\s*)\S.*Tried to reset environment which is not done.*$"
+    recorder = next(venv.glob("lib/python*/site-packages")) / "gym/wrappers/monitoring"
+    recorder, not_done = recorder / "stats_recorder.py", r"^(\s*)\S.*Tried to reset.*not done.*$"
     recorder.write_text(
         re.sub(not_done, r"\1self.save_complete()", recorder.read_text(), flags=re.M)
     )
@@ -91,10 +86,9 @@ def _timed(cmd: Sequence[str], cwd: Path, env: dict[str, str], log: Path) -> tup
     t0 = time.perf_counter()
     with log.open("w") as out:
         proc = subprocess.run(cmd, cwd=cwd, env=env, stdout=out, stderr=subprocess.STDOUT)
-    wall = time.perf_counter() - t0
     if proc.returncode != 0:
         raise SystemExit(f"error: {' '.join(cmd)} exited {proc.returncode}; see {log}")
-    return wall, log.read_text()
+    return time.perf_counter() - t0, log.read_text()
 
 
 def run_ours(work: Path, seed: int, cache: Path, label: str) -> dict[str, object]:
@@ -179,7 +173,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.no_write:
         print(body)
     else:
-        update_section("against_original", "Against the authors' code (direct task)", body)
+        tag = vector_tag()  # a section per kind of CPU: the ratio depends on its kernels
+        update_section(f"against_original_{tag}", f"Against the authors' code ({tag})", body)
     return 0
 
 

@@ -10,8 +10,7 @@ lay (max-norm from the arena's centre), the acting networks' greedy value at the
 error of the last tenth of training, and a figure of the periodic evaluations.
 
 Run: ``python benchmarks/relay_failures.py SWEEP_OR_RUN_DIR ... [--section-tag NAME]`` (section
-``seed_failures_<task>_<NAME>``; the sections ``relay_failures*`` came from its earlier form,
-which found the reproduction's runs by plan label).
+``seed_failures_<task>_<NAME>``; ``relay_failures*`` sections came from an earlier form).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from benchmarks._results import record_policies
+from benchmarks._results import cpu_model, record_policies, vector_tag
 from benchmarks.seed_selection import section_body, seed_scores
 from benchmarks.user_command import keep_policies
 
@@ -90,3 +90,13 @@ def test_user_command_section_averages_how_episodes_ended_over_the_seeds(tmp_pat
     assert "terminal failures 0.150, time-outs 0.030, pairs delivered per episode 1.70" in body
     assert "failed by stage 0: 0.080, 1: 0.070, 2: 0.020." in body
     assert "101 s from the first job's start to the last job's end" in body
+
+
+def test_timings_name_the_cpus_fastest_product_kernels() -> None:
+    """A CPU-dependent RESULTS.md section is named by the best of the CPU's product features."""
+    cpuinfo = "model name\t: AMD EPYC\nflags\t\t: fpu avx2 avx512f avx512_bf16\n"
+    assert vector_tag(cpuinfo) == "avx512_bf16"
+    assert vector_tag("flags\t\t: fpu avx2 amx_bf16 avx512f\n") == "amx_bf16"
+    assert vector_tag("flags\t\t: fpu sse2 avx2\n") == "avx2"
+    assert vector_tag("flags\t\t: fpu sse2\n") == "generic"
+    assert cpu_model(cpuinfo) == "AMD EPYC (avx512_bf16, avx512f, avx2)"
