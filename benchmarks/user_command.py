@@ -206,10 +206,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         sweep, wall = args.sweep_dir.resolve(), None
     body = section_body(sweep, command, wall, args.note)
-    name = f"user_command_{args.env}_{args.algo}" + (
-        f"_{args.section_tag}" if args.section_tag else ""
-    )
-    update_section(name, f"The user's command: {args.env}, {args.algo}, seeds {args.seeds}", body)
+    tag = args.section_tag  # in the title too, so that the section's anchor is unique
+    name = f"user_command_{args.env}_{args.algo}" + (f"_{tag}" if tag else "")
+    title = f"{args.env}, {args.algo}, seeds {args.seeds}" + (f" ({tag})" if tag else "")
+    update_section(name, f"The user's command: {title}", body)
     if args.keep_policies:
         keep_policies(sweep, name)
     print(body)

@@ -4,6 +4,7 @@ function's own (lazy) imports too: a lazy import hides a cycle from Python, not 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -91,3 +92,37 @@ def test_benchmarks_stay_a_small_set_of_scripts() -> None:
     sizes = {p.name: len(p.read_text().splitlines()) for p in (ROOT / "benchmarks").glob("*.py")}
     assert sum(sizes.values()) <= 2000, sizes
     assert max(sizes.values()) <= 500, sizes
+
+
+def _github_anchor(heading: str) -> str:
+    """The anchor GitHub gives a Markdown heading: lower case, punctuation but ``-`` and ``_``
+    dropped, spaces as ``-``."""
+    text = re.sub(r"[^\w\- ]", "", heading.strip().lower())
+    return text.replace(" ", "-")
+
+
+def test_links_into_markdown_files_name_existing_headings() -> None:
+    """Every ``file.md#anchor`` link of the README and docs/ lands on a heading of that file
+    (GitHub numbers repeated headings ``-1``, ``-2``, ...), so a retitled RESULTS.md section
+    cannot leave a dead link on the front page."""
+    anchors: dict[Path, set[str]] = {}
+
+    def anchors_of(path: Path) -> set[str]:
+        if path not in anchors:
+            seen: dict[str, int] = {}
+            for line in path.read_text().splitlines():
+                if m := re.match(r"#{1,6} (.*)", line):
+                    base = _github_anchor(m.group(1))
+                    seen[base] = seen.get(base, -1) + 1
+                    anchors.setdefault(path, set()).add(
+                        f"{base}-{seen[base]}" if seen[base] else base
+                    )
+        return anchors.get(path, set())
+
+    dead = []
+    for doc in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for target, anchor in re.findall(r"\]\(([^)#\s]*\.md)#([^)\s]+)\)", doc.read_text()):
+            path = (doc.parent / target).resolve()
+            if path.exists() and anchor not in anchors_of(path):
+                dead.append(f"{doc.relative_to(ROOT)} -> {target}#{anchor}")
+    assert not dead, dead
