@@ -8,6 +8,7 @@ RESULTS.md always come from a script run and carry the commit, date, machine and
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import platform
 import shlex
@@ -125,8 +126,6 @@ def record_policies(entries: list[dict], dest: Path = CHECKPOINTS) -> Path:
     its file, experiment, algorithm, task, seed, commit, final success rate and the RESULTS.md
     section that reports it."""
     path = dest / "manifest.json"
-    import json
-
     current = json.loads(path.read_text()) if path.is_file() else []
     by_file = {e["file"]: e for e in current}
     by_file.update({e["file"]: e for e in entries})

@@ -6,9 +6,9 @@ No-human-is-limited/HER-MPDQN) and of gym-hybrid (thomashirtz/gym-hybrid), this 
    ``shared/reference/original-implementation.md`` describes (torch 2.13.0 CPU, numpy < 2,
    gym 0.17.1, click, gym-hybrid with the authors' ``env.py``) and applies its two shims: gym's
    Monitor no longer raises at the 101st step, and the script loads no absent checkpoint;
-2. runs, one after another on the otherwise idle machine, ``python -m hermpdqn.train`` on the
-   defaults (seed 0, W&B off) with a cold and then a warm inductor cache, and the authors'
-   ``HER_MPDQN_simple_task.py --seed 0 --episodes 2000 --evaluation-episodes 1000``;
+2. runs on the otherwise idle machine ``python -m hermpdqn.train`` on the defaults (seed 0, W&B
+   off) with a cold inductor cache, then ``--repeats`` rounds of it with the warm cache and of
+   the authors' ``HER_MPDQN_simple_task.py --seed 0 --episodes 2000 --evaluation-episodes 1000``;
 3. writes each process's wall-clock, final greedy success rate and the authors' time over ours
    into the RESULTS.md section of the CPU's vector features (``against_original_avx2``, ...).
 
@@ -22,6 +22,7 @@ import json
 import os
 import re
 import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -44,9 +45,8 @@ def _materialise(source: Path, dest: Path) -> Path:
         shutil.rmtree(dest)
     if (source / "HEAD").is_file() and (source / "objects").is_dir():  # a bare git directory
         dest.mkdir(parents=True)
-        archive = subprocess.run(
-            ["git", f"--git-dir={source}", "archive", "HEAD"], check=True, capture_output=True
-        ).stdout
+        cmd = ["git", f"--git-dir={source}", "archive", "HEAD"]
+        archive = subprocess.run(cmd, check=True, capture_output=True).stdout
         subprocess.run(["tar", "-x", "-C", str(dest)], input=archive, check=True)
     else:
         shutil.copytree(source, dest, ignore=shutil.ignore_patterns(".git"))
@@ -56,12 +56,9 @@ def _materialise(source: Path, dest: Path) -> Path:
 def setup(original: Path, gym_hybrid: Path, work: Path) -> Path:
     """The authors' code with its shims under ``work``, and its venv's python."""
     code = _materialise(original, work / "original")
-    script = code / SCRIPT
-    text = script.read_text()
     # Shim 2: the script loads a 2000-episode checkpoint that the repository does not hold.
-    script.write_text(
-        re.sub(r"^(\s*)(agent\.load_models\()", r"\1pass  # \2", text, count=1, flags=re.M)
-    )
+    script, load = code / SCRIPT, r"^(\s*)(agent\.load_models\()"
+    script.write_text(re.sub(load, r"\1pass  # \2", script.read_text(), count=1, flags=re.M))
     hybrid = _materialise(gym_hybrid, work / "gym-hybrid")
     # gym-hybrid registers the Moving/Sliding envs of the authors' env.py.
     shutil.copy(code / "src/gym-simple-task/env.py", hybrid / "gym_hybrid/environments.py")
@@ -76,9 +73,8 @@ def setup(original: Path, gym_hybrid: Path, work: Path) -> Path:
     # would raise on the first time-out; it records the episode instead.
     recorder = next(venv.glob("lib/python*/site-packages")) / "gym/wrappers/monitoring"
     recorder, not_done = recorder / "stats_recorder.py", r"^(\s*)\S.*Tried to reset.*not done.*$"
-    recorder.write_text(
-        re.sub(not_done, r"\1self.save_complete()", recorder.read_text(), flags=re.M)
-    )
+    text = re.sub(not_done, r"\1self.save_complete()", recorder.read_text(), flags=re.M)
+    recorder.write_text(text)
     return python
 
 
@@ -118,6 +114,15 @@ def run_original(python: Path, work: Path, seed: int, episodes: int) -> dict[str
             "success_rate": success}  # fmt: skip
 
 
+def _median(runs: Sequence[dict[str, object]], ratios: Sequence[float]) -> dict[str, object]:
+    """One row of a process's rounds: medians, the whole-process range, the rounds' ratio."""
+    walls = [r["wall_s"] for r in runs]
+    med = {k: statistics.median(r[k] for r in runs) if runs[0][k] is not None else None
+           for k in ("wall_s", "train_s", "compile_s")}  # fmt: skip
+    spread = f" ({min(walls):.1f}–{max(walls):.1f})" if len(walls) > 1 else ""
+    return {**runs[0], **med, "spread": spread, "ratio": statistics.median(ratios)}
+
+
 def _table(rows: list[dict[str, object]]) -> str:
     theirs = next(r for r in rows if r["process"].startswith("the authors"))
     lines = [
@@ -125,11 +130,13 @@ def _table(rows: list[dict[str, object]]) -> str:
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        compile_s = "—" if r["compile_s"] is None else f"{r['compile_s']:.1f}"
-        train_s = "—" if r["train_s"] is None else f"{r['train_s']:.1f}"
+        compile_s, train_s = (
+            "—" if r[k] is None else f"{r[k]:.1f}" for k in ("compile_s", "train_s")
+        )
+        ratio = r.get("ratio") or theirs["wall_s"] / r["wall_s"]
         lines.append(
-            f"| {r['process']} | {r['wall_s']:.1f} | {train_s} | {compile_s} "
-            f"| {r['success_rate']:.3f} | {theirs['wall_s'] / r['wall_s']:.2f}x |"
+            f"| {r['process']} | {r['wall_s']:.1f}{r.get('spread', '')} | {train_s} | {compile_s} "
+            f"| {r['success_rate']:.3f} | {ratio:.2f}x |"
         )
     return "\n".join(lines)
 
@@ -143,32 +150,33 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--setup-only", action="store_true", help="build them, run nothing")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=2000, help="the authors' training episodes")
+    p.add_argument("--repeats", type=int, default=1, help="rounds of (ours warm, theirs); medians")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the runs")
     p.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
     args = p.parse_args(argv)
-    work = args.work.resolve()
-    work.mkdir(parents=True, exist_ok=True)
+    (work := args.work.resolve()).mkdir(parents=True, exist_ok=True)
     python = work / "venv-original" / "bin" / "python"
     if args.setup or not python.exists():
         python = setup(args.original.resolve(), args.gym_hybrid.resolve(), work)
     if args.setup_only:
         return 0
-    rows = []
+    ours, theirs = [], []
     with tempfile.TemporaryDirectory(prefix="inductor-") as cache:
-        for label in ("cold", "warm"):
-            rows.append(run_ours(work, args.seed, Path(cache), label))
-            print(rows[-1], flush=True)
-    rows.append(run_original(python, work, args.seed, args.episodes))
-    print(rows[-1], flush=True)
+        rows = [run_ours(work, args.seed, Path(cache), "cold")]
+        for _ in range(args.repeats):  # alternated: a drift in the machine's speed hits both
+            ours.append(run_ours(work, args.seed, Path(cache), "warm"))
+            theirs.append(run_original(python, work, args.seed, args.episodes))
+            print(ours[-1], theirs[-1], flush=True)
+    ratios = [t["wall_s"] / o["wall_s"] for o, t in zip(ours, theirs, strict=True)]
+    rows += [_median(ours, ratios), _median(theirs, [1.0] * len(theirs))]
     body = (
-        f"Seed {args.seed}, the direct task, one process after another "
-        f"({cpu_model()}). Ours: `python -m hermpdqn.train seed={args.seed} logger=none` (the "
-        "defaults; torch's default threads), first with an empty inductor cache (the first run "
-        "of this code on a machine), then with the cache that run left. The authors' code: "
+        f"Seed {args.seed}, the direct task, on {cpu_model()}: ours is `python -m hermpdqn.train "
+        f"seed={args.seed} logger=none` (the defaults, torch's default threads), once with an "
+        "empty inductor cache, then with the warm cache in rounds alternating with the authors' "
         f"`{SCRIPT} --seed {args.seed} --episodes {args.episodes} --evaluation-episodes 1000` "
-        "with the two shims of `against_original.py`, one thread (it is single-threaded "
-        "Python). Each final greedy success rate is over 1000 episodes of that code's own "
-        f"evaluation. {args.note}\n\n" + _table(rows) + "\n"
+        f"(the shims of `against_original.py`, one thread): {args.repeats} round(s), medians, "
+        "whole-process range in brackets, ratio = median of the rounds' ratios. Success rates: "
+        f"1000 episodes of each code's own evaluation. {args.note}\n\n" + _table(rows) + "\n"
     )
     if args.no_write:
         print(body)

@@ -349,9 +349,8 @@ def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list
     for (env, budget, num_envs, draw), by_algo in sorted(figs.items(), key=str):
         window = 10 if env.startswith("direct") else 100
         number = 5 if window == 10 else 6
-        suffix = (f"-ne{num_envs}" if num_envs else "") + (
-            "" if draw == LEGACY_DRAW else f"-{draw}"
-        )
+        draw_tag = "" if draw == LEGACY_DRAW else f"-{draw}"
+        suffix = (f"-ne{num_envs}" if num_envs else "") + draw_tag
         path = figures_dir / f"fig{number}_{env}{suffix}.png"
         if path.is_file() and any(not r.curves for rs in by_algo.values() for r in rs):
             # Records from before results/*.json stored curves: redrawing would drop those

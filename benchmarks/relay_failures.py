@@ -249,13 +249,9 @@ def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
 
     from hermpdqn.plotting import plot_seed_bands
 
-    lines = {
-        f"seed {r['seed']} (final {r['success']:.3f})": [
-            np.asarray(r["training"]["evals"], float).T
-        ]
-        for r in sorted(results.values(), key=lambda r: r["success"])
-        if r["training"]["evals"]
-    }
+    runs = sorted(results.values(), key=lambda r: r["success"])
+    lines = {f"seed {r['seed']} (final {r['success']:.3f})": [np.asarray(r["training"]["evals"], float).T]
+             for r in runs if r["training"]["evals"]}  # fmt: skip
     episodes = max(int(c[0][0][-1]) for c in lines.values()) if lines else 1
     path.parent.mkdir(parents=True, exist_ok=True)
     return plot_seed_bands(path, [("periodic greedy success rate", lines)], episodes=episodes)

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import subprocess
 import sys
 import time
@@ -157,8 +158,6 @@ def keep_policies(
     """Copy the sweep's finished policies into ``dest`` as ``<experiment>-<algo>-<task>-seed<k>.pt``
     and list them in its manifest (the policies behind a README results cell); ``commit``: the
     code that trained them (default: the run's recorded ``code_commit``, else this checkout's)."""
-    import shutil
-
     out, entries = [], []
     for job_file in sorted(sweep.glob("*/job.json")):
         job = json.loads(job_file.read_text())
@@ -167,9 +166,8 @@ def keep_policies(
             continue
         name = f"{job['experiment']}-{job['algo']}-{job['task']}-seed{job['seed']}.pt"
         run_file = job_file.parent / "run.json"
-        trained = (
-            json.loads(run_file.read_text()).get("code_commit") if run_file.is_file() else None
-        )
+        run = json.loads(run_file.read_text()) if run_file.is_file() else {}
+        trained = run.get("code_commit")
         dest.mkdir(parents=True, exist_ok=True)
         shutil.copyfile(policy, dest / name)
         out.append(dest / name)

@@ -100,3 +100,24 @@ def test_timings_name_the_cpus_fastest_product_kernels() -> None:
     assert vector_tag("flags\t\t: fpu sse2 avx2\n") == "avx2"
     assert vector_tag("flags\t\t: fpu sse2\n") == "generic"
     assert cpu_model(cpuinfo) == "AMD EPYC (avx512_bf16, avx512f, avx2)"
+
+
+def test_against_original_reports_medians_of_alternated_rounds() -> None:
+    """Rounds of (ours, the authors') give medians, the whole-process range and the median of
+    the rounds' own ratios, not the ratio of the medians."""
+    from benchmarks.against_original import _median, _table
+
+    def row(process: str, wall: float, compile_s: float | None) -> dict[str, object]:
+        return {"process": process, "wall_s": wall, "train_s": wall - 5, "compile_s": compile_s,
+                "success_rate": 0.9}  # fmt: skip
+
+    ours = [row("ours, warm", w, 3.0) for w in (40.0, 80.0, 50.0)]
+    theirs = [row("the authors' code", w, None) for w in (200.0, 240.0, 150.0)]
+    ratios = [t["wall_s"] / o["wall_s"] for o, t in zip(ours, theirs, strict=True)]  # 5, 3, 3
+    rows = [row("ours, cold", 110.0, 16.0), _median(ours, ratios), _median(theirs, [1.0] * 3)]
+    cold, warm, authors = _table(rows).splitlines()[2:]
+    assert cold.startswith("| ours, cold | 110.0 | 105.0 | 16.0 |") and cold.endswith("| 1.82x |")
+    # the median of the rounds' ratios (3), not the ratio of the medians (200 / 50 = 4)
+    assert warm.startswith("| ours, warm | 50.0 (40.0–80.0) | 45.0 | 3.0 |")
+    assert warm.endswith("| 3.00x |")
+    assert authors.startswith("| the authors' code | 200.0 (150.0–240.0) | 195.0 | — |")
