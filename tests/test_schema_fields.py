@@ -54,6 +54,7 @@ BAD: dict[str, list[typing.Any]] = {
     "replay.strategy": ["past"],
     "replay.k": [-1],
     "replay.gsm_subgoal": ["touch"],
+    "replay.hindsight_zones": [-0.1, 1.5, 0.5],  # 0.5: on the direct task, which has no zones
     "exploration.eps_initial": [1.5],
     "exploration.eps_final": [-0.1],
     "exploration.eps_decay_episodes": [0],

@@ -119,6 +119,8 @@ ALLOWED: dict[str, str] = {
     "replay.k": "must be >= 0",
     "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
     "replay.failures_under_every_goal": "must be true or false",
+    "replay.hindsight_zones": "must be in [0, 1], and above 0 only with no-fly zones "
+    "(env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
     "replay.sample_loss_keys_only": "must be true or false",
     # exploration
     "exploration.eps_initial": "must be in [0, 1]",
@@ -353,6 +355,9 @@ class ReplayConfig:
     """A step that ended its episode without success (leaving the arena, entering a no-fly zone)
     stays a failure whatever goal it is relabelled with: reward -1, terminal (false: a hindsight
     goal at the failure's own end point counts as reached)."""
+    hindsight_zones: float = 0.0
+    """Obstacle tasks: the fraction of sampled transitions trained on a counterfactual no-fly
+    zone placed on the path the UAV flew afterwards (``hermpdqn.data.zones``); 0: none."""
     sample_loss_keys_only: bool = True
     """Samples carry only the keys the loss reads (its ``in_keys``) and the relabeller needs,
     not the raw physics under ``state`` (faster sampling; see
@@ -364,6 +369,7 @@ class ReplayConfig:
         _check_choice("replay.strategy", self.strategy, HINDSIGHT_STRATEGIES)
         _check_choice("replay.gsm_subgoal", self.gsm_subgoal, GSM_SUBGOALS)
         _check(self.k >= 0, "replay.k", self.k)
+        _check(0.0 <= self.hindsight_zones <= 1.0, "replay.hindsight_zones", self.hindsight_zones)
 
 
 @dataclass
@@ -553,6 +559,12 @@ class TrainConfig:
             not self.agent.zone_features or self.env.obstacles > 0,
             "agent.zone_features",
             self.agent.zone_features,
+            f"; env.obstacles is {self.env.obstacles}",
+        )
+        _check(
+            not self.replay.hindsight_zones or self.env.obstacles > 0,
+            "replay.hindsight_zones",
+            self.replay.hindsight_zones,
             f"; env.obstacles is {self.env.obstacles}",
         )
         _check(

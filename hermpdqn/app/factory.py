@@ -91,7 +91,9 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     It receives ``capacity, strategy, k, batch_size, seed`` from the config and
     ``compute_reward, successes_terminate, goal_switching`` from the environment (with goal
     switching also ``gsm_subgoal`` from the config and the env's ``catch_radius`` and
-    ``stage_key``; ``failures_under_every_goal=True`` where the config sets it), and must offer
+    ``stage_key``; ``failures_under_every_goal=True`` where the config sets it; with
+    ``replay.hindsight_zones`` also ``hindsight_zones``, the env's ``obstacles`` and
+    ``zone_clearance``), and must offer
     ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
     ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`; where it also offers
     ``sample_minibatches(batch_size, n)``, the trainer draws an episode's n minibatches with one
@@ -112,6 +114,11 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     )
     if cfg.replay.failures_under_every_goal:  # only when asked: a user's buffer need not know it
         gsm["failures_under_every_goal"] = True
+    if cfg.replay.hindsight_zones:  # likewise
+        gsm["hindsight_zones"] = float(cfg.replay.hindsight_zones)
+        gsm["obstacles"] = int(env.obstacles)
+        # the env's keep-clear distance around its goals (relay supplies: the catch radius)
+        gsm["zone_clearance"] = max(float(env.goal_radius), float(getattr(env, "catch_radius", 0)))
     return cls(
         capacity=cfg.replay.capacity,
         compute_reward=env.compute_reward,

@@ -52,6 +52,7 @@ from hermpdqn.data.hindsight import (
 )
 from hermpdqn.data.staging import EpisodeStaging, LeafReader, flat_key
 from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
+from hermpdqn.data.zones import STATE_COLLIDED, STATE_OBSTACLES, ZoneRelabeller
 
 logger = logging.getLogger(__name__)
 
@@ -248,6 +249,12 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             under every goal (see :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
         stage_key: with goal switching, the env's ``stage_key`` (``("state", "carrying")`` for
             the relay task, ``("state", "stage")`` for the multi-stage relay task).
+        hindsight_zones: fraction of the sampled transitions trained on a counterfactual no-fly
+            zone on the path flown (:class:`~hermpdqn.data.zones.ZoneRelabeller`); 0 (default)
+            for none. Needs ``obstacles``.
+        obstacles: the env's number of no-fly zones M (with ``hindsight_zones``).
+        zone_clearance: with ``hindsight_zones``, how far a new zone's edge stays from the goals
+            (the env's keep-clear distance).
         batch_size: default sample size.
         seed: seed of the buffer's own ``torch.Generator`` (indices and goals); ``None`` draws
             it from torch's global generator.
@@ -272,6 +279,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         failures_under_every_goal: bool = False,
+        hindsight_zones: float = 0.0,
+        obstacles: int = 0,
+        zone_clearance: float = 0.0,
         batch_size: int = 128,
         seed: int | None = None,
         storage: Literal["tensor", "memmap"] = "tensor",
@@ -300,6 +310,16 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             stage_key=stage_key,
             failures_under_every_goal=failures_under_every_goal,
         )
+        self.zones: ZoneRelabeller | None = None
+        if hindsight_zones:
+            if not obstacles:
+                raise ValueError(
+                    f"hindsight_zones={hindsight_zones!r} needs an env with no-fly zones "
+                    f"(obstacles >= 1), got obstacles={obstacles!r}"
+                )
+            self.zones = ZoneRelabeller(
+                probability=hindsight_zones, num_zones=obstacles, goal_clearance=zone_clearance
+            )
         if storage == "tensor":
             store: Storage = EpisodeTensorStorage(capacity)
         elif storage == "memmap":
@@ -419,6 +439,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         if self.relabeller.goal_switching:
             stage_key = self.relabeller.stage_key
             need += [stage_key, ("next", *stage_key)]
+        if self.zones is not None:
+            need += [STATE_OBSTACLES, keys.STATE_POSITION, ("next", *STATE_COLLIDED)]
         have = set(td.keys(include_nested=True, leaves_only=True))
         missing = [key for key in need if key not in have]
         if missing:
@@ -565,6 +587,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         else:
             wanted = {flat_key(k) for k in sample_keys}
             self._sample_keys = wanted | set(self.relabeller.in_keys)
+            if self.zones is not None:
+                self._sample_keys |= set(self.zones.in_keys)
         self._gather_root = None  # rebuild the leaf list at the next sample
 
     @property
@@ -619,9 +643,31 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             # Gather the one goal tensor straight from the storage: a second TensorDict-level
             # storage.get would copy every key of the goal rows.
             achieved = self.storage.root.get(NEXT_ACHIEVED_GOAL)
-            self.relabeller.relabel(data, achieved.index_select(0, goal_index), mask)
+            new_goal = achieved.index_select(0, goal_index)
+            if self.zones is not None:
+                m = mask.unsqueeze(-1)
+                goals = (
+                    torch.where(m, new_goal, data.get(keys.DESIRED_GOAL)),
+                    torch.where(m, new_goal, data.get(("next", keys.DESIRED_GOAL))),
+                )
+                self._relabel_zones(data, index, goals)
+            self.relabeller.relabel(data, new_goal, mask)
             data.set(GOAL_INDEX, goal_index)
+        elif self.zones is not None:
+            goals = (data.get(keys.DESIRED_GOAL), data.get(("next", keys.DESIRED_GOAL)))
+            self._relabel_zones(data, info["index"], goals)
         return data, info
+
+    def _relabel_zones(
+        self, data: TensorDictBase, index: torch.Tensor, goals: tuple[torch.Tensor, ...]
+    ) -> None:
+        """Counterfactual no-fly zones on the sampled rows (before the goal relabelling)."""
+        sampler = self.sampler
+        to_end = sampler.length.index_select(0, index) - 1 - sampler.step.index_select(0, index)
+        offset, mask = self.zones.future_offsets(to_end, self._rng)
+        position = self.storage.root.get(("next", *keys.STATE_POSITION))
+        future = position.index_select(0, (index + offset) % self.capacity)
+        self.zones.relabel(data, future, mask, goals, self._rng)
 
     def sample_minibatches(self, batch_size: int, num_batches: int) -> tuple[TensorDictBase, ...]:
         """``num_batches`` independent relabelled minibatches of ``batch_size`` rows, in one draw.

@@ -40,6 +40,7 @@ __all__ = [
     "reached_xy",
     "segment_hits_circle",
     "uav_kinematics",
+    "zone_features",
 ]
 
 DT: float = 0.005
@@ -146,6 +147,21 @@ def segment_hits_circle(
     u = u.clamp(0.0, 1.0)
     gx, gy = ex - u * dx, ey - u * dy
     return gx * gx + gy * gy < radius * radius
+
+
+def zone_features(zones: torch.Tensor, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """``[n, 3·M]``: ``(cx − x, cy − y, r)`` of every zone of ``zones`` [n, M, 3] relative to the
+    UAVs at ``(x, y)`` [n], nearest centre first: the zone block of the observation.
+
+    The one place this block is computed: the environments' observations and the hindsight
+    zones of the replay (:mod:`hermpdqn.data.zones`) both call it.
+    """
+    dx = zones[..., 0] - x.unsqueeze(-1)
+    dy = zones[..., 1] - y.unsqueeze(-1)
+    order = (dx * dx + dy * dy).argsort(-1)
+    feats = torch.stack((dx, dy, zones[..., 2]), -1)  # [n, M, 3]
+    feats = feats.gather(1, order.unsqueeze(-1).expand_as(feats))
+    return feats.reshape(feats.shape[0], -1)
 
 
 _FALSE_AFTER_RESET = frozenset({"done", "terminated", "truncated", "success"})
@@ -766,13 +782,7 @@ class NavigationEnvBase(EnvBase):
     @staticmethod
     def _zone_features(s: dict[str, torch.Tensor]) -> torch.Tensor:
         """``[n, 3·M]``: (cx − x, cy − y, r) of every zone, nearest centre first."""
-        zones = s["obstacles"]
-        dx = zones[..., 0] - s["x"].unsqueeze(-1)
-        dy = zones[..., 1] - s["y"].unsqueeze(-1)
-        order = (dx * dx + dy * dy).argsort(-1)
-        feats = torch.stack((dx, dy, zones[..., 2]), -1)  # [n, M, 3]
-        feats = feats.gather(1, order.unsqueeze(-1).expand_as(feats))
-        return feats.reshape(feats.shape[0], -1)
+        return zone_features(s["obstacles"], s["x"], s["y"])
 
     def _output(self, s: dict[str, torch.Tensor], success: torch.Tensor) -> dict[str, Any]:
         """Observation, goals, success and raw ``"state"`` of the UAVs in state dict ``s``.
