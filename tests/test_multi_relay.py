@@ -348,3 +348,29 @@ def test_the_schema_bounds_are_the_envs_own() -> None:
     register_configs()
     horizon = OmegaConf.create({"pairs": 3, "steps": "${hermpdqn_horizon:${pairs}}"}).steps
     assert horizon == 3 * STEPS_PER_PAIR
+
+
+def test_deliveries_that_do_not_bootstrap_are_terminal_successes() -> None:
+    """``deliveries_bootstrap=False``: a real intermediate delivery is reward 0 and terminal, as
+    a hindsight success of a carrying stage is; catches still bootstrap; nothing else changes."""
+    batches = _staged_batches(3, 16, 40, pairs=2, longest=30, seed=2)
+    plain, cut = _buffer(), _buffer()
+    cut.relabeller.deliveries_bootstrap = False
+    for batch in batches:
+        plain.extend_trajectories(batch)
+        cut.extend_trajectories(batch)
+    a, b = plain.sample(8192), cut.sample(8192)
+    assert torch.equal(a["index"], b["index"]) and torch.equal(a[GOAL_INDEX], b[GOAL_INDEX])
+    stored = plain.storage[a["index"]]
+    stage = stored[STAGE].squeeze(-1)
+    next_stage = stored["next", *STAGE].squeeze(-1)
+    real = ~a[RELABELLED].squeeze(-1)
+    delivery = real & (next_stage != stage) & (stage % 2 == 1)
+    catch = real & (next_stage != stage) & (stage % 2 == 0)
+    assert delivery.any() and catch.any()
+    term_a, term_b = a["next", "terminated"].squeeze(-1), b["next", "terminated"].squeeze(-1)
+    assert not bool(term_a[delivery].any()) and bool(term_b[delivery].all())
+    assert bool((b["next", "reward"].squeeze(-1)[delivery] == 0).all())
+    assert not bool(term_b[catch].any())
+    assert torch.equal(term_a[~delivery], term_b[~delivery])
+    assert torch.equal(a["next", "reward"], b["next", "reward"])

@@ -119,6 +119,7 @@ ALLOWED: dict[str, str] = {
     "replay.k": "must be >= 0",
     "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
     "replay.failures_under_every_goal": "must be true or false",
+    "replay.deliveries_bootstrap": "must be true or false",
     "replay.hindsight_zones": "must be in [0, 1], and above 0 only with no-fly zones "
     "(env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
     "replay.sample_loss_keys_only": "must be true or false",
@@ -355,6 +356,10 @@ class ReplayConfig:
     """A step that ended its episode without success (leaving the arena, entering a no-fly zone)
     stays a failure whatever goal it is relabelled with: reward -1, terminal (false: a hindsight
     goal at the failure's own end point counts as reached)."""
+    deliveries_bootstrap: bool = True
+    """Multi-stage relay: a real delivery that is not the last one bootstraps into the next
+    pair's fetching value (true) or is a terminal success of its stage, as hindsight successes
+    of a carrying stage are (false; ``hermpdqn.data.hindsight``)."""
     hindsight_zones: float = 0.0
     """Obstacle tasks: the fraction of sampled transitions trained on a counterfactual no-fly
     zone placed on the path the UAV flew afterwards (``hermpdqn.data.zones``); 0: none."""

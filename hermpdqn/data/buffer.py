@@ -249,6 +249,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             under every goal (see :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
         stage_key: with goal switching, the env's ``stage_key`` (``("state", "carrying")`` for
             the relay task, ``("state", "stage")`` for the multi-stage relay task).
+        deliveries_bootstrap: with several relay pairs, whether a real intermediate delivery
+            bootstraps into the next pair's value (default) or is a terminal success (see
+            :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
         hindsight_zones: fraction of the sampled transitions trained on a counterfactual no-fly
             zone on the path flown (:class:`~hermpdqn.data.zones.ZoneRelabeller`); 0 (default)
             for none. Needs ``obstacles``.
@@ -279,6 +282,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         failures_under_every_goal: bool = False,
+        deliveries_bootstrap: bool = True,
         hindsight_zones: float = 0.0,
         obstacles: int = 0,
         zone_clearance: float = 0.0,
@@ -309,6 +313,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             catch_radius=catch_radius,
             stage_key=stage_key,
             failures_under_every_goal=failures_under_every_goal,
+            deliveries_bootstrap=deliveries_bootstrap,
         )
         self.zones: ZoneRelabeller | None = None
         if hindsight_zones:

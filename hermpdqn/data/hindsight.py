@@ -206,6 +206,13 @@ class HindsightRelabeller:
         stage_key: with goal switching, where a transition's stage lies (the env's
             ``stage_key``: ``("state", "carrying")`` for the relay task, ``("state", "stage")``
             for the multi-stage relay task); even stages fetch, odd stages carry.
+        deliveries_bootstrap: with several pairs, whether a real-goal delivery that is not the
+            last one bootstraps into the next pair's fetching value (``True``, case 1 of the
+            module docstring) or is a terminal success of its stage (``False``), as a hindsight
+            success of a carrying stage is. Under ``True`` the networks, which cannot tell a
+            hindsight goal from a real target, learn that reaching a carrying-stage goal is worth
+            0 from the hindsight rows and ``γ·V(next pair)`` from the real ones, so flying on
+            beside a real target can look better than delivering to it.
     """
 
     def __init__(
@@ -222,6 +229,7 @@ class HindsightRelabeller:
         catch_action: int = keys.CATCH,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         failures_under_every_goal: bool = False,
+        deliveries_bootstrap: bool = True,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
@@ -243,6 +251,7 @@ class HindsightRelabeller:
         self.catch_radius = float(catch_radius)
         self.catch_action = int(catch_action)
         self.failures_under_every_goal = bool(failures_under_every_goal)
+        self.deliveries_bootstrap = bool(deliveries_bootstrap)
         self.stage_key: tuple[str, ...] = (
             (stage_key,) if isinstance(stage_key, str) else tuple(stage_key)
         )
@@ -322,9 +331,10 @@ class HindsightRelabeller:
             pre_catch = (stage.long() % 2) == 0
             changes = next_stage != stage
             catch = changes & pre_catch
-            # A real-goal delivery that changes the stage is not terminal (case 1); hindsight
-            # successes and the last delivery are.
-            reached = reached & (m | ~changes)
+            # A real-goal delivery that changes the stage is not terminal (case 1), unless
+            # deliveries do not bootstrap; hindsight successes and the last delivery are.
+            bootstraps = changes if self.deliveries_bootstrap else catch
+            reached = reached & (m | ~bootstraps)
             if self.gsm_subgoal == "catch":
                 # Stage-1 hindsight goal (case 2): reached by a CATCH within catch_radius of it,
                 # judged where the UAV performs the CATCH (its position before the move).
@@ -371,5 +381,6 @@ class HindsightRelabeller:
             f"terminal_on_relabelled_success={self.terminal_on_relabelled_success}, "
             f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius}, "
             f"stage_key={self.stage_key!r}, "
-            f"failures_under_every_goal={self.failures_under_every_goal})"
+            f"failures_under_every_goal={self.failures_under_every_goal}, "
+            f"deliveries_bootstrap={self.deliveries_bootstrap})"
         )
