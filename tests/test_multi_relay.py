@@ -351,11 +351,11 @@ def test_the_schema_bounds_are_the_envs_own() -> None:
 
 
 def test_deliveries_that_do_not_bootstrap_are_terminal_successes() -> None:
-    """``deliveries_bootstrap=False``: a real intermediate delivery is reward 0 and terminal, as
+    """``delivery_bootstrap="none"``: a real intermediate delivery is reward 0 and terminal, as
     a hindsight success of a carrying stage is; catches still bootstrap; nothing else changes."""
     batches = _staged_batches(3, 16, 40, pairs=2, longest=30, seed=2)
     plain, cut = _buffer(), _buffer()
-    cut.relabeller.deliveries_bootstrap = False
+    cut.relabeller.delivery_bootstrap = "none"
     for batch in batches:
         plain.extend_trajectories(batch)
         cut.extend_trajectories(batch)
@@ -374,3 +374,65 @@ def test_deliveries_that_do_not_bootstrap_are_terminal_successes() -> None:
     assert not bool(term_b[catch].any())
     assert torch.equal(term_a[~delivery], term_b[~delivery])
     assert torch.equal(a["next", "reward"], b["next", "reward"])
+
+
+@pytest.mark.parametrize("pairs", [2, 3])
+def test_advance_pair_is_what_the_env_writes_after_a_delivery(pairs: int) -> None:
+    env = MultiRelayNavigationEnv(2, pairs=pairs, seed=4)
+    td = env.reset()
+    supplies, targets = td["state", "supplies"].clone(), td["state", "targets"].clone()
+    for i in range(pairs):
+        _teleport(env, supplies[:, i])
+        carrying = env.step(_act(2, keys.CATCH))["next"]
+        _teleport(env, targets[:, i])
+        after = env.step(_act(2, keys.CATCH))["next"]
+        # the carrying step's observation at the delivery's position and time
+        before = after["observation"].clone()
+        before[:, 5] = 1.0
+        before[:, 7 : 7 + pairs] = torch.eye(pairs)[[i, i]]
+        obs, supply, stage, has_next = env.advance_pair(before, carrying[STAGE], supplies)
+        if i < pairs - 1:
+            assert bool(has_next.all())
+            assert torch.equal(obs, after["observation"])
+            assert torch.equal(supply, after["desired_goal"])
+            assert torch.equal(stage, after[STAGE])
+        else:
+            assert not bool(has_next.any()) and torch.equal(obs, before)
+            assert torch.equal(stage, carrying[STAGE])
+
+
+def test_hindsight_deliveries_bootstrap_into_the_next_pair() -> None:
+    """``delivery_bootstrap="all"``: a hindsight success of an intermediate carrying stage is
+    reward 0, not terminal, and its next state is the one ``advance_pair`` writes; the last
+    pair's hindsight successes stay terminal; real rows are as under ``"real"``."""
+    batches = _staged_batches(3, 16, 40, pairs=2, longest=30, seed=5)
+    calls = []
+
+    def advance_pair(obs, stage, supplies):
+        calls.append(stage.shape)
+        has_next = torch.div(stage, 2, rounding_mode="floor") < 1
+        return obs + 7.0, supplies[:, 1], torch.full_like(stage, 2), has_next
+
+    plain, both = _buffer(), _buffer()
+    both.relabeller.delivery_bootstrap = "all"
+    both.relabeller.advance_pair = advance_pair
+    for batch in batches:
+        batch = batch.clone()
+        batch["state", "supplies"] = torch.full((*batch.batch_size, 2, 2), -5.0)
+        plain.extend_trajectories(batch)
+        both.extend_trajectories(batch)
+    a, b = plain.sample(8192), both.sample(8192)
+    assert calls
+    stage = a[STAGE].squeeze(-1)
+    hindsight = a[RELABELLED].squeeze(-1)
+    reached = (a["next", "reward"].squeeze(-1) == 0) & hindsight
+    delivered = reached & (stage == 1)
+    assert delivered.any() and (reached & (stage == 3)).any()
+    term = b["next", "terminated"].squeeze(-1)
+    assert not bool(term[delivered].any()) and bool(term[reached & (stage == 3)].all())
+    assert torch.equal(b["next", "observation"][delivered], a["next", "observation"][delivered] + 7)
+    assert bool((b["next", "desired_goal"][delivered] == -5.0).all())
+    assert bool((b["next", *STAGE].squeeze(-1)[delivered] == 2).all())
+    rest = ~delivered
+    for key in (("next", "terminated"), ("next", "reward"), ("next", "observation")):
+        assert torch.equal(a[key][rest], b[key][rest]), key

@@ -54,6 +54,7 @@ BAD: dict[str, list[typing.Any]] = {
     "replay.strategy": ["past"],
     "replay.k": [-1],
     "replay.gsm_subgoal": ["touch"],
+    "replay.delivery_bootstrap": ["some", "all"],  # all: on the direct task
     "replay.hindsight_zones": [-0.1, 1.5, 0.5],  # 0.5: on the direct task, which has no zones
     "exploration.eps_initial": [1.5],
     "exploration.eps_final": [-0.1],
@@ -85,7 +86,7 @@ AT_START = {
 # Any value of the key's type is allowed (true/false, null, or free text).
 TYPE_ONLY = {
     "progress", "overwrite", "agent.layer_norm", "env.out_of_bounds_terminates", "env.negative_acceleration",
-    "env.catch_far_hovers", "env.goal_switching", "replay.failures_under_every_goal", "replay.deliveries_bootstrap", "loss.clamp_target", "loss.absorbing_failure",
+    "env.catch_far_hovers", "env.goal_switching", "replay.failures_under_every_goal", "loss.clamp_target", "loss.absorbing_failure",
     "optim.updates_from_length", "optim.compile_update", "replay.sample_loss_keys_only",
     "logger.group", "logger.name", "experiment.label", "checkpoint.keep_buffer",
 }  # fmt: skip

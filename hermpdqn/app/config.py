@@ -29,6 +29,7 @@ from hermpdqn.objectives.precision import MATMUL_PRECISIONS
 ENV_NAMES = ("direct", "relay", "relay_multi")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
 GSM_SUBGOALS = ("catch", "reach")
+DELIVERY_BOOTSTRAPS = ("real", "none", "all")
 PARAM_BOUNDS = ("invert_gradients", "tanh")
 LOSS_FUNCTIONS = ("mse", "huber")
 PARAM_NOISES = ("none", "gaussian", "ou")
@@ -119,7 +120,7 @@ ALLOWED: dict[str, str] = {
     "replay.k": "must be >= 0",
     "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
     "replay.failures_under_every_goal": "must be true or false",
-    "replay.deliveries_bootstrap": "must be true or false",
+    "replay.delivery_bootstrap": _one_of(DELIVERY_BOOTSTRAPS) + ", and all only on env=relay_multi",
     "replay.hindsight_zones": "must be in [0, 1], and above 0 only with no-fly zones "
     "(env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
     "replay.sample_loss_keys_only": "must be true or false",
@@ -356,10 +357,11 @@ class ReplayConfig:
     """A step that ended its episode without success (leaving the arena, entering a no-fly zone)
     stays a failure whatever goal it is relabelled with: reward -1, terminal (false: a hindsight
     goal at the failure's own end point counts as reached)."""
-    deliveries_bootstrap: bool = True
-    """Multi-stage relay: a real delivery that is not the last one bootstraps into the next
-    pair's fetching value (true) or is a terminal success of its stage, as hindsight successes
-    of a carrying stage are (false; ``hermpdqn.data.hindsight``)."""
+    delivery_bootstrap: str = "real"
+    """Multi-stage relay: which deliveries that are not the last pair's bootstrap into the next
+    pair's fetching value: real (real-goal ones; hindsight successes of a carrying stage are
+    terminal), none (every delivery ends its stage as a terminal success) or all (hindsight
+    successes of an intermediate carrying stage bootstrap too; ``hermpdqn.data.hindsight``)."""
     hindsight_zones: float = 0.0
     """Obstacle tasks: the fraction of sampled transitions trained on a counterfactual no-fly
     zone placed on the path the UAV flew afterwards (``hermpdqn.data.zones``); 0: none."""
@@ -375,6 +377,7 @@ class ReplayConfig:
         _check_choice("replay.gsm_subgoal", self.gsm_subgoal, GSM_SUBGOALS)
         _check(self.k >= 0, "replay.k", self.k)
         _check(0.0 <= self.hindsight_zones <= 1.0, "replay.hindsight_zones", self.hindsight_zones)
+        _check_choice("replay.delivery_bootstrap", self.delivery_bootstrap, DELIVERY_BOOTSTRAPS)
 
 
 @dataclass
@@ -565,6 +568,12 @@ class TrainConfig:
             "agent.zone_features",
             self.agent.zone_features,
             f"; env.obstacles is {self.env.obstacles}",
+        )
+        _check(
+            self.replay.delivery_bootstrap != "all" or self.env.name == "relay_multi",
+            "replay.delivery_bootstrap",
+            self.replay.delivery_bootstrap,
+            f"; env.name is {self.env.name}",
         )
         _check(
             not self.replay.hindsight_zones or self.env.obstacles > 0,

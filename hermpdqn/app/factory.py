@@ -91,7 +91,8 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     It receives ``capacity, strategy, k, batch_size, seed`` from the config and
     ``compute_reward, successes_terminate, goal_switching`` from the environment (with goal
     switching also ``gsm_subgoal`` from the config and the env's ``catch_radius`` and
-    ``stage_key``, and ``deliveries_bootstrap=False`` where the config sets it;
+    ``stage_key``, and ``delivery_bootstrap`` (with ``"all"`` also the env's ``advance_pair``)
+    where the config sets it other than ``"real"``;
     ``failures_under_every_goal=True`` where the config sets it; with
     ``replay.hindsight_zones`` also ``hindsight_zones``, the env's ``obstacles`` and
     ``zone_clearance``), and must offer
@@ -115,8 +116,10 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     )
     if cfg.replay.failures_under_every_goal:  # only when asked: a user's buffer need not know it
         gsm["failures_under_every_goal"] = True
-    if goal_switching and not cfg.replay.deliveries_bootstrap:  # likewise
-        gsm["deliveries_bootstrap"] = False
+    if goal_switching and cfg.replay.delivery_bootstrap != "real":  # likewise
+        gsm["delivery_bootstrap"] = cfg.replay.delivery_bootstrap
+        if cfg.replay.delivery_bootstrap == "all":
+            gsm["advance_pair"] = env.advance_pair
     if cfg.replay.hindsight_zones:  # likewise
         gsm["hindsight_zones"] = float(cfg.replay.hindsight_zones)
         gsm["obstacles"] = int(env.obstacles)

@@ -44,7 +44,9 @@ from hermpdqn.data.hindsight import (
     NEXT_DONE,
     NEXT_REWARD,
     NEXT_SUCCESS,
+    AdvancePair,
     ComputeReward,
+    DeliveryBootstrap,
     GsmSubgoal,
     HindsightRelabeller,
     Strategy,
@@ -249,9 +251,10 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             under every goal (see :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
         stage_key: with goal switching, the env's ``stage_key`` (``("state", "carrying")`` for
             the relay task, ``("state", "stage")`` for the multi-stage relay task).
-        deliveries_bootstrap: with several relay pairs, whether a real intermediate delivery
-            bootstraps into the next pair's value (default) or is a terminal success (see
-            :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
+        delivery_bootstrap: with several relay pairs, which intermediate deliveries bootstrap
+            into the next pair's value: ``"real"`` (default), ``"none"`` or ``"all"``, with
+            the env's ``advance_pair`` (see :class:`~hermpdqn.data.hindsight.HindsightRelabeller`).
+        advance_pair: the env's ``advance_pair``, for ``delivery_bootstrap="all"``.
         hindsight_zones: fraction of the sampled transitions trained on a counterfactual no-fly
             zone on the path flown (:class:`~hermpdqn.data.zones.ZoneRelabeller`); 0 (default)
             for none. Needs ``obstacles``.
@@ -282,7 +285,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         catch_radius: float = DEFAULT_CATCH_RADIUS,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         failures_under_every_goal: bool = False,
-        deliveries_bootstrap: bool = True,
+        delivery_bootstrap: DeliveryBootstrap = "real",
+        advance_pair: AdvancePair | None = None,
         hindsight_zones: float = 0.0,
         obstacles: int = 0,
         zone_clearance: float = 0.0,
@@ -313,7 +317,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             catch_radius=catch_radius,
             stage_key=stage_key,
             failures_under_every_goal=failures_under_every_goal,
-            deliveries_bootstrap=deliveries_bootstrap,
+            delivery_bootstrap=delivery_bootstrap,
+            advance_pair=advance_pair,
         )
         self.zones: ZoneRelabeller | None = None
         if hindsight_zones:

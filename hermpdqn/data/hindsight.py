@@ -115,10 +115,18 @@ Strategy = Literal["future", "final", "episode", "none"]
 STRATEGIES: tuple[str, ...] = get_args(Strategy)
 GsmSubgoal = Literal["catch", "reach"]
 GSM_SUBGOALS: tuple[str, ...] = get_args(GsmSubgoal)
+DeliveryBootstrap = Literal["real", "none", "all"]
+DELIVERY_BOOTSTRAPS: tuple[str, ...] = get_args(DeliveryBootstrap)
 DEFAULT_CATCH_RADIUS: float = 0.09
 """The relay task's catch radius (``RelayNavigationEnv.catch_radius``, original code)."""
 
 ComputeReward = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+AdvancePair = Callable[
+    [torch.Tensor, torch.Tensor, torch.Tensor],
+    tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor],
+]
+STATE_SUPPLIES: tuple[str, str] = ("state", "supplies")
+"""The multi-stage relay task's supplies of all K pairs, ``[K, 2]`` per row."""
 
 NEXT_ACHIEVED_GOAL = ("next", keys.ACHIEVED_GOAL)
 NEXT_DESIRED_GOAL = ("next", keys.DESIRED_GOAL)
@@ -206,13 +214,21 @@ class HindsightRelabeller:
         stage_key: with goal switching, where a transition's stage lies (the env's
             ``stage_key``: ``("state", "carrying")`` for the relay task, ``("state", "stage")``
             for the multi-stage relay task); even stages fetch, odd stages carry.
-        deliveries_bootstrap: with several pairs, whether a real-goal delivery that is not the
-            last one bootstraps into the next pair's fetching value (``True``, case 1 of the
-            module docstring) or is a terminal success of its stage (``False``), as a hindsight
-            success of a carrying stage is. Under ``True`` the networks, which cannot tell a
+        delivery_bootstrap: with several pairs, which deliveries that are not the last pair's
+            bootstrap into the next pair's fetching value: ``"real"`` (default; case 1 of the
+            module docstring: real-goal deliveries bootstrap, hindsight successes of a carrying
+            stage are terminal), ``"none"`` (every delivery is a terminal success of its stage)
+            or ``"all"`` (a hindsight success of an intermediate carrying stage bootstraps too,
+            from the state the environment would have written had the target lain at the
+            hindsight goal: ``advance_pair``). Under ``"real"`` the networks, which cannot tell a
             hindsight goal from a real target, learn that reaching a carrying-stage goal is worth
             0 from the hindsight rows and ``γ·V(next pair)`` from the real ones, so flying on
-            beside a real target can look better than delivering to it.
+            beside a real target can look better than delivering to it; ``"all"`` makes both
+            agree.
+        advance_pair: with ``delivery_bootstrap="all"``, the environment's
+            ``advance_pair(next_observation, stage, supplies) -> (observation, desired_goal,
+            stage, has_next)``: what it writes after a delivery at the same position
+            (:meth:`~hermpdqn.envs.MultiRelayNavigationEnv.advance_pair`).
     """
 
     def __init__(
@@ -229,12 +245,19 @@ class HindsightRelabeller:
         catch_action: int = keys.CATCH,
         stage_key: tuple[str, ...] = DEFAULT_STAGE_KEY,
         failures_under_every_goal: bool = False,
-        deliveries_bootstrap: bool = True,
+        delivery_bootstrap: DeliveryBootstrap = "real",
+        advance_pair: AdvancePair | None = None,
     ) -> None:
         if strategy not in STRATEGIES:
             raise ValueError(f"strategy={strategy!r} is not one of {STRATEGIES}")
         if isinstance(k, bool) or not isinstance(k, int) or k < 0:
             raise ValueError(f"k={k!r} must be an int >= 0 (hindsight goals per transition)")
+        if delivery_bootstrap not in DELIVERY_BOOTSTRAPS:
+            raise ValueError(
+                f"delivery_bootstrap={delivery_bootstrap!r} is not one of {DELIVERY_BOOTSTRAPS}"
+            )
+        if delivery_bootstrap == "all" and advance_pair is None:
+            raise ValueError("delivery_bootstrap='all' needs the env's advance_pair")
         if gsm_subgoal not in GSM_SUBGOALS:
             raise ValueError(f"gsm_subgoal={gsm_subgoal!r} is not one of {GSM_SUBGOALS}")
         if not (isinstance(catch_radius, int | float) and catch_radius > 0):
@@ -251,7 +274,8 @@ class HindsightRelabeller:
         self.catch_radius = float(catch_radius)
         self.catch_action = int(catch_action)
         self.failures_under_every_goal = bool(failures_under_every_goal)
-        self.deliveries_bootstrap = bool(deliveries_bootstrap)
+        self.delivery_bootstrap: DeliveryBootstrap = delivery_bootstrap
+        self.advance_pair = advance_pair
         self.stage_key: tuple[str, ...] = (
             (stage_key,) if isinstance(stage_key, str) else tuple(stage_key)
         )
@@ -284,6 +308,8 @@ class HindsightRelabeller:
             out += [self.stage_key, (nxt, *self.stage_key)]
             if self.gsm_subgoal == "catch":
                 out += [(keys.ACHIEVED_GOAL,), tuple(keys.ACTION_TYPE)]
+            if self.delivery_bootstrap == "all":
+                out += [(nxt, keys.OBSERVATION), STATE_SUPPLIES]
         return out
 
     def goal_offsets(
@@ -333,8 +359,19 @@ class HindsightRelabeller:
             catch = changes & pre_catch
             # A real-goal delivery that changes the stage is not terminal (case 1), unless
             # deliveries do not bootstrap; hindsight successes and the last delivery are.
-            bootstraps = changes if self.deliveries_bootstrap else catch
+            bootstraps = catch if self.delivery_bootstrap == "none" else changes
             reached = reached & (m | ~bootstraps)
+            if self.delivery_bootstrap == "all" and self.advance_pair is not None:
+                # A hindsight success of an intermediate carrying stage: the delivery had the
+                # target lain at the goal, bootstrapping into the next pair as a real one does.
+                obs, supply, after, has_next = self.advance_pair(
+                    nxt.get(keys.OBSERVATION), stage, batch.get(STATE_SUPPLIES)
+                )
+                delivered = reached & m & ~pre_catch & has_next
+                reached = reached & ~delivered
+                _put(nxt, keys.OBSERVATION, torch.where(delivered, obs, nxt.get(keys.OBSERVATION)))
+                next_goal = torch.where(delivered, supply, next_goal)
+                nxt.set(self.stage_key, torch.where(delivered, after, next_stage))
             if self.gsm_subgoal == "catch":
                 # Stage-1 hindsight goal (case 2): reached by a CATCH within catch_radius of it,
                 # judged where the UAV performs the CATCH (its position before the move).
@@ -382,5 +419,5 @@ class HindsightRelabeller:
             f"gsm_subgoal={self.gsm_subgoal!r}, catch_radius={self.catch_radius}, "
             f"stage_key={self.stage_key!r}, "
             f"failures_under_every_goal={self.failures_under_every_goal}, "
-            f"deliveries_bootstrap={self.deliveries_bootstrap})"
+            f"delivery_bootstrap={self.delivery_bootstrap!r})"
         )

@@ -23,6 +23,8 @@ MAX_PAIRS: int = 4
 """Most supply–target pairs an episode may hold."""
 STEPS_PER_PAIR: int = 100
 """The default horizon is this many steps per pair (the relay task's 100 for one pair)."""
+_CARRY_FEATURE: int = 5
+"""Where the observation holds the carrying flag (``[x, y, v, cos θ, sin θ, carrying, …]``)."""
 
 
 class MultiRelayNavigationEnv(RelayNavigationEnv):
@@ -137,6 +139,29 @@ class MultiRelayNavigationEnv(RelayNavigationEnv):
         state["supplies"] = s["supplies"]
         state["targets"] = s["targets"]
         return out
+
+    def advance_pair(
+        self, observation: torch.Tensor, stage: torch.Tensor, supplies: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """What the env writes after a delivery of the pair of ``stage`` at the same position.
+
+        ``observation`` [B, F] (a carrying step's next observation), ``stage`` [B, 1],
+        ``supplies`` [B, K, 2]. Returns the observation with the carrying flag cleared and the
+        next pair's one-hot, the next pair's supply as the desired goal [B, 2], the next stage
+        ``2·(pair + 1)`` [B, 1], and ``has_next`` [B, 1] (False for the last pair, whose rows are
+        returned unchanged). Used by the hindsight replay (``delivery_bootstrap="all"``): had the
+        target lain where the UAV is, the delivery would have moved on exactly like this.
+        """
+        pair = torch.div(stage.long(), 2, rounding_mode="floor")  # [B, 1]
+        has_next = pair < self.pairs - 1
+        nxt = torch.where(has_next, pair + 1, pair)
+        base = RelayNavigationEnv.obs_dim
+        obs = observation.clone()
+        obs[:, _CARRY_FEATURE] = torch.where(has_next.squeeze(-1), 0.0, obs[:, _CARRY_FEATURE])
+        one_hot = torch.nn.functional.one_hot(nxt.squeeze(-1), self.pairs).to(obs.dtype)
+        obs[:, base : base + self.pairs] = one_hot
+        supply = supplies.gather(1, nxt.unsqueeze(-1).expand(-1, 1, 2)).squeeze(1)
+        return obs, supply, torch.where(has_next, 2 * nxt, stage.long()), has_next
 
     def _on_delivery(self, delivered: torch.Tensor) -> torch.Tensor:
         """The last pair's delivery is the success; an earlier one moves on to the next pair."""
