@@ -57,7 +57,12 @@ Learning signal, per kind of transition (``r``: reward, ``term``: bootstrap cut)
    ``r = compute_reward(next achieved, goal)``, terminal on success, except a real-goal
    delivery that changes the stage (not the last pair's): ``r = 0`` and not terminal, so it
    bootstraps into the next pair's fetching value, as the catch does (3). With the real goal
-   this is exactly the task's termination.
+   this is exactly the task's termination. ``delivery_bootstrap`` changes the intermediate
+   deliveries: ``"none"`` makes the real one a terminal success of its stage, ``"all"`` makes a
+   hindsight success of an intermediate carrying stage bootstrap too, from the state the
+   environment would have written had the target lain at the hindsight goal (the next pair's
+   one-hot and supply: the env's ``advance_pair``), so hindsight and real goals agree on what
+   reaching a carrying-stage goal is worth.
 2. **Pre-catch, hindsight goal** g' (a UAV position reached before/at the catch): with
    ``gsm_subgoal="catch"`` (default) g' is read as "a supply lying at g'": the sub-goal is
    reached only by a CATCH performed within ``catch_radius`` of g' (judged at the UAV's
