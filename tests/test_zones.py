@@ -62,7 +62,7 @@ def test_a_zone_on_the_future_position_hand_computed() -> None:
     mask = torch.ones(3, dtype=torch.bool)
     goals = (batch["desired_goal"], batch["next", "desired_goal"])
     zr.relabel(batch, future, mask, goals, torch.Generator().manual_seed(0))
-    assert batch[ZONE_RELABELLED].tolist() == [True, True, False]
+    assert batch[ZONE_RELABELLED].squeeze(-1).tolist() == [True, True, False]
     torch.testing.assert_close(
         batch["state", "obstacles"][:2, 0], torch.tensor([[0.2, 0.0, 0.1]] * 2)
     )
@@ -96,7 +96,7 @@ def test_no_zone_near_a_goal_and_none_on_a_real_collision() -> None:
     future = torch.tensor([[0.2, 0.0], [0.6, 0.0]])
     goals = (batch["desired_goal"], batch["next", "desired_goal"])
     zr.relabel(batch, future, torch.ones(2, dtype=torch.bool), goals, torch.Generator())
-    assert batch[ZONE_RELABELLED].tolist() == [False, False]
+    assert batch[ZONE_RELABELLED].squeeze(-1).tolist() == [False, False]
 
 
 def _collect(env, steps: int, seed: int = 0) -> TensorDict:
@@ -130,7 +130,7 @@ def test_sampled_zones_are_exact_counterfactual_transitions(env_class) -> None:
     )
     buffer.extend_trajectories(_collect(env, 300))
     s = buffer.sample(4096)
-    new = s[ZONE_RELABELLED]
+    new = s[ZONE_RELABELLED].squeeze(-1)
     assert 0.05 < new.float().mean() < 1.0
     p0, p1, z = s["state", "position"], s["next", "state", "position"], s["state", "obstacles"]
     hit = segment_hits_circle(

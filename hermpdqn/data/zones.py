@@ -45,7 +45,8 @@ from hermpdqn.envs.base import OBSTACLE_RADIUS_RANGE, segment_hits_circle, zone_
 STATE_OBSTACLES: tuple[str, str] = ("state", "obstacles")
 STATE_COLLIDED: tuple[str, str] = ("state", "collided")
 ZONE_RELABELLED: tuple[str, str] = ("hindsight", "zone_relabelled")
-"""Diagnostic written into every sample: which rows trained on a counterfactual zone."""
+"""Diagnostic written into every sample ([B, 1], as the goal rule's ``("hindsight", "relabelled")``):
+which rows trained on a counterfactual zone."""
 
 
 class ZoneRelabeller:
@@ -187,7 +188,7 @@ class ZoneRelabeller:
         nxt.set(keys.REWARD, reward)
         if batch.get(keys.REWARD, None) is not None:
             batch.set(keys.REWARD, reward)
-        batch.set(ZONE_RELABELLED, valid)
+        batch.set(ZONE_RELABELLED, v)
         return batch
 
     def __repr__(self) -> str:
