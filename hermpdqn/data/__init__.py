@@ -1,4 +1,5 @@
-"""Hindsight replay (paper §4.2-4.3): the relabelling rule and the replay buffer."""
+"""Hindsight replay (paper §4.2-4.3): the relabelling rule, the replay buffer, and the
+counterfactual no-fly zones of the obstacle tasks."""
 
 from __future__ import annotations
 
@@ -12,6 +13,7 @@ from hermpdqn.data.hindsight import (
 )
 from hermpdqn.data.protocol import PlainReplay, ReplayBufferProtocol, check_replay_buffer
 from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
+from hermpdqn.data.zones import ZoneRelabeller
 
 __all__ = [
     "STRATEGIES",
@@ -25,6 +27,7 @@ __all__ = [
     "PlainReplay",
     "ReplayBufferProtocol",
     "Strategy",
+    "ZoneRelabeller",
     "check_replay_buffer",
     "relabel_probability",
     "segment_offsets",
