@@ -55,6 +55,7 @@ BAD: dict[str, list[typing.Any]] = {
     "replay.k": [-1],
     "replay.gsm_subgoal": ["touch"],
     "replay.delivery_bootstrap": ["some", "all"],  # all: on the direct task
+    "replay.hindsight_zones_placement": ["ahead"],
     "replay.hindsight_zones": [-0.1, 1.5, 0.5],  # 0.5: on the direct task, which has no zones
     "exploration.eps_initial": [1.5],
     "exploration.eps_final": [-0.1],

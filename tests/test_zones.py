@@ -61,7 +61,8 @@ def test_a_zone_on_the_future_position_hand_computed() -> None:
     future = torch.tensor([[0.2, 0.0], [0.2, 0.0], [0.2, 0.0]])
     mask = torch.ones(3, dtype=torch.bool)
     goals = (batch["desired_goal"], batch["next", "desired_goal"])
-    zr.relabel(batch, future, mask, goals, torch.Generator().manual_seed(0))
+    g = torch.Generator().manual_seed(0)
+    zr.relabel(batch, zr.path_zones(future, g), mask, goals, g)
     assert batch[ZONE_RELABELLED].squeeze(-1).tolist() == [True, True, False]
     torch.testing.assert_close(
         batch["state", "obstacles"][:2, 0], torch.tensor([[0.2, 0.0, 0.1]] * 2)
@@ -95,7 +96,8 @@ def test_no_zone_near_a_goal_and_none_on_a_real_collision() -> None:
     # row 0: a zone at 0.2 of radius 0.1 would come within 0.1 of the goal at 0.3
     future = torch.tensor([[0.2, 0.0], [0.6, 0.0]])
     goals = (batch["desired_goal"], batch["next", "desired_goal"])
-    zr.relabel(batch, future, torch.ones(2, dtype=torch.bool), goals, torch.Generator())
+    g = torch.Generator()
+    zr.relabel(batch, zr.path_zones(future, g), torch.ones(2, dtype=torch.bool), goals, g)
     assert batch[ZONE_RELABELLED].squeeze(-1).tolist() == [False, False]
 
 
@@ -173,11 +175,90 @@ def test_sampled_zones_are_exact_counterfactual_transitions(env_class) -> None:
     assert ZONE_RELABELLED not in plain.sample(64).keys(include_nested=True)
 
 
+def test_detour_zones_hand_computed() -> None:
+    """A flight from (0, 0) to (1, 0) over (0.5, 0.3) bulges 0.3 from its chord: the zone at the
+    chord's middle gets 0.9 of its clearance, capped at the range's top; a straight flight gets
+    none."""
+    zr = ZoneRelabeller(probability=1.0, num_zones=1, goal_clearance=0.1, placement="detour")
+    start = torch.tensor([[0.0, 0.0], [0.0, 0.0]])
+    bulge = [[0.5, 0.3], [1.0, 0.0], [1.0, 0.0]]
+    straight = [[0.5, 0.0], [1.0, 0.0], [1.0, 0.0]]
+    path = torch.tensor([bulge, straight])
+    g = torch.Generator().manual_seed(1)
+    zone, found = zr.detour_zones(start, path, g)
+    assert found.tolist() == [True, False]
+    u = zone[0, 0]  # the centre is (u, 0) with u in [0.25, 0.75]
+    assert 0.25 <= u <= 0.75 and zone[0, 1] == 0.0
+
+    # clearance: the distance from (u, 0) to the two segments of the bulging flight
+    def seg(a, b, p):
+        a, b, p = map(torch.tensor, (a, b, p))
+        t = ((p - a) @ (b - a) / ((b - a) @ (b - a))).clamp(0, 1)
+        return torch.linalg.vector_norm(p - (a + t * (b - a)))
+
+    c = (float(u), 0.0)
+    clearance = min(seg((0.0, 0.0), (0.5, 0.3), c), seg((0.5, 0.3), (1.0, 0.0), c))
+    torch.testing.assert_close(zone[0, 2], torch.clamp(0.9 * clearance, max=0.15))
+    # the flight never enters it
+    pts = torch.tensor([[0.0, 0.0], *bulge])
+    hit = segment_hits_circle(
+        pts[:-1, 0], pts[:-1, 1], pts[1:, 0], pts[1:, 1], zone[0, 0], zone[0, 1], zone[0, 2]
+    )
+    assert not bool(hit.any())
+
+
+def test_detour_zones_in_the_buffer_lie_across_the_line_to_a_goal_the_flight_avoided() -> None:
+    env = DirectNavigationEnv(32, obstacles=3, seed=0)
+    buffer = HindsightReplayBuffer(
+        capacity=20_000,
+        compute_reward=env.compute_reward,
+        hindsight_zones=1.0,
+        obstacles=3,
+        zone_clearance=0.1,
+        zone_placement="detour",
+        seed=1,
+    )
+    buffer.extend_trajectories(_collect(env, 300))
+    s = buffer.sample(4096)
+    new = s[ZONE_RELABELLED].squeeze(-1)
+    assert new.any()
+    assert bool(s["hindsight", "relabelled"].squeeze(-1)[new].all()), "hindsight rows only"
+    stored = buffer.storage.root
+    index, goal_index = s["index"], s["hindsight", "goal_index"]
+    changed = (s["state", "obstacles"] != stored["state", "obstacles"].index_select(0, index)).any(
+        -1
+    )
+    assert torch.equal(changed.any(-1), new)
+    zone = s["state", "obstacles"][changed]
+    start, goal = s["state", "position"][new], s["desired_goal"][new]
+    # across the straight line: the centre lies on the chord
+    chord = goal - start
+    cross = chord[:, 0] * (zone[:, 1] - start[:, 1]) - chord[:, 1] * (zone[:, 0] - start[:, 0])
+    assert bool((cross.abs() < 1e-4).all())
+    # and the flight from t to the goal step never entered it
+    positions = stored["next", "state", "position"]
+    for z, i, j, p0 in zip(
+        zone[:100], index[new][:100], goal_index[new][:100], start[:100], strict=False
+    ):
+        steps = (j - i) % buffer.capacity
+        pts = torch.cat((p0[None], positions[(i + torch.arange(steps + 1)) % buffer.capacity]))
+        hit = segment_hits_circle(
+            pts[:-1, 0], pts[:-1, 1], pts[1:, 0], pts[1:, 1], z[0], z[1], z[2]
+        )
+        assert not bool(hit.any())
+
+
 def test_bad_arguments_are_named() -> None:
     with pytest.raises(ValueError, match="needs an env with no-fly zones"):
         HindsightReplayBuffer(capacity=64, compute_reward=lambda a, d: a, hindsight_zones=0.5)
     with pytest.raises(ValueError, match="probability=1.5"):
         ZoneRelabeller(probability=1.5, num_zones=3, goal_clearance=0.1)
+    with pytest.raises(ValueError, match="placement='ahead'"):
+        ZoneRelabeller(probability=0.5, num_zones=3, goal_clearance=0.1, placement="ahead")
+    with pytest.raises(ValueError, match="strategy='none' draws none"):
+        HindsightReplayBuffer(
+            capacity=64, strategy="none", hindsight_zones=0.5, obstacles=3, zone_placement="detour"
+        )
     with pytest.raises(ValueError, match="num_zones=0"):
         ZoneRelabeller(probability=0.5, num_zones=0, goal_clearance=0.1)
 

@@ -30,6 +30,7 @@ ENV_NAMES = ("direct", "relay", "relay_multi")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
 GSM_SUBGOALS = ("catch", "reach")
 DELIVERY_BOOTSTRAPS = ("real", "none", "all")
+ZONE_PLACEMENTS = ("path", "detour")
 PARAM_BOUNDS = ("invert_gradients", "tanh")
 LOSS_FUNCTIONS = ("mse", "huber")
 PARAM_NOISES = ("none", "gaussian", "ou")
@@ -120,6 +121,8 @@ ALLOWED: dict[str, str] = {
     "replay.k": "must be >= 0",
     "replay.gsm_subgoal": _one_of(GSM_SUBGOALS),
     "replay.failures_under_every_goal": "must be true or false",
+    "replay.hindsight_zones_placement": _one_of(ZONE_PLACEMENTS) + ", and detour only with a "
+    "hindsight strategy (replay.strategy other than none)",
     "replay.delivery_bootstrap": _one_of(DELIVERY_BOOTSTRAPS) + ", and all only on env=relay_multi",
     "replay.hindsight_zones": "must be in [0, 1], and above 0 only with no-fly zones "
     "(env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
@@ -365,6 +368,9 @@ class ReplayConfig:
     hindsight_zones: float = 0.0
     """Obstacle tasks: the fraction of sampled transitions trained on a counterfactual no-fly
     zone placed on the path the UAV flew afterwards (``hermpdqn.data.zones``); 0: none."""
+    hindsight_zones_placement: str = "path"
+    """Where the counterfactual zones go: path (on or beside a later position of the flight) or
+    detour (across the straight line to a hindsight goal that the flight there went around)."""
     sample_loss_keys_only: bool = True
     """Samples carry only the keys the loss reads (its ``in_keys``) and the relabeller needs,
     not the raw physics under ``state`` (faster sampling; see
@@ -378,6 +384,15 @@ class ReplayConfig:
         _check(self.k >= 0, "replay.k", self.k)
         _check(0.0 <= self.hindsight_zones <= 1.0, "replay.hindsight_zones", self.hindsight_zones)
         _check_choice("replay.delivery_bootstrap", self.delivery_bootstrap, DELIVERY_BOOTSTRAPS)
+        _check_choice(
+            "replay.hindsight_zones_placement", self.hindsight_zones_placement, ZONE_PLACEMENTS
+        )
+        _check(
+            self.hindsight_zones_placement != "detour" or self.strategy != "none",
+            "replay.hindsight_zones_placement",
+            self.hindsight_zones_placement,
+            f"; replay.strategy is {self.strategy}",
+        )
 
 
 @dataclass

@@ -95,7 +95,7 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
     where the config sets it other than ``"real"``;
     ``failures_under_every_goal=True`` where the config sets it; with
     ``replay.hindsight_zones`` also ``hindsight_zones``, the env's ``obstacles`` and
-    ``zone_clearance``), and must offer
+    ``zone_clearance``, and ``zone_placement`` unless it is ``"path"``), and must offer
     ``extend_trajectories(batch)``, ``sample(batch_size)``, ``__len__``, ``state_dict`` and
     ``load_state_dict`` like :class:`hermpdqn.data.HindsightReplayBuffer`; where it also offers
     ``sample_minibatches(batch_size, n)``, the trainer draws an episode's n minibatches with one
@@ -125,6 +125,8 @@ def make_replay(cfg: TrainConfig, env: EnvBase) -> Any:
         gsm["obstacles"] = int(env.obstacles)
         # the env's keep-clear distance around its goals (relay supplies: the catch radius)
         gsm["zone_clearance"] = max(float(env.goal_radius), float(getattr(env, "catch_radius", 0)))
+        if cfg.replay.hindsight_zones_placement != "path":
+            gsm["zone_placement"] = cfg.replay.hindsight_zones_placement
     return cls(
         capacity=cfg.replay.capacity,
         compute_reward=env.compute_reward,

@@ -54,7 +54,7 @@ from hermpdqn.data.hindsight import (
 )
 from hermpdqn.data.staging import EpisodeStaging, LeafReader, flat_key
 from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
-from hermpdqn.data.zones import STATE_COLLIDED, STATE_OBSTACLES, ZoneRelabeller
+from hermpdqn.data.zones import STATE_COLLIDED, STATE_OBSTACLES, ZonePlacement, ZoneRelabeller
 
 logger = logging.getLogger(__name__)
 
@@ -261,6 +261,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         obstacles: the env's number of no-fly zones M (with ``hindsight_zones``).
         zone_clearance: with ``hindsight_zones``, how far a new zone's edge stays from the goals
             (the env's keep-clear distance).
+        zone_placement: with ``hindsight_zones``, ``"path"`` or ``"detour"`` (see
+            :class:`~hermpdqn.data.zones.ZoneRelabeller`).
         batch_size: default sample size.
         seed: seed of the buffer's own ``torch.Generator`` (indices and goals); ``None`` draws
             it from torch's global generator.
@@ -290,6 +292,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         hindsight_zones: float = 0.0,
         obstacles: int = 0,
         zone_clearance: float = 0.0,
+        zone_placement: ZonePlacement = "path",
         batch_size: int = 128,
         seed: int | None = None,
         storage: Literal["tensor", "memmap"] = "tensor",
@@ -327,8 +330,16 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                     f"hindsight_zones={hindsight_zones!r} needs an env with no-fly zones "
                     f"(obstacles >= 1), got obstacles={obstacles!r}"
                 )
+            if zone_placement == "detour" and strategy == "none":
+                raise ValueError(
+                    "zone_placement='detour' places zones on the way to hindsight goals; "
+                    "strategy='none' draws none"
+                )
             self.zones = ZoneRelabeller(
-                probability=hindsight_zones, num_zones=obstacles, goal_clearance=zone_clearance
+                probability=hindsight_zones,
+                num_zones=obstacles,
+                goal_clearance=zone_clearance,
+                placement=zone_placement,
             )
         if storage == "tensor":
             store: Storage = EpisodeTensorStorage(capacity)
@@ -660,7 +671,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                     torch.where(m, new_goal, data.get(keys.DESIRED_GOAL)),
                     torch.where(m, new_goal, data.get(("next", keys.DESIRED_GOAL))),
                 )
-                self._relabel_zones(data, index, goals)
+                self._relabel_zones(data, index, goals, offset, mask)
             self.relabeller.relabel(data, new_goal, mask)
             data.set(GOAL_INDEX, goal_index)
         elif self.zones is not None:
@@ -669,15 +680,33 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         return data, info
 
     def _relabel_zones(
-        self, data: TensorDictBase, index: torch.Tensor, goals: tuple[torch.Tensor, ...]
+        self,
+        data: TensorDictBase,
+        index: torch.Tensor,
+        goals: tuple[torch.Tensor, ...],
+        goal_offset: torch.Tensor | None = None,
+        relabelled: torch.Tensor | None = None,
     ) -> None:
-        """Counterfactual no-fly zones on the sampled rows (before the goal relabelling)."""
-        sampler = self.sampler
-        to_end = sampler.length.index_select(0, index) - 1 - sampler.step.index_select(0, index)
-        offset, mask = self.zones.future_offsets(to_end, self._rng)
+        """Counterfactual no-fly zones on the sampled rows (before the goal relabelling);
+        ``goal_offset`` / ``relabelled``: the hindsight goals' steps and rows (``"detour"``)."""
+        sampler, zones = self.sampler, self.zones
         position = self.storage.root.get(("next", *keys.STATE_POSITION))
+        if zones.placement == "detour":
+            mask = relabelled & (
+                torch.rand(index.shape[0], generator=self._rng) < zones.probability
+            )
+            steps = int(goal_offset[mask].max()) + 1 if bool(mask.any()) else 1
+            # the positions reached after steps t .. k (k: the goal step), the goal repeated
+            upto = torch.minimum(torch.arange(steps).unsqueeze(0), goal_offset.unsqueeze(-1))
+            rows = (index.unsqueeze(-1) + upto) % self.capacity
+            path = position.index_select(0, rows.reshape(-1)).view(*rows.shape, -1)
+            new_zone, found = zones.detour_zones(data.get(keys.STATE_POSITION), path, self._rng)
+            zones.relabel(data, new_zone, mask & found, goals, self._rng)
+            return
+        to_end = sampler.length.index_select(0, index) - 1 - sampler.step.index_select(0, index)
+        offset, mask = zones.future_offsets(to_end, self._rng)
         future = position.index_select(0, (index + offset) % self.capacity)
-        self.zones.relabel(data, future, mask, goals, self._rng)
+        zones.relabel(data, zones.path_zones(future, self._rng), mask, goals, self._rng)
 
     def sample_minibatches(self, batch_size: int, num_batches: int) -> tuple[TensorDictBase, ...]:
         """``num_batches`` independent relabelled minibatches of ``batch_size`` rows, in one draw.

@@ -27,6 +27,13 @@ The rule, per sampled transition at step ``t``, with probability ``probability``
 - where the step now enters the new zone it is the environment's collision: terminated, not a
   success, reward −1, not truncated.
 
+``placement="detour"`` teaches the other half, the way around: for a row trained on a hindsight
+goal ``g'`` (a position reached at step ``k ≥ t``), the zone is centred on the straight line from
+``p_t`` to ``g'`` and sized to stay clear of every step the UAV flew from ``t`` to ``k``; such a
+zone exists only where that flight bulged away from the straight line (after a turn, an
+exploratory action), and then the stored flight is one that went around a zone blocking the
+straight path to its goal, exactly, step by step.
+
 It runs before the goal relabelling rule (:class:`~hermpdqn.data.hindsight.HindsightRelabeller`),
 which then sees the rewritten transition as the environment would have written it, and judges
 goals on it as on any other (a collision is a goal-independent failure).
@@ -35,6 +42,7 @@ goals on it as on any other (a collision is a goal-independent failure).
 from __future__ import annotations
 
 import math
+from typing import Literal, get_args
 
 import torch
 from tensordict import TensorDictBase
@@ -42,6 +50,8 @@ from tensordict import TensorDictBase
 from hermpdqn import keys
 from hermpdqn.envs.base import OBSTACLE_RADIUS_RANGE, segment_hits_circle, zone_features
 
+ZonePlacement = Literal["path", "detour"]
+ZONE_PLACEMENTS: tuple[str, ...] = get_args(ZonePlacement)
 STATE_OBSTACLES: tuple[str, str] = ("state", "obstacles")
 STATE_COLLIDED: tuple[str, str] = ("state", "collided")
 ZONE_RELABELLED: tuple[str, str] = ("hindsight", "zone_relabelled")
@@ -60,6 +70,9 @@ class ZoneRelabeller:
         cover_max: ``ρ`` is uniform in ``[0, cover_max)``; the zone covers the future position
             where ``ρ < 1`` (``cover_max = 2``: half the time).
         radius_range: radii of the new zones (the environment's).
+        placement: ``"path"`` (a zone on or beside a later position of the flight,
+            :meth:`path_zones`) or ``"detour"`` (a zone across the straight line to a hindsight
+            goal that the flight there went around, :meth:`detour_zones`; hindsight rows only).
     """
 
     def __init__(
@@ -70,6 +83,7 @@ class ZoneRelabeller:
         goal_clearance: float,
         cover_max: float = 2.0,
         radius_range: tuple[float, float] = OBSTACLE_RADIUS_RANGE,
+        placement: ZonePlacement = "path",
     ) -> None:
         if isinstance(probability, bool) or not (
             isinstance(probability, int | float) and 0.0 < probability <= 1.0
@@ -83,6 +97,8 @@ class ZoneRelabeller:
             raise ValueError(f"goal_clearance={goal_clearance!r} must be a number >= 0")
         if not (isinstance(cover_max, int | float) and cover_max > 0):
             raise ValueError(f"cover_max={cover_max!r} must be a positive number")
+        if placement not in ZONE_PLACEMENTS:
+            raise ValueError(f"placement={placement!r} is not one of {ZONE_PLACEMENTS}")
         low, high = radius_range
         if not 0 < low <= high:
             raise ValueError(f"radius_range={radius_range!r} must satisfy 0 < low <= high")
@@ -91,6 +107,7 @@ class ZoneRelabeller:
         self.goal_clearance = float(goal_clearance)
         self.cover_max = float(cover_max)
         self.radius_range = (float(low), float(high))
+        self.placement: ZonePlacement = placement
 
     @property
     def in_keys(self) -> list[tuple[str, ...]]:
@@ -122,30 +139,70 @@ class ZoneRelabeller:
         off = (u[1] * (steps_to_end + 1)).long()
         return torch.minimum(off, steps_to_end.long()), mask
 
-    def relabel(
-        self,
-        batch: TensorDictBase,
-        future_position: torch.Tensor,
-        mask: torch.Tensor,
-        goals: tuple[torch.Tensor, ...],
-        generator: torch.Generator,
-    ) -> TensorDictBase:
-        """Rewrite the rows of ``batch`` [B] in ``mask`` under a counterfactual zone, in place.
-
-        ``future_position`` [B, 2]: ``p_j`` of each row; ``goals``: the [B, 2+] goals the row will
-        be trained on (the goal and the next goal, after any hindsight choice), kept clear.
-        """
-        nxt = batch.get("next")
-        b, m = mask.shape[0], self.num_zones
-        zones = batch.get(STATE_OBSTACLES)
-        p0, p1 = batch.get(keys.STATE_POSITION), nxt.get(keys.STATE_POSITION)
-        u = torch.rand(4, b, generator=generator, device=mask.device)
+    def path_zones(self, future_position: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+        """``placement="path"``: [B, 3] zones (cx, cy, r) of the environment's radii centred within
+        ``cover_max·r`` of ``future_position`` [B, 2] (``p_j``; see the module docstring)."""
+        u = torch.rand(
+            3, future_position.shape[0], generator=generator, device=future_position.device
+        )
         low, high = self.radius_range
         radius = low + (high - low) * u[0]
         reach = self.cover_max * u[1] * radius
         angle = (2.0 * math.pi) * u[2]
         cx = future_position[:, 0] + reach * torch.cos(angle)
         cy = future_position[:, 1] + reach * torch.sin(angle)
+        return torch.stack((cx, cy, radius), -1)
+
+    def detour_zones(
+        self, start: torch.Tensor, path: torch.Tensor, generator: torch.Generator
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``placement="detour"``: zones across the straight line to a reached goal that the flight
+        there went around.
+
+        ``start`` [B, 2] is the UAV at t, ``path`` [B, L, 2] the positions it reached after each
+        step up to the goal step (the last entry is the hindsight goal; shorter paths repeat it).
+        The zone is centred on the chord from ``start`` to the goal at a fraction ``U[0.25,
+        0.75]`` of it, with the largest radius of the environment's range that keeps it 10 % clear
+        of every step of the flight (each step a straight segment, as the collision test reads
+        it). Returns the [B, 3] zones and where one exists (the radius reaches the range's
+        minimum: the flight bulged around that point; a straight flight has none).
+        """
+        b = start.shape[0]
+        goal = path[:, -1]
+        u = 0.25 + 0.5 * torch.rand(b, generator=generator, device=start.device)
+        centre = start + u.unsqueeze(-1) * (goal - start)
+        points = torch.cat((start.unsqueeze(1), path), 1)  # [B, L + 1, 2]
+        a, d = points[:, :-1], points[:, 1:] - points[:, :-1]
+        rel = centre.unsqueeze(1) - a
+        length2 = (d * d).sum(-1)
+        along = torch.where(length2 > 0, (rel * d).sum(-1) / length2.clamp_min(1e-30), 0.0)
+        gap = rel - along.clamp(0.0, 1.0).unsqueeze(-1) * d
+        clearance = gap.square().sum(-1).min(-1).values.sqrt()  # [B]
+        low, high = self.radius_range
+        radius = (0.9 * clearance).clamp_max(high)
+        return torch.cat((centre, radius.unsqueeze(-1)), -1), radius >= low
+
+    def relabel(
+        self,
+        batch: TensorDictBase,
+        new_zone: torch.Tensor,
+        mask: torch.Tensor,
+        goals: tuple[torch.Tensor, ...],
+        generator: torch.Generator,
+    ) -> TensorDictBase:
+        """Rewrite the rows of ``batch`` [B] in ``mask`` under the counterfactual zone ``new_zone``
+        [B, 3] (``path_zones`` or ``detour_zones``), in place.
+
+        ``goals``: the [B, 2+] goals the row will be trained on (the goal and the next goal,
+        after any hindsight choice), kept clear. A row keeps its zones where the new one would
+        hold the UAV at t, come near a goal, or where the real step entered a zone.
+        """
+        nxt = batch.get("next")
+        b, m = mask.shape[0], self.num_zones
+        zones = batch.get(STATE_OBSTACLES)
+        p0, p1 = batch.get(keys.STATE_POSITION), nxt.get(keys.STATE_POSITION)
+        cx, cy, radius = new_zone.unbind(-1)
+        u = torch.rand(b, generator=generator, device=mask.device)
 
         def outside(px: torch.Tensor, py: torch.Tensor, margin: float) -> torch.Tensor:
             return (cx - px).square() + (cy - py).square() >= (radius + margin).square()
@@ -155,8 +212,7 @@ class ZoneRelabeller:
         valid &= (p0[:, 0] - cx).square() + (p0[:, 1] - cy).square() > radius.square()
         for goal in goals:
             valid &= outside(goal[:, 0], goal[:, 1], self.goal_clearance)
-        slot = torch.minimum((u[3] * m).long(), torch.tensor(m - 1))
-        new_zone = torch.stack((cx, cy, radius), -1)  # [B, 3]
+        slot = torch.minimum((u * m).long(), torch.tensor(m - 1))
         chosen = torch.nn.functional.one_hot(slot, m).bool() & valid.unsqueeze(-1)  # [B, M]
         zones = torch.where(chosen.unsqueeze(-1), new_zone.unsqueeze(1), zones)
         hit = segment_hits_circle(
@@ -195,5 +251,5 @@ class ZoneRelabeller:
         return (
             f"{type(self).__name__}(probability={self.probability}, num_zones={self.num_zones}, "
             f"goal_clearance={self.goal_clearance}, cover_max={self.cover_max}, "
-            f"radius_range={self.radius_range})"
+            f"radius_range={self.radius_range}, placement={self.placement!r})"
         )
