@@ -42,6 +42,14 @@ def start_cli(module: str, *args: str, cwd: Path, **env: str) -> subprocess.Pope
     )  # fmt: skip
 
 
+TINY_DEFAULTS = (
+    "logger=none", "progress=false", "num_envs=2", "eval.interval_episodes=0",
+    "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
+    "replay.capacity=2000", "episodes=3", "eval_episodes=20",
+)  # fmt: skip
+"""The defaults (compiled update included) on a tiny budget, for in-process runs."""
+
+
 def train_in_process(run_dir: Path, *overrides: str):
     """``python -m hermpdqn.train overrides... hydra.run.dir=run_dir`` in this process (the
     same composition and ``run_training``, without paying the CLI's imports): for a test whose

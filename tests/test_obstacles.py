@@ -330,17 +330,12 @@ def test_zone_features_need_zones_and_widen_the_networks(tmp_path) -> None:
     from hermpdqn.api import compose_config
     from hermpdqn.app.config import ConfigError, validate
     from hermpdqn.modules import goal_features_dim
-    from tests.cli import train_in_process
+    from tests.cli import TINY_DEFAULTS, train_in_process
 
     with pytest.raises(ConfigError, match=r"agent.zone_features=True: .*env.obstacles is 0"):
         validate(compose_config("direct", overrides=["agent.zone_features=true"]))
-    tiny = (
-        "logger=none", "progress=false", "num_envs=2", "eval.interval_episodes=0",
-        "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
-        "replay.capacity=2000", "episodes=3", "eval_episodes=20",
-    )  # fmt: skip
     run = tmp_path / "run"
-    train_in_process(run, "env=direct_obstacles", "agent.zone_features=true", *tiny)
+    train_in_process(run, "env=direct_obstacles", "agent.zone_features=true", *TINY_DEFAULTS)
     policy = hermpdqn.load_policy(run / "policy.pt")
     width = goal_features_dim(DirectNavigationEnv(1, obstacles=3).obs_dim, 2, 3)
     assert policy.actor_net.hidden[0].in_features == width

@@ -270,15 +270,10 @@ def test_a_run_with_hindsight_zones(tmp_path) -> None:
 
     from hermpdqn.api import compose_config
     from hermpdqn.app.config import validate
-    from tests.cli import train_in_process
+    from tests.cli import TINY_DEFAULTS, train_in_process
 
     with pytest.raises(ConfigError, match=r"replay.hindsight_zones=0.5: .*env.obstacles is 0"):
         validate(compose_config("direct", overrides=["replay.hindsight_zones=0.5"]))
-    tiny = (
-        "logger=none", "progress=false", "num_envs=2", "eval.interval_episodes=0",
-        "optim.updates_per_episode=2", "optim.learning_starts=32", "optim.batch_size=32",
-        "replay.capacity=2000", "episodes=3", "eval_episodes=20",
-    )  # fmt: skip
     run = tmp_path / "run"
-    train_in_process(run, "env=direct_obstacles", "replay.hindsight_zones=0.5", *tiny)
+    train_in_process(run, "env=direct_obstacles", "replay.hindsight_zones=0.5", *TINY_DEFAULTS)
     assert json.loads((run / "eval.json").read_text())["episodes"] == 20

@@ -212,7 +212,7 @@ class ZoneRelabeller:
         valid &= (p0[:, 0] - cx).square() + (p0[:, 1] - cy).square() > radius.square()
         for goal in goals:
             valid &= outside(goal[:, 0], goal[:, 1], self.goal_clearance)
-        slot = torch.minimum((u * m).long(), torch.tensor(m - 1))
+        slot = (u * m).long().clamp_max(m - 1)
         chosen = torch.nn.functional.one_hot(slot, m).bool() & valid.unsqueeze(-1)  # [B, M]
         zones = torch.where(chosen.unsqueeze(-1), new_zone.unsqueeze(1), zones)
         hit = segment_hits_circle(
