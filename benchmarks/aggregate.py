@@ -336,22 +336,21 @@ def wall_clock(records: Sequence[Record]) -> str:
 
 # ----------------------------------------------------------------------------------- figures
 def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list[Path]:
-    """The paper's Figs. 5 (direct) and 6 (relay), both panels, for the paper's protocol, and the
-    same figures of the defaults on the tasks beyond the paper (docs/beyond_the_paper.md): one
-    figure per env preset, UAVs and draw, one line per algorithm (hermpdqn.plotting)."""
+    """The paper's Figs. 5 (direct) and 6 (relay), both panels, for the paper's protocol and every
+    experiment on the tasks beyond it: per env preset, UAVs, draw (and experiment), one line per
+    algorithm."""
     from hermpdqn.plotting import plot_seed_bands
 
     figs: dict[tuple, dict[str, list[Record]]] = {}
     for (exp, algo, env, budget, num_envs, draw), runs in groups.items():
-        if exp in ("paper", "original") or (exp == "default" and env not in ("direct", "relay")):
-            figs.setdefault((env, budget, num_envs, draw), {})[algo] = runs
+        if exp in ("paper", "original") or env not in ("direct", "relay"):  # beyond the paper: all
+            figs.setdefault((env, budget, num_envs, draw, exp), {})[algo] = runs
     out = []
-    for (env, budget, num_envs, draw), by_algo in sorted(figs.items(), key=str):
-        window = 10 if env.startswith("direct") else 100
-        number = 5 if window == 10 else 6
-        draw_tag = "" if draw == LEGACY_DRAW else f"-{draw}"
-        suffix = (f"-ne{num_envs}" if num_envs else "") + draw_tag
-        path = figures_dir / f"fig{number}_{env}{suffix}.png"
+    for (env, budget, num_envs, draw, exp), by_algo in sorted(figs.items(), key=str):
+        window, number = (10, 5) if env.startswith("direct") else (100, 6)
+        tags = (f"-ne{num_envs}" if num_envs else "", "" if draw == LEGACY_DRAW else f"-{draw}")
+        named = "" if exp in ("paper", "original", "default") else f"-{exp}"
+        path = figures_dir / f"fig{number}_{env}{''.join(tags)}{named}.png"
         if path.is_file() and any(not r.curves for rs in by_algo.values() for r in rs):
             # Records from before results/*.json stored curves: redrawing would drop those
             # seeds from a figure drawn when their run folders were at hand.
@@ -372,7 +371,8 @@ def plot_curves(groups: dict[GroupKey, list[Record]], figures_dir: Path) -> list
             continue
         figures_dir.mkdir(parents=True, exist_ok=True)
         like = "as " if env.endswith(("_obstacles", "_multi")) else ""  # a task beyond the paper
-        title = f"{env}: training success ({like}paper Fig. {number}), mean ± std over seeds"
+        title = f"{env}{named.replace('-', ', ', 1)}: training success ({like}paper Fig. {number})"
+        title += ", mean ± std over seeds"
         out.append(plot_seed_bands(path, panels, episodes=budget, title=title))
     return out
 

@@ -187,19 +187,23 @@ def test_draws_are_tabled_apart_or_pooled(tmp_path: Path) -> None:
 def test_training_figures_of_the_paper_protocol_and_of_the_tasks_beyond_the_paper(
     tmp_path: Path,
 ) -> None:
-    """Figs. 5-6 are drawn for the paper's protocol, and for the defaults on the tasks beyond the
-    paper; the defaults on the paper's own tasks get none."""
+    """Figs. 5-6 are drawn for the paper's protocol, and for every experiment on the tasks beyond
+    the paper (one named after it besides the defaults'); the defaults on the paper's own tasks
+    get none."""
     curve = {"train/success_rate_10": {"episodes": [10, 20], "values": [0.1, 0.5]},
              "train/success_rate_total": {"episodes": [10, 20], "values": [0.1, 0.3]}}  # fmt: skip
     recs = [
         _record(f"{e}-{x}{s}", x, "hermpdqn", e, s, 0.8, curves=curve, num_envs=None)
-        for e, x in (("direct", "paper"), ("direct", "default"), ("direct_obstacles", "default"))
+        for e, x in (("direct", "paper"), ("direct", "default"), ("direct_obstacles", "default"),
+                     ("direct_obstacles", "lrq1e-3"))
         for s in (0, 1)
-    ]
+    ]  # fmt: skip
     _write(tmp_path / "results", *recs)
     records, _ = agg.load_records(tmp_path / "none", tmp_path / "results")
     figures = agg.plot_curves(agg.group_runs(records), tmp_path / "figures")
-    assert sorted(f.name for f in figures) == ["fig5_direct-d1.png", "fig5_direct_obstacles-d1.png"]
+    assert sorted(f.name for f in figures) == [
+        "fig5_direct-d1.png", "fig5_direct_obstacles-d1-lrq1e-3.png", "fig5_direct_obstacles-d1.png"
+    ]  # fmt: skip
     assert all(f.read_bytes()[:8] == PNG_MAGIC for f in figures)
 
 
