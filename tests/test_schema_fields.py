@@ -31,7 +31,7 @@ BAD: dict[str, list[typing.Any]] = {
     "env.preset": ["a b"],
     "env.max_steps": [0],
     "env.eval_max_steps": [0],
-    "env.pairs": [0, 5],
+    "env.pairs": [0, 5, 3],  # 3: on the direct task, which has no pairs
     "env.obstacles": [-1, 9],
     "agent.hidden_sizes": [[], [64, 0]],
     "agent.param_bounds": ["clip"],

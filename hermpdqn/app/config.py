@@ -83,7 +83,7 @@ ALLOWED: dict[str, str] = {
     "env.negative_acceleration": "must be true or false",
     "env.catch_far_hovers": "must be true or false",
     "env.goal_switching": "must be true or false",
-    "env.pairs": "must be an integer in 1..4 (supply-target pairs of relay_multi)",
+    "env.pairs": "must be an integer in 1..4 (supply-target pairs of relay_multi), and other than 2 only with env=relay_multi",
     "env.obstacles": "must be an integer in 0..8 (no-fly zones)",
     # agent
     "agent.qnet": "must be a mapping whose _target_ " + _CLASS.removeprefix("must "),
@@ -577,6 +577,14 @@ class TrainConfig:
         _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps)
         _check(self.env.eval_max_steps > 0, "env.eval_max_steps", self.env.eval_max_steps)
         _check(1 <= self.env.pairs <= 4, "env.pairs", self.env.pairs)
+        # Only relay_multi reads it: elsewhere a changed value (experiment=pairs3 env=direct, say)
+        # would be ignored silently. The schema's default stays allowed, as stored configs hold it.
+        _check(
+            self.env.pairs == 2 or self.env.name == "relay_multi",
+            "env.pairs",
+            self.env.pairs,
+            f"; env.name is {self.env.name}",
+        )
         _check(0 <= self.env.obstacles <= 8, "env.obstacles", self.env.obstacles)
         _check(
             not self.agent.zone_features or self.env.obstacles > 0,
