@@ -580,7 +580,7 @@ class TrainConfig:
         # Only relay_multi reads it: elsewhere a changed value (experiment=pairs3 env=direct, say)
         # would be ignored silently. The schema's default stays allowed, as stored configs hold it.
         _check(
-            self.env.pairs == 2 or self.env.name == "relay_multi",
+            self.env.pairs == EnvConfig.pairs or self.env.name == "relay_multi",
             "env.pairs",
             self.env.pairs,
             f"; env.name is {self.env.name}",
