@@ -851,15 +851,14 @@ def test_step_many_chunks_steps_and_equals_the_step_loop():
     fused = fast._fused
     calls = {"many": [], "one": 0}
 
-    def many(steps, lrs):
+    def many(steps, adam):
         calls["many"].append(len(steps))
-        return fused._compute_and_apply_many(steps, lrs)
+        return fused._compute_and_apply_many(steps, adam)
 
     def one(*args):
         calls["one"] += 1
         return fused._compute_and_apply(*args)
 
-    fused._lrs = torch.zeros(2)
     fused._apply_fn, fused._apply_many_fn, fused.steps_per_call = one, many, 3
     batches = [_batch(32, 5, 3, seed=i) for i in range(7)]
     mf = fast.step_many(batches)
@@ -872,6 +871,59 @@ def test_step_many_chunks_steps_and_equals_the_step_loop():
     for key, value in ref.loss.state_dict().items():
         torch.testing.assert_close(fast.loss.state_dict()[key], value, rtol=1e-4, atol=1e-5)
     assert fast.step_many([]) is None
+
+
+def test_step_many_reads_a_whole_sample_once_with_the_same_updates():
+    """Minibatches that offer their rows as one sample (``concatenated``, as the replay buffer
+    hands them) give the multi-step graph the same tensors as one TensorDict per step: the same
+    updates bit for bit, with the remainder through the one-step graph as before."""
+    from hermpdqn.data.buffer import Minibatches
+
+    whole = _batch(7 * 32, 5, 3, seed=11)
+    results = []
+    for batches in (Minibatches(whole, 32), tuple(whole[i * 32 : (i + 1) * 32] for i in range(7))):
+        fast, _ = _updater_pair("multipass", RELAY)
+        fused = fast._fused
+        seen = []
+
+        def many(steps, adam, fused=fused, seen=seen):
+            seen.append([s[5] for s in steps])  # the stored action parameters it was handed
+            return fused._compute_and_apply_many(steps, adam)
+
+        fused._apply_fn, fused._apply_many_fn, fused.steps_per_call = (
+            fused._compute_and_apply,
+            many,
+            3,
+        )
+        fast.step_many(batches)
+        results.append((fast.loss.state_dict(), seen))
+    (state_a, seen_a), (state_b, seen_b) = results
+    assert [len(s) for s in seen_a] == [3, 3]
+    for call_a, call_b in zip(seen_a, seen_b, strict=True):
+        for ra, rb in zip(call_a, call_b, strict=True):
+            assert ra.shape[0] == 32 and torch.equal(ra, rb)
+    for key, value in state_b.items():
+        assert torch.equal(state_a[key], value), key
+
+
+def test_adam_scalars_are_torch_adams_step_size_and_bias_correction():
+    """The compiled step's Adam scalars for the next steps: ``lr / (1 - beta1^t)`` and
+    ``sqrt(1 - beta2^t)`` at each step's count t, per network, as torch.optim.Adam computes them."""
+    fast, _ = _updater_pair("multipass", RELAY)
+    fused = fast._fused
+    fused.steps[0].fill_(4.0)
+    fused.steps[1].fill_(9.0)
+    fast.actor_optim.param_groups[0]["lr"] = 0.5
+    fast.qvalue_optim.param_groups[0]["lr"] = 0.25
+    fast.actor_optim.param_groups[0]["betas"] = (0.8, 0.9)
+    fast.qvalue_optim.param_groups[0]["betas"] = (0.5, 0.75)
+    got = fused._adam_scalars(2)
+    assert got.shape == (2, 2, 2)
+    expected = [
+        [[0.5 / (1 - 0.8**5), (1 - 0.9**5) ** 0.5], [0.25 / (1 - 0.5**10), (1 - 0.75**10) ** 0.5]],
+        [[0.5 / (1 - 0.8**6), (1 - 0.9**6) ** 0.5], [0.25 / (1 - 0.5**11), (1 - 0.75**11) ** 0.5]],
+    ]
+    torch.testing.assert_close(got, torch.tensor(expected), rtol=1e-6, atol=0)
 
 
 def test_step_many_without_a_multi_step_graph_is_the_step_loop():

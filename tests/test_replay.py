@@ -358,6 +358,13 @@ def test_sample_minibatches_is_one_sample_cut_into_minibatches() -> None:
         assert piece.batch_size == piece["next"].batch_size == torch.Size([64])
         assert (piece == whole[i * 64 : (i + 1) * 64]).all()
         _check_future_goals(piece)
+    assert (pieces.concatenated == whole).all()
+    assert all(
+        bool((p == q).all()) for p, q in zip(pieces[3:], (pieces[3], pieces[4]), strict=True)
+    )
+    assert (pieces[-1] == whole[4 * 64 :]).all()
+    with pytest.raises(IndexError, match="minibatch 5 of 5"):
+        pieces[5]
     assert len(a.sample_minibatches(32, 1)) == 1
     # The pieces differ from one another: independent draws, not one minibatch repeated.
     assert not torch.equal(pieces[0]["index"], pieces[1]["index"])

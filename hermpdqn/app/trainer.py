@@ -25,7 +25,7 @@ import logging
 import os
 import signal
 import time
-from collections.abc import Iterable
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -298,7 +298,7 @@ class Trainer:
         if self._pending_signal is not None:
             raise TrainingInterrupted(self._pending_signal)
 
-    def _minibatches(self, num_updates: int) -> Iterable[TensorDictBase]:
+    def _minibatches(self, num_updates: int) -> Sequence[TensorDictBase]:
         """The minibatches of one episode's ``num_updates`` gradient steps (Algorithm 1's U).
 
         Drawn in one call where the buffer offers ``sample_minibatches`` (same distribution as
@@ -310,7 +310,7 @@ class Trainer:
         batch_size = self.cfg.optim.batch_size
         draw = getattr(self.replay, "sample_minibatches", None)
         if draw is None:
-            return (self.replay.sample(batch_size) for _ in range(num_updates))
+            return tuple(self.replay.sample(batch_size) for _ in range(num_updates))
         return draw(batch_size, num_updates)
 
     def train(self, logger: RunLogger) -> None:
@@ -359,9 +359,7 @@ class Trainer:
                     c.recent_length.append(int(length))
                     if len(self.replay) >= max(cfg.optim.learning_starts, cfg.optim.batch_size):
                         t0 = time.perf_counter()
-                        minibatches = tuple(
-                            self._minibatches(updates_for_episode(cfg, int(length)))
-                        )
+                        minibatches = self._minibatches(updates_for_episode(cfg, int(length)))
                         metrics = self.agent.update_many(minibatches)
                         c.updates += len(minibatches)
                         t_update += time.perf_counter() - t0

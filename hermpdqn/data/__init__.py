@@ -3,7 +3,12 @@ counterfactual no-fly zones of the obstacle tasks."""
 
 from __future__ import annotations
 
-from hermpdqn.data.buffer import EpisodeSampler, EpisodesWritten, HindsightReplayBuffer
+from hermpdqn.data.buffer import (
+    EpisodeSampler,
+    EpisodesWritten,
+    HindsightReplayBuffer,
+    Minibatches,
+)
 from hermpdqn.data.hindsight import (
     STRATEGIES,
     HindsightRelabeller,
@@ -24,6 +29,7 @@ __all__ = [
     "EpisodesWritten",
     "HindsightRelabeller",
     "HindsightReplayBuffer",
+    "Minibatches",
     "PlainReplay",
     "ReplayBufferProtocol",
     "Strategy",

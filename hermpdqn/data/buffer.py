@@ -117,19 +117,54 @@ def _rows_tensordict(
     return TensorDict._new_unsafe(tree, batch_size=torch.Size([rows]), device=device)
 
 
-def _split_rows(data: TensorDictBase, size: int) -> tuple[TensorDictBase, ...]:
-    """``data`` [n * size] cut into n TensorDicts [size] of views, one ``split`` per leaf.
+class Minibatches(Sequence[TensorDictBase]):
+    """n minibatches of ``batch_size`` rows each: consecutive row blocks of one sample.
 
-    Deliberately not ``data.reshape(n, size).unbind(0)`` or ``data.split(size)``: those build
-    the n TensorDicts through TensorDict's generic per-leaf machinery, which is slower than
-    drawing the rows themselves.
+    What :meth:`HindsightReplayBuffer.sample_minibatches` returns. Indexing or iterating gives
+    the minibatches as TensorDicts (views of the sample's rows, cut on first use); consumers that
+    can take all the rows at once read :attr:`concatenated` instead. The fused update does: it
+    reads its tensors from the whole sample once and cuts those few, instead of a TensorDict per
+    gradient step (most of what handing over an episode's minibatches cost).
     """
-    keys = _leaf_keys(data)
-    pieces = [data.get(k).split(size) for k in keys]
-    n = data.batch_size[0] // size
-    return tuple(
-        _rows_tensordict(keys, [p[i] for p in pieces], size, data.device) for i in range(n)
-    )
+
+    def __init__(self, concatenated: TensorDictBase, batch_size: int) -> None:
+        rows = concatenated.batch_size[0]
+        if rows % batch_size:
+            raise ValueError(f"{rows} rows do not cut into minibatches of {batch_size}")
+        self.concatenated = concatenated
+        """All rows, minibatch after minibatch: [len(self) * batch_size]."""
+        self.batch_size = batch_size
+        self._keys: list[tuple[str, ...]] = []
+        self._leaf_pieces: list[tuple[torch.Tensor, ...]] | None = None
+
+    def __len__(self) -> int:
+        return self.concatenated.batch_size[0] // self.batch_size
+
+    def _piece(self, i: int) -> TensorDictBase:
+        if len(self) == 1:
+            return self.concatenated
+        # One split per leaf, the TensorDicts only as asked for. Deliberately not
+        # ``reshape(n, size).unbind(0)`` or ``split(size)`` of the TensorDict: those build the
+        # pieces through TensorDict's generic per-leaf machinery, slower than the draw itself.
+        if self._leaf_pieces is None:
+            self._keys = _leaf_keys(self.concatenated)
+            self._leaf_pieces = [
+                self.concatenated.get(k).split(self.batch_size) for k in self._keys
+            ]
+        return _rows_tensordict(
+            self._keys,
+            [p[i] for p in self._leaf_pieces],
+            self.batch_size,
+            self.concatenated.device,
+        )
+
+    def __getitem__(self, index):  # type: ignore[override]
+        if isinstance(index, slice):
+            return tuple(self._piece(i) for i in range(len(self))[index])
+        n = len(self)
+        if not -n <= index < n:
+            raise IndexError(f"minibatch {index} of {n}")
+        return self._piece(index % n)
 
 
 class EpisodeSampler(Sampler):
@@ -708,7 +743,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         future = position.index_select(0, (index + offset) % self.capacity)
         zones.relabel(data, zones.path_zones(future, self._rng), mask, goals, self._rng)
 
-    def sample_minibatches(self, batch_size: int, num_batches: int) -> tuple[TensorDictBase, ...]:
+    def sample_minibatches(self, batch_size: int, num_batches: int) -> Minibatches:
         """``num_batches`` independent relabelled minibatches of ``batch_size`` rows, in one draw.
 
         Algorithm 1 runs its U gradient steps after an episode is stored, with nothing written
@@ -723,7 +758,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
 
         Returns:
             ``num_batches`` TensorDicts of batch size ``[batch_size]`` (contiguous views of one
-            sample).
+            sample), as a :class:`Minibatches` sequence that also offers the whole sample.
         """
         for name, value in (("batch_size", batch_size), ("num_batches", num_batches)):
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
@@ -733,9 +768,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
             # that is the point (num_batches minibatches at once), not a conflict.
             warnings.filterwarnings("ignore", message="Got conflicting batch_sizes")
             data = self.sample(batch_size * num_batches)
-        if num_batches == 1:
-            return (data,)
-        return _split_rows(data, batch_size)
+        return Minibatches(data, batch_size)
 
     # ---------------------------------------------------------------------------- persistence
     def _hindsight_state(self) -> dict[str, Any]:

@@ -158,8 +158,6 @@ class FusedPDQNStep:
         self.compile_seconds: float | None = None
         """Wall-clock of the first call of each compiled graph (its compilation + its steps),
         summed; None until one has run."""
-        self._lrs = torch.zeros(2)  # the learning rates handed to _apply_fn
-        self._lrs_written: tuple[float, float] | None = None
         self._adam_constants = self._read_adam_constants()
 
     # ------------------------------------------------------------------ buffers
@@ -502,15 +500,16 @@ class FusedPDQNStep:
         terminated: Tensor,
         action_type: Tensor,
         stored_params: Tensor,
-        lrs: Tensor,
+        adam: Tensor,
     ) -> dict[str, Tensor]:
         """:meth:`_compute`, clipping, Adam and the soft update as plain tensor ops: one graph.
 
         The compiled path. Eager, :meth:`step` runs the same rules through torch's fused Adam
         kernel and foreach ops instead; as one graph, inductor fuses the element-wise work of
-        Adam, clipping and the soft update over the flat buffers into a few loops. ``lrs`` [2]:
-        the actor's and the Q-network's learning rates (a tensor, so a scheduler does not
-        trigger a recompile). Adam is torch's rule (``torch.optim.Adam``, amsgrad off).
+        Adam, clipping and the soft update over the flat buffers into a few loops. ``adam``
+        [2, 2]: the actor's and the Q-network's step size and square root of the second bias
+        correction for this step (:meth:`_adam_scalars`). Adam is torch's rule
+        (``torch.optim.Adam``, amsgrad off).
         ``feats`` / ``next_feats`` may be the (observation, achieved, desired) tensors of the
         built-in :class:`GoalFeatures`, which then run inside the graph too.
         """
@@ -532,18 +531,16 @@ class FusedPDQNStep:
                 (self._adam_constants[1], self.p_q, self.g_q, self.m_q, self.v_q),
             )
         ):
-            step = self.steps[i]
-            step.add_(1)
+            self.steps[i].add_(1)
             if maximize:
                 g = -g
             if weight_decay:
                 g = g + weight_decay * p
             m.lerp_(g, 1.0 - beta1)
             v.mul_(beta2).addcmul_(g, g, value=1.0 - beta2)
-            bias_correction1 = 1.0 - beta1**step
-            bias_correction2_sqrt = (1.0 - beta2**step).sqrt()
-            denom = (v.sqrt() / bias_correction2_sqrt).add_(eps)
-            p.sub_(lrs[i] / bias_correction1 * m / denom)
+            # adam[i] = (step size, sqrt of the second bias correction), from _adam_scalars
+            denom = (v.sqrt() / adam[i, 1]).add_(eps)
+            p.sub_(m / denom * adam[i, 0])
         self.target_flat.lerp_(self.flat, self.tau)
         return metrics
 
@@ -570,8 +567,6 @@ class FusedPDQNStep:
         if any(g["amsgrad"] for g in groups):
             self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
             return
-        self._lrs = torch.zeros(2, device=self.flat.device)
-        self._lrs_written = None
         self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
         self.steps_per_call = steps_per_call
         self._apply_many_fn = None
@@ -596,8 +591,9 @@ class FusedPDQNStep:
             batch.get(k.action_params).reshape(b, -1),
         )
 
-    def _graph_args(self, batch: TensorDictBase) -> tuple[object, ...]:
-        """The compiled graph's per-step arguments (learning rates excluded)."""
+    def _graph_args(self, batch: TensorDictBase, rows: int | None = None) -> tuple[object, ...]:
+        """The compiled graph's per-step arguments (Adam's scalars excluded) from ``batch``,
+        whose gradient steps take ``rows`` rows each (default: all of them, one step)."""
         loss = self.loss
         nxt = batch.get("next")
         if feature_fn(loss.goal_features) is not None:
@@ -608,39 +604,66 @@ class FusedPDQNStep:
         reward, terminated, action_type, stored_params = self._inputs(batch)
         # Fill the constant cache outside the graph: filling it while tracing would make the
         # second call fail a guard on the cache and compile the whole step a second time.
-        self._dout_rows(batch.batch_size[0], reward.device)
+        self._dout_rows(batch.batch_size[0] if rows is None else rows, reward.device)
         return (feats, next_feats, reward, terminated, action_type, stored_params)
+
+    def _graph_args_per_step(self, batches: Sequence[TensorDictBase]) -> list[tuple[object, ...]]:
+        """:meth:`_graph_args` of each of ``batches``.
+
+        Where ``batches`` also offers all its rows as one TensorDict (``concatenated``, as the
+        replay buffer's :class:`~hermpdqn.data.buffer.Minibatches` does, equal minibatches in
+        order), the arguments are read from that once and each tensor is cut into the
+        minibatches' rows: the same tensors, without a TensorDict per step.
+        """
+        whole = getattr(batches, "concatenated", None)
+        if whole is None or len(batches) < 2:
+            return [self._graph_args(b) for b in batches]
+        rows = whole.batch_size[0] // len(batches)
+        args = self._graph_args(whole, rows)
+
+        def cut(arg: object) -> list[object]:
+            if isinstance(arg, tuple):
+                return list(zip(*(cut(a) for a in arg), strict=True))
+            return list(arg.split(rows))  # type: ignore[attr-defined]
+
+        return list(zip(*(cut(a) for a in args), strict=True))
 
     def _read_adam_constants(self) -> tuple[tuple[float, float, float, float, bool], ...]:
         """(beta1, beta2, eps, weight_decay, maximize) of the actor's and the Q-network's Adam."""
         groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
         return tuple((*g["betas"], g["eps"], g["weight_decay"], g["maximize"]) for g in groups)
 
-    def _write_lrs(self) -> None:
-        """Hand the optimisers' current settings to the compiled graph, outside it.
+    def _adam_scalars(self, n: int) -> Tensor:
+        """Adam's per-step scalars for the next ``n`` steps, computed here, outside the graph.
 
-        Reading a param_group inside the graph makes dynamo guard on the whole group, its "lr"
-        included, so a learning-rate schedule (optim.lr_schedule) recompiled the graph at every
-        change of the rate until the recompile limit failed the run. The rates reach the graph
-        as the tensor ``_lrs``; Adam's other settings as the plain tuple ``_adam_constants``
-        (guarded as constants: changing one of them does recompile, correctly)."""
+        [n, 2, 2]: for step j of the call and network i (0 actor, 1 Q-network), the step size
+        ``lr / (1 - beta1^t)`` and ``sqrt(1 - beta2^t)`` at that step's count t, in double
+        precision as ``torch.optim.Adam`` computes them. Inside the graph ``beta^t`` of a step
+        tensor was evaluated again in every vectorised chunk of the parameter loops (``powf``
+        in the profile of a direct step), and reading a param_group inside the graph makes
+        dynamo guard on its "lr", so a learning-rate schedule recompiled the graph at every
+        change of the rate. Adam's other settings reach the graph as the plain tuple
+        ``_adam_constants`` (guarded as constants: changing one of them does recompile).
+        """
         self._adam_constants = self._read_adam_constants()
-        lrs = (
-            float(self.actor_optim.param_groups[0]["lr"]),
-            float(self.qvalue_optim.param_groups[0]["lr"]),
-        )
-        if lrs != self._lrs_written:  # two tensor writes only when a scheduler moved them
-            self._lrs.copy_(torch.tensor(lrs))
-            self._lrs_written = lrs
+        groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
+        values = []
+        for j in range(1, n + 1):
+            for group, step in zip(groups, self.steps, strict=True):
+                beta1, beta2 = group["betas"]
+                t = float(step) + j
+                values += [float(group["lr"]) / (1.0 - beta1**t), (1.0 - beta2**t) ** 0.5]
+        return torch.tensor(values, dtype=self.flat.dtype, device=self.flat.device).view(n, 2, 2)
 
     def _compute_and_apply_many(
-        self, steps: tuple[tuple[object, ...], ...], lrs: Tensor
+        self, steps: tuple[tuple[object, ...], ...], adam: Tensor
     ) -> dict[str, Tensor]:
         """:meth:`_compute_and_apply` on each step's arguments in turn (unrolled when traced:
-        one compiled graph for ``len(steps)`` gradient steps); the last step's metrics."""
+        one compiled graph for ``len(steps)`` gradient steps), ``adam[j]`` the scalars of step
+        j; the last step's metrics."""
         metrics: dict[str, Tensor] = {}
-        for args in steps:
-            metrics = self._compute_and_apply(*args, lrs)  # type: ignore[arg-type]
+        for j, args in enumerate(steps):
+            metrics = self._compute_and_apply(*args, adam[j])  # type: ignore[arg-type]
         return metrics
 
     @torch.no_grad()
@@ -659,11 +682,12 @@ class FusedPDQNStep:
         if self._apply_many_fn is not None and n > 1 and len(batches) >= n:
             if not self._layout_intact():
                 self.relayout()
-            self._write_lrs()
+            per_step = self._graph_args_per_step(batches)
             while done + n <= len(batches):
-                steps = tuple(self._graph_args(b) for b in batches[done : done + n])
+                steps = tuple(per_step[done : done + n])
+                adam = self._adam_scalars(n)
                 try:  # fullgraph=True: a failure happens before anything is executed
-                    out = self._call_graph("many", self._apply_many_fn, steps, self._lrs)
+                    out = self._call_graph("many", self._apply_many_fn, steps, adam)
                 except Exception as err:
                     if "many" in self._graphs_run:
                         raise  # not a compilation failure: the graph has run before
@@ -698,8 +722,7 @@ class FusedPDQNStep:
             self.relayout()
         loss = self.loss
         if self._apply_fn is not None:
-            self._write_lrs()
-            args = (*self._graph_args(batch), self._lrs)
+            args = (*self._graph_args(batch), self._adam_scalars(1)[0])
             try:
                 # fullgraph=True: compilation finishes (or fails) before anything is executed,
                 # so a failure leaves every buffer untouched and the eager step can take over.
