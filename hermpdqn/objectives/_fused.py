@@ -683,11 +683,14 @@ class FusedPDQNStep:
             if not self._layout_intact():
                 self.relayout()
             per_step = self._graph_args_per_step(batches)
+            # The scalars of every step the graph takes here, at once: nothing else moves the
+            # step counts or the rates between these calls.
+            calls = len(batches) // n
+            adam = self._adam_scalars(calls * n).view(calls, n, 2, 2)
             while done + n <= len(batches):
                 steps = tuple(per_step[done : done + n])
-                adam = self._adam_scalars(n)
                 try:  # fullgraph=True: a failure happens before anything is executed
-                    out = self._call_graph("many", self._apply_many_fn, steps, adam)
+                    out = self._call_graph("many", self._apply_many_fn, steps, adam[done // n])
                 except Exception as err:
                     if "many" in self._graphs_run:
                         raise  # not a compilation failure: the graph has run before
