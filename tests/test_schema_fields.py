@@ -54,7 +54,7 @@ BAD: dict[str, list[typing.Any]] = {
     "replay.strategy": ["past"],
     "replay.k": [-1],
     "replay.gsm_subgoal": ["touch"],
-    "replay.delivery_bootstrap": ["some", "all"],  # all: on the direct task
+    "replay.delivery_bootstrap": ["some", "all", "none"],  # all, none: on the direct task
     "replay.hindsight_zones_placement": ["ahead"],
     "replay.hindsight_zones": [-0.1, 1.5, 0.5],  # 0.5: on the direct task, which has no zones
     "exploration.eps_initial": [1.5],

@@ -123,7 +123,8 @@ ALLOWED: dict[str, str] = {
     "replay.failures_under_every_goal": "must be true or false",
     "replay.hindsight_zones_placement": _one_of(ZONE_PLACEMENTS) + ", and detour only with a "
     "hindsight strategy (replay.strategy other than none)",
-    "replay.delivery_bootstrap": _one_of(DELIVERY_BOOTSTRAPS) + ", and all only on env=relay_multi",
+    "replay.delivery_bootstrap": _one_of(DELIVERY_BOOTSTRAPS)
+    + ", and other than real only with env=relay_multi",
     "replay.hindsight_zones": "must be in [0, 1], and above 0 only with no-fly zones "
     "(env.obstacles > 0: env=direct_obstacles or env=relay_obstacles)",
     "replay.sample_loss_keys_only": "must be true or false",
@@ -592,8 +593,11 @@ class TrainConfig:
             self.agent.zone_features,
             f"; env.obstacles is {self.env.obstacles}",
         )
+        # Only relay_multi has deliveries before the last pair's: elsewhere any other value than
+        # the schema's default would be ignored silently.
         _check(
-            self.replay.delivery_bootstrap != "all" or self.env.name == "relay_multi",
+            self.replay.delivery_bootstrap == ReplayConfig.delivery_bootstrap
+            or self.env.name == "relay_multi",
             "replay.delivery_bootstrap",
             self.replay.delivery_bootstrap,
             f"; env.name is {self.env.name}",
