@@ -42,18 +42,17 @@ def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, flo
     """Run the user's command in ``scratch``; the sweep folder and the process's wall-clock."""
     scratch.mkdir(parents=True, exist_ok=True)
     before = set((scratch / "multirun").glob("*"))
-    cmd = [
-        sys.executable,
-        "-m",
-        "hermpdqn.train",
-        f"env={env}",
-        f"algo={algo}",
-        f"seed={seeds}",
-        "-m",
-    ]
+    cmd = [sys.executable, "-m", "hermpdqn.train", f"env={env}", f"algo={algo}", f"seed={seeds}"]
+    # This checkout's package, not whichever one the interpreter has installed (a worktree).
+    env_vars = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+    }
     t0 = time.perf_counter()
     with (scratch / f"{env}-{algo}.log").open("w") as log:
-        proc = subprocess.run(cmd, cwd=scratch, stdout=log, stderr=subprocess.STDOUT)
+        proc = subprocess.run(
+            [*cmd, "-m"], cwd=scratch, env=env_vars, stdout=log, stderr=subprocess.STDOUT
+        )
     wall = time.perf_counter() - t0
     (sweep,) = set((scratch / "multirun").glob("*")) - before
     if proc.returncode != 0:
