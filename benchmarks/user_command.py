@@ -46,7 +46,8 @@ def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, flo
     # This checkout's package, not whichever one the interpreter has installed (a worktree).
     env_vars = {
         **os.environ,
-        "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")]),
+        # no empty entry: Python would read it as the working directory
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
     }
     t0 = time.perf_counter()
     with (scratch / f"{env}-{algo}.log").open("w") as log:
