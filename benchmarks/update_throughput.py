@@ -4,13 +4,12 @@ One thread, batch 128, both networks and soft target updates, at the direct (128
 (256, 128, 64) sizes, both Q-networks: ``PDQNUpdater.step`` fused (``hermpdqn.objectives._fused``)
 and autograd (``hand_differentiated=False``); a plain-PyTorch update written as the original code
 writes it (K-fold repeated Q input, Q step, actor step through the updated Q with inverted
-gradients, per-parameter soft-update loop). ``--compile`` adds the compiled fused step, the
-compiled autograd step of the built-in loss, a research loss overriding ``losses`` (compiled and
-eager, and four steps per call) and one overriding ``td_target`` (``examples/double_q_loss.py``,
-fused). The variants' timings are interleaved, so load from other processes hits them alike.
-
-Run: ``python -m benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md section.
-"""
+gradients, per-parameter soft-update loop). ``--compile`` adds the compiled fused step (also four
+steps per call, in each ``matmul_precision``), the compiled autograd step of the built-in loss, a
+research loss overriding ``losses`` (compiled, eager, four per call) and one overriding
+``td_target`` (``examples/double_q_loss.py``, fused). The variants' timings are interleaved, so
+load from other processes hits them alike. Run: ``python -m benchmarks.update_throughput
+[--quick] [--compile]``; writes its RESULTS.md section."""
 
 from __future__ import annotations
 
@@ -26,7 +25,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from benchmarks._results import update_section
+from benchmarks._results import check_section_tag, update_section
 from examples.double_q_loss import DoubleQLoss
 from hermpdqn.modules import make_agent
 from hermpdqn.objectives import PDQNLoss, PDQNUpdater
@@ -39,8 +38,7 @@ BATCH = 128
 
 
 def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[float]:
-    """Median seconds per call of each function over ``repeats`` blocks of ``n`` calls (after a
-    warm-up block), their blocks interleaved within each repeat."""
+    """Median seconds per call of each function over ``repeats`` interleaved blocks of ``n``."""
     for fn in fns:
         for _ in range(max(n // 4, 3)):
             fn()
@@ -57,14 +55,11 @@ def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[f
 def make_updater(
     task: str, qnet_kind: str = "multipass", loss_class: type = PDQNLoss, **kwargs: object
 ) -> PDQNUpdater:
-    """A seeded ``PDQNUpdater`` of ``loss_class`` over fresh networks of ``SETUPS[task]``
-    (``kwargs`` go to the updater)."""
+    """A seeded ``PDQNUpdater`` of ``loss_class`` over fresh ``SETUPS[task]`` networks."""
     cfg = SETUPS[task]
     torch.manual_seed(0)
-    agent = make_agent(
-        obs_dim=cfg["obs_dim"], num_actions=len(cfg["slots"]), action_param_slots=cfg["slots"],
-        hidden_sizes=cfg["hidden"], qnet_kind=qnet_kind,
-    )  # fmt: skip
+    agent = make_agent(obs_dim=cfg["obs_dim"], num_actions=len(cfg["slots"]), action_param_slots=cfg["slots"],
+                       hidden_sizes=cfg["hidden"], qnet_kind=qnet_kind)  # fmt: skip
     lr_a, lr_q = cfg["lr"]
     return PDQNUpdater(loss_class(agent.actor, agent.qnet), actor_lr=lr_a, qvalue_lr=lr_q, **kwargs)
 
@@ -160,11 +155,15 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short run (fewer repeats)")
     parser.add_argument("--compile", action="store_true", help="also time compile_step=True")
+    parser.add_argument("--section-tag", default="", help="section name suffix (another CPU)")
     args = parser.parse_args()
+    try:
+        check_section_tag(args.section_tag or None)
+    except ValueError as err:  # one line, no traceback
+        parser.error(str(err))
     torch.set_num_threads(1)
     torch.manual_seed(0)
     n, repeats = (30, 3) if args.quick else (200, 7)
-
     rows = []
     for task, cfg in SETUPS.items():
         slots, obs_dim, hidden, lrs = cfg["slots"], cfg["obs_dim"], cfg["hidden"], cfg["lr"]
@@ -176,9 +175,7 @@ def main() -> None:
         args_orig = (s, act["action_type"], act["action_params"], nxt["reward"].squeeze(1), s2,
                      nxt["terminated"].squeeze(1).float())  # fmt: skip
         for kind in ("multipass", "singlepass"):
-            variants: dict[str, dict[str, object]] = {
-                "fast": {}, "autograd": {"hand_differentiated": False},
-            }  # fmt: skip
+            variants: dict[str, dict[str, object]] = {"fast": {}, "autograd": {"hand_differentiated": False}}  # fmt: skip
             if args.compile:
                 variants |= {
                     "compiled": {"compile_step": True},
@@ -191,25 +188,24 @@ def main() -> None:
                     "research-target": {"compile_step": True, "loss_class": DoubleQLoss},
                     "compiled-spc4": {"compile_step": True, "steps_per_call": 4},
                     "research-spc4": {"compile_step": True, "loss_class": HalvedActorLoss, "steps_per_call": 4},
+                    "spc4-bf16": {"compile_step": True, "steps_per_call": 4, "matmul_precision": "bfloat16"},
+                    "spc4-bf16-backward": {"compile_step": True, "steps_per_call": 4, "matmul_precision": "bfloat16_backward"},
                 }  # fmt: skip
             torch._dynamo.reset()  # each setup's graphs afresh: dynamo's recompile limit is per function
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
-            t_compile = {}
-            # per call: one step, or four through step_many (timed per step below)
+            t_compile = {}  # per call below: one step, or four through step_many (timed per step)
             fns = [(lambda u=u, b=batch: u.step_many([b] * 4)) if "spc4" in name else
                    (lambda u=u, b=batch: u.step(b)) for name, u in updaters.items()]  # fmt: skip
             for name, fn in zip(updaters, fns, strict=False):
                 if "compile_step" in variants[name]:
                     t0 = time.perf_counter()
-                    fn()
-                    t_compile[name] = time.perf_counter() - t0
+                    t_compile[name] = (fn(), time.perf_counter() - t0)[1]
             paths = {n: (u.update_path, getattr(u._compiled_autograd, "graphs", None)) for n, u in updaters.items()}  # fmt: skip
             base = OriginalStyleUpdate(obs_dim, slots, hidden, lrs, multipass=kind == "multipass")
             fns.append(lambda b=base, a=args_orig: b.step(*a))
             ts = dict(zip([*updaters, "base"], timeit_many(fns, n, repeats), strict=True))
             ts = {k: t / 4 if "spc4" in k else t for k, t in ts.items()}
             rows.append((task, kind, ts, t_compile, paths))
-
     lines = [
         "Batch 128, one thread; ms per gradient step (Q + actor-parameter net + soft updates), "
         "median of interleaved repeats; speed-up = original-style / ours (fused). "
@@ -237,13 +233,14 @@ def main() -> None:
             "eager; *research, target*: a subclass overriding `td_target` (double-Q), which the "
             "fused step runs. Goal: research compiled / built-in compiled <= 1.5x. The first "
             "step's time includes the compilation. *4 per call*: `steps_per_call=4` (the app's "
-            "default), four steps per `step_many` call, ms per step.",
+            "default), four steps per `step_many` call, ms per step; *precision*: 4 per call with "
+            "`matmul_precision` float32, bfloat16 and bfloat16_backward.",
             "",
             "| task | Q-net | fused compiled | autograd compiled | autograd compiled / fused "
             "| research compiled | research eager | research compiled / built-in compiled "
             "| research, target, compiled | 4 per call: fused, research, research / fused "
-            "| first step (s): fused, autograd |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
+            "| precision (ms): float32, bfloat16, bfloat16_backward | first step (s): fused, autograd |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for task, kind, ts, tc, paths in rows:
             ag, fused = ("autograd-compiled", 1), ("fused-compiled", None)  # (path, graphs)
@@ -258,11 +255,14 @@ def main() -> None:
                 f"| {ts['research-target'] * 1e3:.3f} "
                 f"| {ts['compiled-spc4'] * 1e3:.3f}, {ts['research-spc4'] * 1e3:.3f}, "
                 f"{ts['research-spc4'] / ts['compiled-spc4']:.2f}x "
-                f"| {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
+                f"| {ts['compiled-spc4'] * 1e3:.3f}, {ts['spc4-bf16'] * 1e3:.3f}, "
+                f"{ts['spc4-bf16-backward'] * 1e3:.3f} | {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
             )
     body = "\n".join(lines)
     print(body)
-    update_section("update_throughput", "P-DQN / MP-DQN update throughput", body)
+    tag = args.section_tag
+    title = "P-DQN / MP-DQN update throughput" + (f" ({tag})" if tag else "")
+    update_section("update_throughput" + (f"_{tag}" if tag else ""), title, body)
 
 
 if __name__ == "__main__":

@@ -98,7 +98,7 @@ def test_original_presets_flip_the_disagreements() -> None:
         ("optim.updates_multiplier=0", "optim.updates_multiplier=0: must be a positive integer"),
         (
             "optim.matmul_precision=float16",
-            "optim.matmul_precision='float16': allowed values are auto, float32, bfloat16",
+            "optim.matmul_precision='float16': allowed values are auto, float32, bfloat16, bfloat16_backward",
         ),
         ("seed=-1", "seed=-1: must be an integer from 0 to 4611686018427387904"),
         ("seed=18446744073709551617", "seed=18446744073709551617: must be an integer from 0"),

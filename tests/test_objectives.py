@@ -815,6 +815,40 @@ def test_bfloat16_lowers_exactly_the_large_products(precision):
     assert up._fused.flat.dtype == up._fused.grad_flat.dtype == torch.float32
 
 
+def _relay_updater(precision: str) -> PDQNUpdater:
+    torch.manual_seed(0)
+    agent = make_agent(
+        obs_dim=10, num_actions=3, action_param_slots=RELAY, hidden_sizes=(256, 128, 64)
+    )
+    return PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), matmul_precision=precision)
+
+
+def test_bfloat16_backward_keeps_the_forward_passes_float32():
+    """``bfloat16_backward`` on the relay network at batch 128: the forward passes are the
+    float32 step's (losses and diagnostics bit for bit), the large products of the backward
+    pass run in bfloat16 (the gradients are not float32's, but close), and its gradient error is
+    a fraction of ``bfloat16``'s, whose forward rounding dominates (measured over six batches:
+    the Q gradient's error 10-13x smaller, the actor's 2.5-7x)."""
+    from hermpdqn.objectives._fused import BF16_MIN_MACS
+
+    batch = _batch(128, 10, 3)
+    ups = {p: _relay_updater(p) for p in ("float32", "bfloat16", "bfloat16_backward")}
+    with _ProductDtypes() as rec:
+        metrics = {"bfloat16_backward": ups["bfloat16_backward"].step(batch)}
+    metrics |= {p: ups[p].step(batch) for p in ("float32", "bfloat16")}
+    large = [dt for macs, dt in rec.products if macs >= BF16_MIN_MACS]
+    assert torch.float32 in large and torch.bfloat16 in large  # forward float32, backward not
+    for key in ("loss_qvalue", "loss_actor", "pred_value", "target_value", "td_error"):
+        assert torch.equal(metrics["bfloat16_backward"][key], metrics["float32"][key]), key
+    for grads, fraction in (("g_q", 0.2), ("g_actor", 0.5)):
+        ref = getattr(ups["float32"]._fused, grads)
+        err = {
+            p: float((getattr(ups[p]._fused, grads) - ref).norm() / ref.norm())
+            for p in ("bfloat16", "bfloat16_backward")
+        }
+        assert 0.0 < err["bfloat16_backward"] < fraction * err["bfloat16"], (grads, err)
+
+
 def test_matmul_precision_is_checked():
     loss = _loss()
     with pytest.raises(ValueError, match=r"matmul_precision must be one of .*'float16'"):

@@ -89,7 +89,7 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
         # The draw tag defaults to the code's commit, fixed when the run started.
         assert run["draw"] == code_commit() == run["code_commit"]
         assert run["update_path"] == "fused-eager"
-        assert run["matmul_precision"] in ("float32", "bfloat16")
+        assert run["matmul_precision"] in ("float32", "bfloat16_backward")
         assert "1 torch thread(s)" in (r / "train.log").read_text()
     # W&B: one group per sweep and configuration, names algo-task-seed<k>, tags, every metric
     # stepped by the episode count, the final success rate in the summary.
@@ -224,8 +224,8 @@ AMX = "flags\t\t: fpu avx2 avx512f amx_tile amx_bf16\n"
     ("cpuinfo", "device", "fused", "expected"),
     [
         (AVX2, "cpu", True, "float32"),  # bfloat16 emulated: several times slower
-        (AVX512_BF16, "cpu", True, "bfloat16"),
-        (AMX, "cpu", True, "bfloat16"),
+        (AVX512_BF16, "cpu", True, "bfloat16_backward"),
+        (AMX, "cpu", True, "bfloat16_backward"),
         ("flags\t\t: avx512f avx2\n", "cpu", True, "float32"),  # AVX-512 without BF16
         (AMX, "cpu", False, "float32"),  # the autograd path has no bfloat16 products
         (AMX, "cuda", True, "float32"),
@@ -238,14 +238,14 @@ def test_matmul_precision_auto_follows_the_cpu(
     flags = cpu_flags(cpuinfo)
     assert resolve_matmul_precision("auto", device=device, fused=fused, flags=flags) == expected
     # Explicit values are kept as they are.
-    for value in ("float32", "bfloat16"):
+    for value in ("float32", "bfloat16", "bfloat16_backward"):
         assert resolve_matmul_precision(value, device=device, fused=fused, flags=flags) == value
 
 
 def test_matmul_precision_auto_reads_this_machine() -> None:
     flags = cpu_flags()
     fast = "amx_bf16" in flags or "avx512_bf16" in flags
-    assert resolve_matmul_precision("auto") == ("bfloat16" if fast else "float32")
+    assert resolve_matmul_precision("auto") == ("bfloat16_backward" if fast else "float32")
 
 
 def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:
@@ -279,7 +279,7 @@ def test_matmul_precision_auto_keeps_float32_without_large_products() -> None:
     assert (direct, relay) == (False, True)
     amx = cpu_flags(AMX)
     assert resolve_matmul_precision("auto", large_products=direct, flags=amx) == "float32"
-    assert resolve_matmul_precision("auto", large_products=relay, flags=amx) == "bfloat16"
+    assert resolve_matmul_precision("auto", large_products=relay, flags=amx) == "bfloat16_backward"
 
 
 def test_the_sweep_summary_keeps_draws_apart(tmp_path: Path) -> None:

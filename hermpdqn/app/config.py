@@ -301,14 +301,16 @@ class OptimConfig:
     eager step if compilation fails. Same maths, different float rounding: a compiled run does
     not reproduce an eager run's numbers."""
     matmul_precision: str = "auto"
-    """Precision of the fused update's large matrix products: auto (default), float32 or
-    bfloat16. bfloat16: products of at least 3·2^20 multiply-adds (the relay network's hidden
-    layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and outputs,
-    accumulated in float32; weights, gradients, losses and Adam stay float32. It changes the
-    numerics (about 3 significant digits per product). auto: bfloat16 on a CPU with fast
-    bfloat16 instructions (AMX or AVX-512 BF16), float32 everywhere else (an AVX2-only CPU runs
-    bfloat16 products several times slower; hermpdqn.objectives.precision). The run records its
-    choice in run.json (matmul_precision)."""
+    """Precision of the fused update's large matrix products: auto (default), float32, bfloat16
+    or bfloat16_backward. bfloat16: products of at least 3·2^20 multiply-adds (the relay
+    network's hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and
+    outputs, accumulated in float32; weights, gradients, losses and Adam stay float32. It
+    changes the numerics (about 3 significant digits per product). bfloat16_backward: only the
+    backward pass's large products, the forward passes float32 (closer to float32, a little
+    slower than bfloat16). auto: bfloat16_backward on a CPU with fast bfloat16 instructions (AMX
+    or AVX-512 BF16) for networks with large products, float32 everywhere else (an AVX2-only CPU
+    runs bfloat16 products several times slower; hermpdqn.objectives.precision). The run
+    records its choice in run.json (matmul_precision)."""
     steps_per_call: int = 1
     """With the compiled update: an episode's U gradient steps run this many at a time through
     one compiled graph (the same updates in the same order; the graph's per-call cost, dynamo's

@@ -39,7 +39,7 @@ from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
 logger = logging.getLogger(__name__)
 
-MATMUL_PRECISIONS = ("float32", "bfloat16")
+MATMUL_PRECISIONS = ("float32", "bfloat16", "bfloat16_backward")
 # The threshold of the bfloat16 products lives with the precision choice (one place); its
 # measurements are in benchmarks/RESULTS.md ("The compiled update's speed options").
 from hermpdqn.objectives.precision import BF16_MIN_MACS  # noqa: E402
@@ -98,14 +98,18 @@ class FusedPDQNStep:
             ``load_state_dict()``.
         actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds (``None``: no clipping).
         tau: soft-update rate.
-        matmul_precision: ``"float32"`` (default: every product in float32), or ``"bfloat16"``:
+        matmul_precision: ``"float32"`` (default: every product in float32), ``"bfloat16"``:
             the large matrix products (at least :data:`BF16_MIN_MACS` multiply-adds) of both
             networks' forward and backward passes, online and target, take bfloat16 inputs and
             give bfloat16-rounded results (accumulated in float32), about 3 significant digits
-            instead of 7. Weights, gradients, the losses, Adam and the soft updates stay float32.
+            instead of 7; or ``"bfloat16_backward"``: only the backward pass's large products
+            (the gradients with respect to the activations and the weights), the forward passes
+            float32. Weights, gradients, the losses, Adam and the soft updates stay float32.
             Faster on CPUs with bfloat16 matrix units (AMX) or AVX-512 bfloat16 instructions,
             several times slower on others (benchmarks/RESULTS.md, update_variants); it changes
-            the numerics, so runs are not comparable bit for bit with float32 ones.
+            the numerics, so runs are not comparable bit for bit with float32 ones. Rounding the
+            forward passes moves the gradients most: with the forward passes in float32, one
+            relay update's gradients are several times closer to float32's (tested).
     """
 
     def __init__(
@@ -125,7 +129,10 @@ class FusedPDQNStep:
         # the target instead of computing eq. 14 inline. The target carries no gradient, so the
         # hand-differentiated losses and gradients stay exact for any target.
         self.custom_target = bool(custom_target)
-        self._bf16 = matmul_precision == "bfloat16"
+        # Large products in bfloat16: in the forward passes with ``bfloat16`` only, in the
+        # backward pass with both (``bfloat16_backward`` keeps the forward passes float32).
+        self._bf16_forward = matmul_precision == "bfloat16"
+        self._bf16_backward = matmul_precision in ("bfloat16", "bfloat16_backward")
         self.loss = loss
         self.actor_net: ActorParamNet = loss.actor_network.module
         self.qnet: MultiPassQNet | SinglePassQNet = loss.qvalue_network.module
@@ -259,13 +266,15 @@ class FusedPDQNStep:
             self._dout_cache[key] = (-d / b).reshape(-1, k).contiguous()
         return self._dout_cache[key]
 
-    def _low_precision(self, a: Tensor, b: Tensor) -> bool:
-        """Whether ``a @ b`` runs in bfloat16 (shapes are static: decided once per trace)."""
-        return self._bf16 and a.shape[0] * a.shape[1] * b.shape[1] >= BF16_MIN_MACS
+    def _low_precision(self, a: Tensor, b: Tensor, *, backward: bool) -> bool:
+        """Whether ``a @ b``, a product of the forward or (``backward``) the backward pass, runs
+        in bfloat16 (shapes are static: decided once per trace)."""
+        enabled = self._bf16_backward if backward else self._bf16_forward
+        return enabled and a.shape[0] * a.shape[1] * b.shape[1] >= BF16_MIN_MACS
 
-    def _mm(self, a: Tensor, b: Tensor, out: Tensor | None = None) -> Tensor:
+    def _mm(self, a: Tensor, b: Tensor, out: Tensor | None = None, *, backward: bool) -> Tensor:
         """``a @ b`` (into ``out`` if given), in bfloat16 where :meth:`_low_precision`."""
-        if self._low_precision(a, b):
+        if self._low_precision(a, b, backward=backward):
             r = torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16))
             return r.float() if out is None else out.copy_(r)
         return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
@@ -280,9 +289,9 @@ class FusedPDQNStep:
         section ``update_variants_amd-epyc``). Inside the
         compiled graph the transposed copy into ``out`` is one small fused loop.
         """
-        if not self._low_precision(dz.t(), a) and 4 * a.shape[1] <= dz.shape[1]:
+        if not self._low_precision(dz.t(), a, backward=True) and 4 * a.shape[1] <= dz.shape[1]:
             return out.copy_(torch.mm(a.t(), dz).t())
-        return self._mm(dz.t(), a, out=out)
+        return self._mm(dz.t(), a, out=out, backward=True)
 
     def _param_grad(self, dz: Tensor, w_params: Tensor) -> Tensor:
         """``dz·W_p``: ∂L/∂(action parameters) [R, P] through the Q-network's first layer,
@@ -292,13 +301,13 @@ class FusedPDQNStep:
         such a narrow product several times faster than with the row-major slice
         (benchmarks/RESULTS.md, section ``update_variants_amd-epyc``).
         """
-        if self._low_precision(dz, w_params):
-            return self._mm(dz, w_params)
+        if self._low_precision(dz, w_params, backward=True):
+            return self._mm(dz, w_params, backward=True)
         return torch.mm(dz, w_params.t().contiguous().t())
 
     def _addmm(self, bias: Tensor, a: Tensor, b: Tensor) -> Tensor:
         """``bias + a @ b``, the product in bfloat16 where :meth:`_low_precision`."""
-        if self._low_precision(a, b):
+        if self._low_precision(a, b, backward=False):
             return torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16)).float().add_(bias)
         return torch.addmm(bias, a, b)
 
@@ -331,13 +340,13 @@ class FusedPDQNStep:
             dz = dx * torch.where(dx < 0, (net.high - x) / width, (x - net.low) / width)
         self._weight_grad(dz, acts[-1], g[-2])
         torch.sum(dz, 0, out=g[-1])
-        da = self._mm(dz, w[-2])
+        da = self._mm(dz, w[-2], backward=True)
         for i in range(len(net.hidden) - 1, -1, -1):
             dz = _leaky_relu_backward(da, acts[i + 1], net.negative_slope, True)
             self._weight_grad(dz, acts[i], g[2 * i])
             torch.sum(dz, 0, out=g[2 * i + 1])
             if i > 0:
-                da = self._mm(dz, w[2 * i])
+                da = self._mm(dz, w[2 * i], backward=True)
 
     def _target_q_values(self, feats: Tensor, x: Tensor) -> Tensor:
         """All K action values [B, K] of the target Q-network, as its ``forward_with`` computes
@@ -350,7 +359,7 @@ class FusedPDQNStep:
             w0 = w[0]
             shared = self._addmm(w[1], feats, w0[:, :f_dim].t())
             p_rows = (x.unsqueeze(0) * qnet.param_mask.unsqueeze(1)).reshape(k * b, -1)
-            z1 = self._mm(p_rows, w0[:, f_dim:].t()).view(k, b, -1).add_(shared)
+            z1 = self._mm(p_rows, w0[:, f_dim:].t(), backward=False).view(k, b, -1).add_(shared)
             h = qnet.activation(z1.view(k * b, -1))
             for i in range(1, len(qnet.hidden)):
                 h = qnet.activation(self._addmm(w[2 * i + 1], h, w[2 * i].t()))
@@ -409,7 +418,7 @@ class FusedPDQNStep:
         if self.custom_target:
             target = loss.td_target(next_feats, reward, terminated)
         else:
-            if self._bf16:
+            if self._bf16_forward:
                 next_x = self._actor_forward(next_feats, self.ta)[2]
                 next_q = self._target_q_values(next_feats, next_x)
             else:
@@ -437,7 +446,12 @@ class FusedPDQNStep:
         p_rows = torch.cat([taken, copies], 0)
         n_copies = p_rows.shape[0] // b
         shared = self._addmm(wq[1], feats, w0[:, :f_dim].t())  # W_f·f + b, once for all rows
-        z1 = self._mm(p_rows, w0p.t()).view(n_copies, b, -1).add_(shared).view(n_copies * b, -1)
+        z1 = (
+            self._mm(p_rows, w0p.t(), backward=False)
+            .view(n_copies, b, -1)
+            .add_(shared)
+            .view(n_copies * b, -1)
+        )
         # With LayerNorm, norms[i] keeps (pre-activation, mean, 1/std) of hidden layer i.
         norms: list[tuple[Tensor, Tensor, Tensor]] = []
         h = self._hidden_activation(z1, norms)
@@ -470,12 +484,12 @@ class FusedPDQNStep:
         )
         self._weight_grad(dout[:b], acts[-1][:b], gq[-2])
         torch.sum(dout[:b], 0, out=gq[-1])
-        da = self._mm(dout, wq[-2])
+        da = self._mm(dout, wq[-2], backward=True)
         for i in range(n_hidden - 1, 0, -1):
             dz = self._hidden_backward(da, acts[i], norms, i, rows)
             self._weight_grad(dz[:b], acts[i - 1][:b], gq[2 * i])
             torch.sum(dz[:b], 0, out=gq[2 * i + 1])
-            da = self._mm(dz, wq[2 * i])
+            da = self._mm(dz, wq[2 * i], backward=True)
         dz1 = self._hidden_backward(da, acts[0], norms, 0, rows)
         self._weight_grad(dz1[:b], torch.cat([feats, taken], 1), gq[0])
         torch.sum(dz1[:b], 0, out=gq[1])

@@ -402,9 +402,10 @@ class PDQNUpdater:
             runs (``optim.compile_update``).
         average_tau: also keep a :class:`~hermpdqn.objectives.averaging.PolyakAverage` of the
             online weights at this rate (:attr:`average`; read by evaluation only).
-        matmul_precision: ``"float32"`` (default) or ``"bfloat16"``: the fused update's large
-            matrix products in bfloat16 (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
-            hand-differentiated path only, a ValueError otherwise).
+        matmul_precision: ``"float32"`` (default), ``"bfloat16"`` (the fused update's large
+            matrix products in bfloat16) or ``"bfloat16_backward"`` (those of its backward pass
+            only; see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`; hand-differentiated
+            path only, a ValueError otherwise).
         steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
             gradient steps per call of one compiled graph (default 1: one step per call): on the
             fused path, and on the autograd path where its update is one graph (a loss that

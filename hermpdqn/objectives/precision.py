@@ -8,6 +8,11 @@ long (benchmarks/RESULTS.md, "The compiled update's speed options"), so ``auto``
 there. It also keeps float32 off the CPU and for updates that are not the fused step (the autograd
 path offers no bfloat16 products).
 
+Where bfloat16 is fast, ``auto`` takes ``bfloat16_backward``: the backward pass's large products in
+bfloat16, the forward passes in float32. Rounding the forward passes as well (``bfloat16``) is
+faster still but learned less on the relay task: the seven seeds of the user's sweep scored
+lower than in float32 (docs/speed.md, "bfloat16 products").
+
 This module reads ``/proc/cpuinfo`` only: it imports no torch, so the training app's schema can
 use it to validate a value without loading torch.
 """
@@ -18,7 +23,7 @@ import functools
 import itertools
 from pathlib import Path
 
-MATMUL_PRECISIONS = ("auto", "float32", "bfloat16")
+MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "bfloat16_backward")
 """Values of ``optim.matmul_precision``."""
 FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 """CPU flags (as ``/proc/cpuinfo`` names them) whose presence makes bfloat16 products fast."""
@@ -71,9 +76,9 @@ def resolve_matmul_precision(
     large_products: bool = True,
     flags: frozenset[str] | None = None,
 ) -> str:
-    """``float32`` or ``bfloat16`` for a configured ``value`` (``auto``, ``float32``, ``bfloat16``).
+    """The precision a configured ``value`` (one of :data:`MATMUL_PRECISIONS`) runs with.
 
-    ``auto`` becomes ``bfloat16`` only on a CPU device, for the fused update (``fused``) of
+    ``auto`` becomes ``bfloat16_backward`` only on a CPU device, for the fused update (``fused``) of
     networks with products large enough to run in bfloat16 (``large_products``: the relay
     networks have them, the direct ones do not, and an update with none gains nothing), on a CPU
     with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's); ``float32`` otherwise. An
@@ -84,4 +89,4 @@ def resolve_matmul_precision(
     if value != "auto":
         return value
     fast = device == "cpu" and fused and large_products and fast_bfloat16(flags)
-    return "bfloat16" if fast else "float32"
+    return "bfloat16_backward" if fast else "float32"
