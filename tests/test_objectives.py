@@ -722,9 +722,11 @@ def test_compiled_fused_step_is_deterministic():
 # ------------------------------------------------------------------ bfloat16 products
 
 
-def _bf16_pair(kind: str, slots, monkeypatch) -> tuple[PDQNUpdater, PDQNUpdater]:
-    """A fused bfloat16 updater (every product in bfloat16: threshold 0) and the float32
-    autograd reference, on identical networks."""
+def _bf16_pair(
+    kind: str, slots, monkeypatch, precision: str = "bfloat16"
+) -> tuple[PDQNUpdater, PDQNUpdater]:
+    """A fused updater of ``precision`` with the bfloat16 threshold at 0 (every product it
+    lowers in bfloat16) and the float32 autograd reference, on identical networks."""
     from hermpdqn.objectives import _fused
 
     monkeypatch.setattr(_fused, "BF16_MIN_MACS", 0)
@@ -736,7 +738,7 @@ def _bf16_pair(kind: str, slots, monkeypatch) -> tuple[PDQNUpdater, PDQNUpdater]
         tau=0.1,
         actor_max_grad_norm=1.0,
         qvalue_max_grad_norm=1.0,
-        matmul_precision="bfloat16",
+        matmul_precision=precision,
     )
     return low, ref
 
@@ -858,10 +860,11 @@ def test_matmul_precision_is_checked():
 
 
 @pytest.mark.slow
-def test_compiled_bfloat16_step_equals_the_eager_one(monkeypatch):
+@pytest.mark.parametrize("precision", ["bfloat16", "bfloat16_backward"])
+def test_compiled_bfloat16_step_equals_the_eager_one(precision, monkeypatch):
     """The compiled bfloat16 step is the eager bfloat16 step (to float rounding), in one graph."""
-    low, _ = _bf16_pair("multipass", RELAY, monkeypatch)
-    low2, _ = _bf16_pair("multipass", RELAY, monkeypatch)
+    low, _ = _bf16_pair("multipass", RELAY, monkeypatch, precision)
+    low2, _ = _bf16_pair("multipass", RELAY, monkeypatch, precision)
     low2._fused.compile()
     torch._dynamo.reset()  # no graph of an earlier test to reuse (guards do not pin the instance)
     torch._dynamo.utils.counters.clear()
