@@ -39,10 +39,15 @@ from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
 logger = logging.getLogger(__name__)
 
-MATMUL_PRECISIONS = ("float32", "bfloat16", "bfloat16_backward")
-# The threshold of the bfloat16 products lives with the precision choice (one place); its
-# measurements are in benchmarks/RESULTS.md ("The compiled update's speed options").
+# The threshold of the bfloat16 products and the precisions live with the precision choice (one
+# place); the threshold's measurements are in benchmarks/RESULTS.md ("The compiled update's speed
+# options").
+from hermpdqn.objectives import precision as _precision  # noqa: E402
 from hermpdqn.objectives.precision import BF16_MIN_MACS  # noqa: E402
+
+MATMUL_PRECISIONS = tuple(p for p in _precision.MATMUL_PRECISIONS if p != "auto")
+"""The precisions the fused step runs (``optim.matmul_precision`` less ``auto``, which the app
+resolves first)."""
 
 
 def check_matmul_precision(value: object) -> None:
