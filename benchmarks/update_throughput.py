@@ -5,11 +5,11 @@ One thread, batch 128, both networks and soft target updates, at the direct (128
 and autograd (``hand_differentiated=False``); a plain-PyTorch update written as the original code
 writes it (K-fold repeated Q input, Q step, actor step through the updated Q with inverted
 gradients, per-parameter soft-update loop). ``--compile`` adds the compiled fused step (also four
-steps per call, in each ``matmul_precision``), the compiled autograd step of the built-in loss, a
-research loss overriding ``losses`` (compiled, eager, four per call) and one overriding
-``td_target`` (``examples/double_q_loss.py``, fused). The variants' timings are interleaved, so
-load from other processes hits them alike. Run: ``python -m benchmarks.update_throughput
-[--quick] [--compile]``; writes its RESULTS.md section."""
+steps per call, in each ``PRECISIONS`` pair of ``matmul_precision`` and ``matmul_library``), the
+compiled autograd step of the built-in loss, a research loss overriding ``losses`` (compiled, eager,
+four per call) and one overriding ``td_target`` (``examples/double_q_loss.py``, fused). Timings
+are interleaved, so load from other processes hits them alike. Run: ``python -m
+benchmarks.update_throughput [--quick] [--compile]``; writes its RESULTS.md section."""
 
 from __future__ import annotations
 
@@ -35,6 +35,7 @@ SETUPS = {
     "relay": {"slots": ((0,), (1,), ()), "obs_dim": 10, "hidden": (256, 128, 64), "lr": (1e-5, 1e-3)},
 }  # fmt: skip
 BATCH = 128
+PRECISIONS = (("float32", "onednn"), ("bfloat16", "blas"), ("bfloat16_backward", "blas"), ("bfloat16_backward", "onednn"))  # fmt: skip
 
 
 def timeit_many(fns: list[Callable[[], object]], n: int, repeats: int) -> list[float]:
@@ -188,8 +189,8 @@ def main() -> None:
                     "research-target": {"compile_step": True, "loss_class": DoubleQLoss},
                     "compiled-spc4": {"compile_step": True, "steps_per_call": 4},
                     "research-spc4": {"compile_step": True, "loss_class": HalvedActorLoss, "steps_per_call": 4},
-                    "spc4-bf16": {"compile_step": True, "steps_per_call": 4, "matmul_precision": "bfloat16"},
-                    "spc4-bf16-backward": {"compile_step": True, "steps_per_call": 4, "matmul_precision": "bfloat16_backward"},
+                    **{f"spc4-{p}{'-onednn' * (lib == 'onednn')}": {"compile_step": True, "steps_per_call": 4, "matmul_precision": p, "matmul_library": lib}
+                       for p, lib in PRECISIONS},
                 }  # fmt: skip
             torch._dynamo.reset()  # each setup's graphs afresh: dynamo's recompile limit is per function
             updaters = {name: make_updater(task, kind, **kw) for name, kw in variants.items()}
@@ -233,13 +234,12 @@ def main() -> None:
             "eager; *research, target*: a subclass overriding `td_target` (double-Q), which the "
             "fused step runs. Goal: research compiled / built-in compiled <= 1.5x. The first "
             "step's time includes the compilation. *4 per call*: `steps_per_call=4` (the app's "
-            "default), four steps per `step_many` call, ms per step; *precision*: 4 per call with "
-            "`matmul_precision` float32, bfloat16 and bfloat16_backward.",
+            "default), four steps per `step_many` call, ms per step; *precision*: 4 per call with `matmul_precision` float32, then each (precision, `matmul_library`) of `PRECISIONS`.",
             "",
             "| task | Q-net | fused compiled | autograd compiled | autograd compiled / fused "
             "| research compiled | research eager | research compiled / built-in compiled "
             "| research, target, compiled | 4 per call: fused, research, research / fused "
-            "| precision (ms): float32, bfloat16, bfloat16_backward | first step (s): fused, autograd |",
+            "| precision (ms): float32, float32 oneDNN, bfloat16, bfloat16_backward, bfloat16_backward oneDNN | first step (s): fused, autograd |",
             "|---|---|---|---|---|---|---|---|---|---|---|---|",
         ]
         for task, kind, ts, tc, paths in rows:
@@ -255,8 +255,8 @@ def main() -> None:
                 f"| {ts['research-target'] * 1e3:.3f} "
                 f"| {ts['compiled-spc4'] * 1e3:.3f}, {ts['research-spc4'] * 1e3:.3f}, "
                 f"{ts['research-spc4'] / ts['compiled-spc4']:.2f}x "
-                f"| {ts['compiled-spc4'] * 1e3:.3f}, {ts['spc4-bf16'] * 1e3:.3f}, "
-                f"{ts['spc4-bf16-backward'] * 1e3:.3f} | {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
+                f"| {', '.join(f'{ts[k] * 1e3:.3f}' for k in ['compiled-spc4', *[n for n in ts if n.startswith('spc4-')]])} "
+                f"| {tc['compiled']:.0f}, {tc['autograd-compiled']:.0f} |"
             )
     body = "\n".join(lines)
     print(body)

@@ -3,8 +3,8 @@
 Runs that command (nothing added: the defaults, the parallel launcher, W&B offline) in a scratch
 folder, times the whole sweep, and writes its RESULTS.md section (``user_command_<task>``) from
 the sweep's own ``summary.json``: per seed the final greedy success rate and the wall-clock of
-the run, the mean ± std and IQM with its 95 % bootstrap interval, the update path and matmul
-precision the runs chose on this CPU, and the CPU's vector features.
+the run, the mean ± std and IQM with its 95 % bootstrap interval, the update path, matmul precision and
+library the runs chose on this CPU, and the CPU's vector features.
 
 ``--sweep-dir DIR`` records a sweep of that command that already ran (its wall-clock is then the
 span from the first job's start to the last job's end, without Hydra's start-up).
@@ -80,7 +80,7 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
     wall_text = (f"{span:.0f} s from the first job's start to the last job's end" if wall is None
                  else f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)")  # fmt: skip
     runs = [j["run"] for j in jobs.values() if j["run"]]
-    paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products" for r in runs})
+    paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products, float32 ones through {r.get('matmul_library', 'blas')}" for r in runs})  # fmt: skip
     # The overrides the sweep was started with beyond the command (hydra.* included), so that
     # a sweep run with more than the user's command says so.
     import yaml

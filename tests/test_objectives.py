@@ -729,7 +729,7 @@ def _bf16_pair(
     lowers in bfloat16) and the float32 autograd reference, on identical networks."""
     from hermpdqn.objectives import _fused
 
-    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 0)
+    monkeypatch.setattr(_fused, "LARGE_PRODUCT_MACS", 0)
     fast, ref = _updater_pair(kind, slots)
     low = PDQNUpdater(
         fast.loss,
@@ -775,11 +775,13 @@ def test_bfloat16_step_follows_the_float32_step_to_bfloat16_rounding(
 
 
 class _ProductDtypes(torch.utils._python_dispatch.TorchDispatchMode):
-    """Records (multiply-adds, input dtype) of every matrix product dispatched."""
+    """Records (multiply-adds, input dtype) of every matrix product dispatched through torch's
+    ``mm`` / ``addmm``, and (multiply-adds, input dtype) of those through oneDNN in ``onednn``."""
 
     def __init__(self) -> None:
         super().__init__()
         self.products: list[tuple[int, torch.dtype]] = []
+        self.onednn: list[tuple[int, torch.dtype]] = []
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
         aten = torch.ops.aten
@@ -789,15 +791,18 @@ class _ProductDtypes(torch.utils._python_dispatch.TorchDispatchMode):
         elif func is aten.addmm.default:
             a, b = args[1], args[2]
             self.products.append((a.shape[0] * a.shape[1] * b.shape[1], a.dtype))
+        elif func is torch.ops.hermpdqn.onednn_linear.default:
+            x, w = args[0], args[1]  # x @ wᵀ
+            self.onednn.append((x.shape[0] * x.shape[1] * w.shape[0], x.dtype))
         return func(*args, **(kwargs or {}))
 
 
 @pytest.mark.parametrize("precision", ["float32", "bfloat16"])
 def test_bfloat16_lowers_exactly_the_large_products(precision):
     """On the relay network at batch 128, ``bfloat16`` runs every product of at least
-    BF16_MIN_MACS multiply-adds (both networks, online and target, forward and backward) in
+    LARGE_PRODUCT_MACS multiply-adds (both networks, online and target, forward and backward) in
     bfloat16 and every smaller one in float32; ``float32`` lowers none."""
-    from hermpdqn.objectives._fused import BF16_MIN_MACS
+    from hermpdqn.objectives._fused import LARGE_PRODUCT_MACS
 
     torch.manual_seed(0)
     agent = make_agent(
@@ -807,8 +812,8 @@ def test_bfloat16_lowers_exactly_the_large_products(precision):
     batch = _batch(128, 10, 3)
     with _ProductDtypes() as rec:
         up.step(batch)
-    large = [dt for macs, dt in rec.products if macs >= BF16_MIN_MACS]
-    small = [dt for macs, dt in rec.products if macs < BF16_MIN_MACS]
+    large = [dt for macs, dt in rec.products if macs >= LARGE_PRODUCT_MACS]
+    small = [dt for macs, dt in rec.products if macs < LARGE_PRODUCT_MACS]
     assert len(large) >= 10 and len(small) >= 5  # target + online passes, both networks
     assert all(dt == torch.float32 for dt in small)
     expected = torch.bfloat16 if precision == "bfloat16" else torch.float32
@@ -817,12 +822,14 @@ def test_bfloat16_lowers_exactly_the_large_products(precision):
     assert up._fused.flat.dtype == up._fused.grad_flat.dtype == torch.float32
 
 
-def _relay_updater(precision: str) -> PDQNUpdater:
+def _relay_updater(precision: str, library: str = "blas") -> PDQNUpdater:
     torch.manual_seed(0)
     agent = make_agent(
         obs_dim=10, num_actions=3, action_param_slots=RELAY, hidden_sizes=(256, 128, 64)
     )
-    return PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), matmul_precision=precision)
+    return PDQNUpdater(
+        PDQNLoss(agent.actor, agent.qnet), matmul_precision=precision, matmul_library=library
+    )
 
 
 def test_bfloat16_backward_keeps_the_forward_passes_float32():
@@ -831,14 +838,14 @@ def test_bfloat16_backward_keeps_the_forward_passes_float32():
     pass run in bfloat16 (the gradients are not float32's, but close), and its gradient error is
     a fraction of ``bfloat16``'s, whose forward rounding dominates (measured over six batches:
     the Q gradient's error 10-13x smaller, the actor's 2.5-7x)."""
-    from hermpdqn.objectives._fused import BF16_MIN_MACS
+    from hermpdqn.objectives._fused import LARGE_PRODUCT_MACS
 
     batch = _batch(128, 10, 3)
     ups = {p: _relay_updater(p) for p in ("float32", "bfloat16", "bfloat16_backward")}
     with _ProductDtypes() as rec:
         metrics = {"bfloat16_backward": ups["bfloat16_backward"].step(batch)}
     metrics |= {p: ups[p].step(batch) for p in ("float32", "bfloat16")}
-    large = [dt for macs, dt in rec.products if macs >= BF16_MIN_MACS]
+    large = [dt for macs, dt in rec.products if macs >= LARGE_PRODUCT_MACS]
     assert torch.float32 in large and torch.bfloat16 in large  # forward float32, backward not
     for key in ("loss_qvalue", "loss_actor", "pred_value", "target_value", "td_error"):
         assert torch.equal(metrics["bfloat16_backward"][key], metrics["float32"][key]), key
@@ -857,6 +864,72 @@ def test_matmul_precision_is_checked():
         PDQNUpdater(loss, matmul_precision="float16")
     with pytest.raises(ValueError, match="needs the fused update"):
         PDQNUpdater(_loss(), hand_differentiated=False, matmul_precision="bfloat16")
+
+
+# ------------------------------------------------------------------ float32 products through oneDNN
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16_backward"])
+def test_onednn_runs_exactly_the_large_float32_products(precision):
+    """With ``matmul_library="onednn"`` on the relay network at batch 128, every float32 product
+    of at least LARGE_PRODUCT_MACS multiply-adds (both networks, online and target) runs through
+    oneDNN and every smaller one through torch's BLAS; with ``bfloat16_backward`` the backward
+    pass's large products stay bfloat16, so only the forward passes' go to oneDNN."""
+    from hermpdqn.objectives._fused import LARGE_PRODUCT_MACS
+
+    batch = _batch(128, 10, 3)
+    ups = _relay_updater(precision), _relay_updater(precision, "onednn")  # built outside: the
+    with _ProductDtypes() as blas:  # oneDNN check at construction runs a product of its own
+        ups[0].step(batch)
+    with _ProductDtypes() as rec:
+        ups[1].step(batch)
+    assert blas.onednn == []  # the default library runs none there
+    large_f32 = [m for m, dt in blas.products if m >= LARGE_PRODUCT_MACS and dt == torch.float32]
+    assert sorted(m for m, _ in rec.onednn) == sorted(large_f32)
+    assert all(dt == torch.float32 for _, dt in rec.onednn)
+    assert all(m < LARGE_PRODUCT_MACS or dt != torch.float32 for m, dt in rec.products)
+    # the target networks' large products too (the target Q-network sees K·B = 384 rows)
+    assert 384 * 256 * 128 in [m for m, _ in rec.onednn]
+    if precision == "bfloat16_backward":  # the backward pass's large products
+        assert any(m >= LARGE_PRODUCT_MACS and dt == torch.bfloat16 for m, dt in rec.products)
+
+
+def test_onednn_step_equals_the_blas_step_to_float32_rounding():
+    """The same float32 step through oneDNN: losses, diagnostics, gradients and updated weights
+    are the BLAS step's to float32 rounding (the sums run in another order)."""
+    batch = _batch(128, 10, 3)
+    blas, dnn = _relay_updater("float32"), _relay_updater("float32", "onednn")
+    assert dnn.matmul_library == "onednn" and blas.matmul_library == "blas"
+    mb, md = blas.step(batch), dnn.step(batch)
+    for key in sorted(mb.keys()):
+        torch.testing.assert_close(md[key], mb[key], rtol=1e-5, atol=1e-6)
+    for name in ("g_q", "g_actor", "flat", "target_flat"):
+        ref, got = getattr(blas._fused, name), getattr(dnn._fused, name)
+        assert float((got - ref).norm()) <= 1e-5 * float(ref.norm()), name
+
+
+def test_matmul_library_is_checked():
+    with pytest.raises(ValueError, match=r"matmul_library must be one of .*'mkl'"):
+        PDQNUpdater(_loss(), matmul_library="mkl")
+    with pytest.raises(ValueError, match="matmul_library='onednn' needs the fused update"):
+        PDQNUpdater(_loss(), hand_differentiated=False, matmul_library="onednn")
+    assert PDQNUpdater(_loss(), hand_differentiated=False).matmul_library == "blas"
+
+
+@pytest.mark.slow
+def test_compiled_onednn_step_equals_the_eager_one():
+    """The compiled step calls oneDNN inside its one graph (the custom op) and equals the eager
+    oneDNN step to float rounding."""
+    eager, compiled = _relay_updater("float32", "onednn"), _relay_updater("float32", "onednn")
+    compiled._fused.compile()
+    torch._dynamo.reset()
+    torch._dynamo.utils.counters.clear()
+    for i in range(4):
+        b = _batch(128, 10, 3, seed=i)
+        m1, m2 = eager.step(b), compiled.step(b)
+        for key in sorted(m1.keys()):
+            torch.testing.assert_close(m2[key], m1[key], rtol=1e-4, atol=1e-5)
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] == 1
 
 
 @pytest.mark.slow
@@ -1055,9 +1128,9 @@ def test_bfloat16_target_pass_is_the_modules_forward_with(kind, monkeypatch):
     with no product lowered, that is the modules' own forward_with, to float32 rounding."""
     from hermpdqn.objectives import _fused
 
-    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 2**62)  # nothing lowered
+    monkeypatch.setattr(_fused, "LARGE_PRODUCT_MACS", 2**62)  # nothing lowered
     low, _ = _bf16_pair(kind, RELAY, monkeypatch)
-    monkeypatch.setattr(_fused, "BF16_MIN_MACS", 2**62)
+    monkeypatch.setattr(_fused, "LARGE_PRODUCT_MACS", 2**62)
     fused = low._fused
     # Targets apart from the online weights (they start equal), so that a pass reading the
     # online weights would fail.

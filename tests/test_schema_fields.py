@@ -49,6 +49,7 @@ BAD: dict[str, list[typing.Any]] = {
     "optim.lr_schedule": ["step"],
     "optim.lr_final_fraction": [1.5],
     "optim.matmul_precision": ["float16"],
+    "optim.matmul_library": ["mkl"],
     "optim.steps_per_call": [0],
     "replay.capacity": [0, 16],  # below any batch size the tests use
     "replay.strategy": ["past"],

@@ -19,7 +19,12 @@ import pytest
 
 from hermpdqn.app.factory import code_commit
 from hermpdqn.app.metrics import WandbUnavailable, check_wandb_online, resolve_wandb_mode
-from hermpdqn.objectives.precision import cpu_flags, resolve_matmul_precision
+from hermpdqn.objectives.precision import (
+    cpu_flags,
+    cpu_vendor,
+    resolve_matmul_library,
+    resolve_matmul_precision,
+)
 from hermpdqn.stats import iqm, mean_std
 from tests.wandb_records import read_records
 
@@ -90,6 +95,7 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
         assert run["draw"] == code_commit() == run["code_commit"]
         assert run["update_path"] == "fused-eager"
         assert run["matmul_precision"] in ("float32", "bfloat16_backward")
+        assert run["matmul_library"] == "blas"  # the direct networks have no large product
         assert "1 torch thread(s)" in (r / "train.log").read_text()
     # W&B: one group per sweep and configuration, names algo-task-seed<k>, tags, every metric
     # stepped by the episode count, the final success rate in the summary.
@@ -246,6 +252,40 @@ def test_matmul_precision_auto_reads_this_machine() -> None:
     flags = cpu_flags()
     fast = "amx_bf16" in flags or "avx512_bf16" in flags
     assert resolve_matmul_precision("auto") == ("bfloat16_backward" if fast else "float32")
+
+
+AMD, INTEL = "vendor_id\t: AuthenticAMD\n", "vendor_id\t: GenuineIntel\n"
+
+
+@pytest.mark.parametrize(
+    ("cpuinfo", "device", "fused", "large", "expected"),
+    [
+        (AMD + AVX512_BF16, "cpu", True, True, "onednn"),  # MKL runs its AVX2 kernels there
+        (AMD + "flags\t\t: fpu avx2 avx512f\n", "cpu", True, True, "onednn"),
+        (AMD + AVX2, "cpu", True, True, "blas"),  # no AVX-512 to gain
+        (INTEL + AMX, "cpu", True, True, "blas"),  # MKL's own AVX-512 kernels
+        (AMD + AVX512_BF16, "cpu", True, False, "blas"),  # the direct networks: no large product
+        (AMD + AVX512_BF16, "cpu", False, True, "blas"),  # the autograd path: autograd's products
+        (AMD + AVX512_BF16, "cuda", True, True, "blas"),
+        ("", "cpu", True, True, "blas"),
+    ],
+)
+def test_matmul_library_auto_follows_the_cpu(
+    cpuinfo: str, device: str, fused: bool, large: bool, expected: str
+) -> None:
+    flags, vendor = cpu_flags(cpuinfo), cpu_vendor(cpuinfo)
+    kw = {"device": device, "fused": fused, "large_products": large, "flags": flags}
+    assert resolve_matmul_library("auto", vendor=vendor, **kw) == expected
+    for value in ("blas", "onednn"):  # explicit values are kept as they are
+        assert resolve_matmul_library(value, vendor=vendor, **kw) == value
+    with pytest.raises(ValueError, match="matmul_library must be one of"):
+        resolve_matmul_library("mkl")
+
+
+def test_matmul_library_auto_reads_this_machine() -> None:
+    amd_avx512 = cpu_vendor() == "AuthenticAMD" and "avx512f" in cpu_flags()
+    assert resolve_matmul_library("auto") == ("onednn" if amd_avx512 else "blas")
+    assert resolve_matmul_library("auto", large_products=False) == "blas"
 
 
 def test_progress_lines_off_a_terminal(tmp_path: Path) -> None:

@@ -31,8 +31,13 @@ from torchrl.envs import EnvBase
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
 from hermpdqn.modules import GoalFeatures, PDQNExploration, PDQNPolicy, feature_fn, make_agent
 from hermpdqn.objectives import PDQNUpdater
+from hermpdqn.objectives._onednn import onednn_available
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
-from hermpdqn.objectives.precision import has_large_products, resolve_matmul_precision
+from hermpdqn.objectives.precision import (
+    has_large_products,
+    resolve_matmul_library,
+    resolve_matmul_precision,
+)
 
 # The config speaks of the paper's MSE (eq. 13) and Huber; torchrl's loss_function names.
 _LOSS_FUNCTIONS = {"mse": "l2", "huber": "smooth_l1"}
@@ -126,6 +131,9 @@ class Agent:
             **({"goal_features": GoalFeatures(zones=zones)} if zones else {}),
         )
         clip = cfg.optim.max_grad_norm if cfg.optim.max_grad_norm > 0 else None
+        fused = PDQNUpdater.fused_supported(loss)
+        # The multi-pass Q-network sees K·B rows, the largest batch of any product.
+        large = has_large_products(env.num_actions * cfg.optim.batch_size, hidden)
         updater = PDQNUpdater(
             loss,
             actor_lr=cfg.optim.lr_actor,
@@ -135,11 +143,14 @@ class Agent:
             tau=cfg.optim.tau,
             compile_step=should_compile_update(cfg),
             matmul_precision=resolve_matmul_precision(
-                cfg.optim.matmul_precision,
+                cfg.optim.matmul_precision, device=cfg.device, fused=fused, large_products=large
+            ),
+            matmul_library=resolve_matmul_library(
+                cfg.optim.matmul_library,
                 device=cfg.device,
-                fused=PDQNUpdater.fused_supported(loss),
-                # The multi-pass Q-network sees K·B rows, the largest batch of any product.
-                large_products=has_large_products(env.num_actions * cfg.optim.batch_size, hidden),
+                fused=fused,
+                # auto keeps the BLAS in a torch build without oneDNN
+                large_products=large and onednn_available(),
             ),
             steps_per_call=cfg.optim.steps_per_call,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,

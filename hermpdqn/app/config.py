@@ -24,7 +24,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
-from hermpdqn.objectives.precision import MATMUL_PRECISIONS
+from hermpdqn.objectives.precision import MATMUL_LIBRARIES, MATMUL_PRECISIONS
 
 ENV_NAMES = ("direct", "relay", "relay_multi")
 HINDSIGHT_STRATEGIES = ("future", "final", "episode", "none")
@@ -112,6 +112,7 @@ ALLOWED: dict[str, str] = {
     "optim.lr_final_fraction": "must be in [0, 1]",
     "optim.compile_update": "must be null, true or false",
     "optim.matmul_precision": _one_of(MATMUL_PRECISIONS),
+    "optim.matmul_library": _one_of(MATMUL_LIBRARIES),
     "optim.steps_per_call": "must be a positive integer",
     # replay
     "replay._target_": _CLASS,
@@ -303,7 +304,7 @@ class OptimConfig:
     matmul_precision: str = "auto"
     """Precision of the fused update's large matrix products: auto (default), float32, bfloat16
     or bfloat16_backward. bfloat16: products of at least 3·2^20 multiply-adds (the relay
-    network's hidden layers; hermpdqn.objectives._fused.BF16_MIN_MACS) take bfloat16 inputs and
+    network's hidden layers; hermpdqn.objectives._fused.LARGE_PRODUCT_MACS) take bfloat16 inputs and
     outputs, accumulated in float32; weights, gradients, losses and Adam stay float32. It
     changes the numerics (about 3 significant digits per product). bfloat16_backward: only the
     backward pass's large products, the forward passes float32 (closer to float32, a little
@@ -311,6 +312,14 @@ class OptimConfig:
     or AVX-512 BF16) for networks with large products, float32 everywhere else (an AVX2-only CPU
     runs bfloat16 products several times slower; hermpdqn.objectives.precision). The run
     records its choice in run.json (matmul_precision)."""
+    matmul_library: str = "auto"
+    """Which library computes the fused update's large float32 products (those of at least
+    3·2^20 multiply-adds that matmul_precision leaves float32): auto (default), blas (torch's
+    BLAS, MKL in the pip wheels) or onednn. auto: onednn on an AMD CPU with AVX-512 (where MKL
+    runs its AVX2 kernels) for networks with large products (the relay networks), blas
+    everywhere else (hermpdqn.objectives.precision). Both are float32; their sums differ in
+    order, so their numbers differ by float rounding. The run records its choice in run.json
+    (matmul_library)."""
     steps_per_call: int = 1
     """With the compiled update: an episode's U gradient steps run this many at a time through
     one compiled graph (the same updates in the same order; the graph's per-call cost, dynamo's
@@ -335,6 +344,7 @@ class OptimConfig:
         )
         _check_choice("optim.lr_schedule", self.lr_schedule, LR_SCHEDULES)
         _check_choice("optim.matmul_precision", self.matmul_precision, MATMUL_PRECISIONS)
+        _check_choice("optim.matmul_library", self.matmul_library, MATMUL_LIBRARIES)
         _check(self.steps_per_call >= 1, "optim.steps_per_call", self.steps_per_call)
         _check(
             0.0 <= self.lr_final_fraction <= 1.0, "optim.lr_final_fraction", self.lr_final_fraction

@@ -553,9 +553,11 @@ def _run_training(
                 f"of another shape, or state missing): {str(err).splitlines()[0][:200]}"
             ) from None
     log.info(
-        "update: %s, %s products, %d UAVs side by side, %d torch thread(s)",
+        "update: %s, %s products (float32 ones through %s), %d UAVs side by side, "
+        "%d torch thread(s)",
         trainer.agent.updater.update_path,
         trainer.agent.updater.matmul_precision,
+        trainer.agent.updater.matmul_library,
         schema.num_envs,
         torch.get_num_threads(),
     )
@@ -626,6 +628,7 @@ def _run_training(
                 "update_path": trainer.agent.updater.update_path,
                 "update_graphs": trainer.agent.updater.update_graphs,
                 "matmul_precision": trainer.agent.updater.matmul_precision,
+                "matmul_library": trainer.agent.updater.matmul_library,
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):
                 # short with a warm inductor cache, much longer cold.

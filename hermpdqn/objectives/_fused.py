@@ -39,11 +39,25 @@ from hermpdqn.modules.qnets import MultiPassQNet, SinglePassQNet
 _leaky_relu_backward = torch.ops.aten.leaky_relu_backward.default
 logger = logging.getLogger(__name__)
 
-# The threshold of the bfloat16 products and the precisions live with the precision choice (one
-# place); the threshold's measurements are in benchmarks/RESULTS.md ("The compiled update's speed
-# options").
+# The threshold of the large products, the precisions and the libraries live with their choice
+# (one place); the threshold's measurements are in benchmarks/RESULTS.md ("The compiled update's
+# speed options").
 from hermpdqn.objectives import precision as _precision  # noqa: E402
-from hermpdqn.objectives.precision import BF16_MIN_MACS  # noqa: E402
+from hermpdqn.objectives._onednn import onednn_available, onednn_linear  # noqa: E402
+from hermpdqn.objectives.precision import LARGE_PRODUCT_MACS  # noqa: E402
+
+MATMUL_LIBRARIES = tuple(v for v in _precision.MATMUL_LIBRARIES if v != "auto")
+"""Which library runs the fused step's large float32 products: torch's BLAS (``torch.mm``) or
+oneDNN (:mod:`hermpdqn.objectives._onednn`)."""
+
+
+def check_matmul_library(value: object) -> None:
+    """ValueError unless ``value`` is one of :data:`MATMUL_LIBRARIES`."""
+    if value not in MATMUL_LIBRARIES:
+        raise ValueError(f"matmul_library must be one of {MATMUL_LIBRARIES}, got {value!r}")
+    if value == "onednn" and not onednn_available():
+        raise ValueError("matmul_library='onednn' needs a torch build with oneDNN (mkldnn)")
+
 
 MATMUL_PRECISIONS = tuple(p for p in _precision.MATMUL_PRECISIONS if p != "auto")
 """The precisions the fused step runs (``optim.matmul_precision`` less ``auto``, which the app
@@ -104,7 +118,7 @@ class FusedPDQNStep:
         actor_max_grad_norm, qvalue_max_grad_norm: clip thresholds (``None``: no clipping).
         tau: soft-update rate.
         matmul_precision: ``"float32"`` (default: every product in float32), ``"bfloat16"``:
-            the large matrix products (at least :data:`BF16_MIN_MACS` multiply-adds) of both
+            the large matrix products (at least :data:`LARGE_PRODUCT_MACS` multiply-adds) of both
             networks' forward and backward passes, online and target, take bfloat16 inputs and
             give bfloat16-rounded results (accumulated in float32), about 3 significant digits
             instead of 7; or ``"bfloat16_backward"``: only the backward pass's large products
@@ -115,6 +129,14 @@ class FusedPDQNStep:
             the numerics, so runs are not comparable bit for bit with float32 ones. Rounding the
             forward passes moves the gradients most: with the forward passes in float32, one
             relay update's gradients are several times closer to float32's (tested).
+        custom_target: call ``loss.td_target`` for the target (a subclass's own) instead of
+            computing eq. 14 inline.
+        matmul_library: ``"blas"`` (default: float32 products through ``torch.mm``, torch's
+            BLAS) or ``"onednn"``: the large float32 products (at least
+            :data:`LARGE_PRODUCT_MACS` multiply-adds; the target networks' too) through oneDNN
+            (:mod:`hermpdqn.objectives._onednn`), faster where the BLAS leaves AVX-512 unused.
+            Still float32, summed in another order: the numbers differ from ``"blas"``'s by float
+            rounding.
     """
 
     def __init__(
@@ -127,9 +149,13 @@ class FusedPDQNStep:
         tau: float,
         matmul_precision: str = "float32",
         custom_target: bool = False,
+        matmul_library: str = "blas",
     ) -> None:
         check_matmul_precision(matmul_precision)
+        check_matmul_library(matmul_library)
         self.matmul_precision = matmul_precision
+        self.matmul_library = matmul_library
+        self._onednn = matmul_library == "onednn"
         # A loss subclass with its own td_target (a double-Q target, say): the step calls it for
         # the target instead of computing eq. 14 inline. The target carries no gradient, so the
         # hand-differentiated losses and gradients stay exact for any target.
@@ -275,13 +301,20 @@ class FusedPDQNStep:
         """Whether ``a @ b``, a product of the forward or (``backward``) the backward pass, runs
         in bfloat16 (shapes are static: decided once per trace)."""
         enabled = self._bf16_backward if backward else self._bf16_forward
-        return enabled and a.shape[0] * a.shape[1] * b.shape[1] >= BF16_MIN_MACS
+        return enabled and a.shape[0] * a.shape[1] * b.shape[1] >= LARGE_PRODUCT_MACS
+
+    def _through_onednn(self, a: Tensor, b: Tensor) -> bool:
+        """Whether the float32 product ``a @ b`` runs through oneDNN (``matmul_library``)."""
+        return self._onednn and a.shape[0] * a.shape[1] * b.shape[1] >= LARGE_PRODUCT_MACS
 
     def _mm(self, a: Tensor, b: Tensor, out: Tensor | None = None, *, backward: bool) -> Tensor:
         """``a @ b`` (into ``out`` if given), in bfloat16 where :meth:`_low_precision`."""
         if self._low_precision(a, b, backward=backward):
             r = torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16))
             return r.float() if out is None else out.copy_(r)
+        if self._through_onednn(a, b):
+            r = onednn_linear(a, b.t(), None)
+            return r if out is None else out.copy_(r)
         return torch.mm(a, b) if out is None else torch.mm(a, b, out=out)
 
     def _weight_grad(self, dz: Tensor, a: Tensor, out: Tensor) -> Tensor:
@@ -314,6 +347,8 @@ class FusedPDQNStep:
         """``bias + a @ b``, the product in bfloat16 where :meth:`_low_precision`."""
         if self._low_precision(a, b, backward=False):
             return torch.mm(a.to(torch.bfloat16), b.to(torch.bfloat16)).float().add_(bias)
+        if self._through_onednn(a, b):
+            return onednn_linear(a, b.t(), bias)
         return torch.addmm(bias, a, b)
 
     def _actor_forward(
@@ -423,7 +458,7 @@ class FusedPDQNStep:
         if self.custom_target:
             target = loss.td_target(next_feats, reward, terminated)
         else:
-            if self._bf16_forward:
+            if self._bf16_forward or self._onednn:
                 next_x = self._actor_forward(next_feats, self.ta)[2]
                 next_q = self._target_q_values(next_feats, next_x)
             else:

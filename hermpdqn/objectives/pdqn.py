@@ -39,6 +39,7 @@ from hermpdqn.modules.goal_features import GoalFeatures, feature_fn
 from hermpdqn.objectives._compiled import CompiledAutogradStep
 from hermpdqn.objectives._fused import (
     FusedPDQNStep,
+    check_matmul_library,
     check_matmul_precision,
     check_steps_per_call,
     fused_supported,
@@ -406,6 +407,9 @@ class PDQNUpdater:
             matrix products in bfloat16) or ``"bfloat16_backward"`` (those of its backward pass
             only; see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`; hand-differentiated
             path only, a ValueError otherwise).
+        matmul_library: ``"blas"`` (default) or ``"onednn"``: which library computes the fused
+            update's large float32 products (see :class:`~hermpdqn.objectives._fused.FusedPDQNStep`;
+            hand-differentiated path only, a ValueError otherwise).
         steps_per_call: with ``compile_step``, :meth:`step_many` runs this many consecutive
             gradient steps per call of one compiled graph (default 1: one step per call): on the
             fused path, and on the autograd path where its update is one graph (a loss that
@@ -428,10 +432,12 @@ class PDQNUpdater:
         average_tau: float | None = None,
         matmul_precision: str = "float32",
         steps_per_call: int = 1,
+        matmul_library: str = "blas",
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
         check_matmul_precision(matmul_precision)
+        check_matmul_library(matmul_library)
         check_steps_per_call(steps_per_call)
         self.loss = loss
         self.actor_params = [
@@ -458,14 +464,21 @@ class PDQNUpdater:
                 tau,
                 matmul_precision=matmul_precision,
                 custom_target=_overrides(loss, "td_target"),
+                matmul_library=matmul_library,
             )
             if compile_step:
                 self._fused.compile(steps_per_call=steps_per_call)
-        elif matmul_precision != "float32":
+        elif matmul_precision != "float32" or matmul_library != "blas":
             # The autograd path would need autocast, which lowers every product (the small ones
-            # are slower in bfloat16 on CPU) and more than the products: not offered.
+            # are slower in bfloat16 on CPU) and more than the products: not offered. Its
+            # products are autograd's, which run through torch's BLAS.
+            name, value = (
+                ("matmul_precision", matmul_precision)
+                if matmul_precision != "float32"
+                else ("matmul_library", matmul_library)
+            )
             raise ValueError(
-                f"matmul_precision={matmul_precision!r} needs the fused update (hand_differentiated=True, the "
+                f"{name}={value!r} needs the fused update (hand_differentiated=True, the "
                 "built-in networks, PDQNLoss's own forward); this updater runs the autograd path"
             )
         self._compiled = bool(compile_step and self._fused is not None)
@@ -522,6 +535,11 @@ class PDQNUpdater:
     def matmul_precision(self) -> str:
         """The precision of the update's large matrix products (float32 on the autograd path)."""
         return "float32" if self._fused is None else self._fused.matmul_precision
+
+    @property
+    def matmul_library(self) -> str:
+        """The library of the update's large float32 products (blas on the autograd path)."""
+        return "blas" if self._fused is None else self._fused.matmul_library
 
     @property
     def compile_seconds(self) -> float | None:

@@ -1,4 +1,5 @@
-"""Which precision the fused update's large matrix products run in: ``optim.matmul_precision``.
+"""How the fused update's large matrix products run: their precision (``optim.matmul_precision``)
+and, in float32, the library that computes them (``optim.matmul_library``).
 
 ``auto`` (the default) is decided from the CPU at hand, by the instruction sets that make
 bfloat16 products fast: AMX (``amx_bf16``) and AVX-512 BF16 (``avx512_bf16``). On such CPUs a
@@ -13,6 +14,11 @@ bfloat16, the forward passes in float32. Rounding the forward passes as well (``
 faster still but learned less on the relay task: the seven seeds of the user's sweep scored
 lower than in float32 (docs/speed.md, "bfloat16 products").
 
+``optim.matmul_library``'s ``auto`` takes oneDNN for the large float32 products on AMD CPUs with
+AVX-512, where torch's BLAS (MKL) runs its AVX2 kernels and oneDNN's AVX-512 kernels take about
+half the time at one thread (docs/speed.md, "float32 products through oneDNN"); elsewhere the
+BLAS, which on Intel CPUs runs its own AVX-512 kernels.
+
 This module reads ``/proc/cpuinfo`` only: it imports no torch, so the training app's schema can
 use it to validate a value without loading torch.
 """
@@ -25,23 +31,37 @@ from pathlib import Path
 
 MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "bfloat16_backward")
 """Values of ``optim.matmul_precision``."""
+MATMUL_LIBRARIES = ("auto", "blas", "onednn")
+"""Values of ``optim.matmul_library``."""
 FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 """CPU flags (as ``/proc/cpuinfo`` names them) whose presence makes bfloat16 products fast."""
+
+
+def _cpuinfo_field(names: tuple[str, ...], cpuinfo: str | None) -> str | None:
+    """The value of the first ``/proc/cpuinfo`` line named one of ``names`` (``cpuinfo``: its
+    text); None where the file does not exist (not Linux) or has no such line."""
+    if cpuinfo is None:
+        try:
+            cpuinfo = Path("/proc/cpuinfo").read_text()
+        except OSError:
+            return None
+    for line in cpuinfo.splitlines():
+        name, _, value = line.partition(":")
+        if name.strip() in names:
+            return value.strip()
+    return None
 
 
 def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
     """The CPU feature flags of ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); empty where
     the file does not exist (not Linux) or names none."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return frozenset()
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        if name.strip() in ("flags", "Features"):
-            return frozenset(value.split())
-    return frozenset()
+    return frozenset((_cpuinfo_field(("flags", "Features"), cpuinfo) or "").split())
+
+
+def cpu_vendor(cpuinfo: str | None = None) -> str:
+    """The CPU's vendor as ``/proc/cpuinfo`` names it (``AuthenticAMD``, ``GenuineIntel``); empty
+    where unknown."""
+    return _cpuinfo_field(("vendor_id",), cpuinfo) or ""
 
 
 @functools.cache
@@ -56,16 +76,18 @@ def fast_bfloat16(flags: frozenset[str] | None = None) -> bool:
     return any(f in flags for f in FAST_BF16_FLAGS)
 
 
-BF16_MIN_MACS = 3 * 2**20
-"""With bfloat16 products, a product ``[m, k] @ [k, n]`` runs in bfloat16 when it has at least
-this many multiply-adds (m·k·n); smaller ones stay float32 (oneDNN's per-call cost makes them
-slower in bfloat16). The fused update reads it from here."""
+LARGE_PRODUCT_MACS = 3 * 2**20
+"""A product ``[m, k] @ [k, n]`` is large when it has at least this many multiply-adds (m·k·n).
+With bfloat16 products the large ones run in bfloat16, and smaller ones stay float32; with
+``matmul_library="onednn"`` the large float32 ones run through oneDNN, and smaller ones through
+the BLAS. Below it oneDNN's per-call cost makes a product slower either way. The fused update
+reads it from here."""
 
 
 def has_large_products(rows: int, hidden_sizes: list[int] | tuple[int, ...]) -> bool:
     """Whether a network with these hidden layers, on batches of ``rows`` rows (the multi-pass
-    Q-network sees K·B), has a hidden-to-hidden product of at least :data:`BF16_MIN_MACS`."""
-    return any(rows * a * b >= BF16_MIN_MACS for a, b in itertools.pairwise(hidden_sizes))
+    Q-network sees K·B), has a hidden-to-hidden product of at least :data:`LARGE_PRODUCT_MACS`."""
+    return any(rows * a * b >= LARGE_PRODUCT_MACS for a, b in itertools.pairwise(hidden_sizes))
 
 
 def resolve_matmul_precision(
@@ -90,3 +112,37 @@ def resolve_matmul_precision(
         return value
     fast = device == "cpu" and fused and large_products and fast_bfloat16(flags)
     return "bfloat16_backward" if fast else "float32"
+
+
+def slow_blas_avx512(flags: frozenset[str] | None = None, vendor: str | None = None) -> bool:
+    """Whether torch's BLAS leaves AVX-512 unused on this CPU (``flags``, ``vendor``: default this
+    machine's): an AMD CPU with AVX-512, on which MKL runs its AVX2 kernels."""
+    flags = cpu_flags() if flags is None else flags
+    vendor = cpu_vendor() if vendor is None else vendor
+    return vendor == "AuthenticAMD" and "avx512f" in flags
+
+
+def resolve_matmul_library(
+    value: str,
+    *,
+    device: str = "cpu",
+    fused: bool = True,
+    large_products: bool = True,
+    flags: frozenset[str] | None = None,
+    vendor: str | None = None,
+) -> str:
+    """The library a configured ``value`` (one of :data:`MATMUL_LIBRARIES`) runs the fused
+    update's large float32 products with.
+
+    ``auto`` becomes ``onednn`` only on a CPU device, for the fused update (``fused``) of networks
+    with large products (``large_products``), on a CPU where :func:`slow_blas_avx512`; ``blas``
+    otherwise. The direct networks have no large product, and there oneDNN's per-call cost made
+    the step slower with two threads. An explicit value is returned as it is. The choice does not
+    depend on the thread count, so a seed's numbers follow from its configuration alone.
+    """
+    if value not in MATMUL_LIBRARIES:
+        raise ValueError(f"matmul_library must be one of {MATMUL_LIBRARIES}, got {value!r}")
+    if value != "auto":
+        return value
+    fast = device == "cpu" and fused and large_products and slow_blas_avx512(flags, vendor)
+    return "onednn" if fast else "blas"
