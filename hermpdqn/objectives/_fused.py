@@ -59,6 +59,12 @@ def check_matmul_library(value: object) -> None:
         raise ValueError("matmul_library='onednn' needs a torch build with oneDNN (mkldnn)")
 
 
+def _is_large(a: Tensor, b: Tensor) -> bool:
+    """Whether ``a @ b`` has at least :data:`LARGE_PRODUCT_MACS` multiply-adds (static shapes:
+    decided once per trace)."""
+    return a.shape[0] * a.shape[1] * b.shape[1] >= LARGE_PRODUCT_MACS
+
+
 MATMUL_PRECISIONS = tuple(p for p in _precision.MATMUL_PRECISIONS if p != "auto")
 """The precisions the fused step runs (``optim.matmul_precision`` less ``auto``, which the app
 resolves first)."""
@@ -301,11 +307,11 @@ class FusedPDQNStep:
         """Whether ``a @ b``, a product of the forward or (``backward``) the backward pass, runs
         in bfloat16 (shapes are static: decided once per trace)."""
         enabled = self._bf16_backward if backward else self._bf16_forward
-        return enabled and a.shape[0] * a.shape[1] * b.shape[1] >= LARGE_PRODUCT_MACS
+        return enabled and _is_large(a, b)
 
     def _through_onednn(self, a: Tensor, b: Tensor) -> bool:
         """Whether the float32 product ``a @ b`` runs through oneDNN (``matmul_library``)."""
-        return self._onednn and a.shape[0] * a.shape[1] * b.shape[1] >= LARGE_PRODUCT_MACS
+        return self._onednn and _is_large(a, b)
 
     def _mm(self, a: Tensor, b: Tensor, out: Tensor | None = None, *, backward: bool) -> Tensor:
         """``a @ b`` (into ``out`` if given), in bfloat16 where :meth:`_low_precision`."""

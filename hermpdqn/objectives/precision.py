@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+from collections.abc import Callable
 from pathlib import Path
 
 MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "bfloat16_backward")
@@ -106,12 +107,28 @@ def resolve_matmul_precision(
     with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's); ``float32`` otherwise. An
     explicit value is returned as it is.
     """
-    if value not in MATMUL_PRECISIONS:
-        raise ValueError(f"matmul_precision must be one of {MATMUL_PRECISIONS}, got {value!r}")
+    return _resolve(
+        "matmul_precision", value, MATMUL_PRECISIONS, ("bfloat16_backward", "float32"),
+        device == "cpu" and fused and large_products, lambda: fast_bfloat16(flags),
+    )  # fmt: skip
+
+
+def _resolve(
+    name: str,
+    value: str,
+    allowed: tuple[str, ...],
+    choices: tuple[str, str],
+    applies: bool,
+    cpu_gains: Callable[[], bool],
+) -> str:
+    """``value`` checked against ``allowed``; ``auto`` resolved to ``choices[0]`` where the
+    choice ``applies`` (the device, the update path and the networks) and the CPU gains from it
+    (``cpu_gains``, read only then), ``choices[1]`` otherwise."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {allowed}, got {value!r}")
     if value != "auto":
         return value
-    fast = device == "cpu" and fused and large_products and fast_bfloat16(flags)
-    return "bfloat16_backward" if fast else "float32"
+    return choices[0] if applies and cpu_gains() else choices[1]
 
 
 def slow_blas_avx512(flags: frozenset[str] | None = None, vendor: str | None = None) -> bool:
@@ -137,12 +154,10 @@ def resolve_matmul_library(
     ``auto`` becomes ``onednn`` only on a CPU device, for the fused update (``fused``) of networks
     with large products (``large_products``), on a CPU where :func:`slow_blas_avx512`; ``blas``
     otherwise. The direct networks have no large product, and there oneDNN's per-call cost made
-    the step slower with two threads. An explicit value is returned as it is. The choice does not
+    the step slower. An explicit value is returned as it is. The choice does not
     depend on the thread count, so a seed's numbers follow from its configuration alone.
     """
-    if value not in MATMUL_LIBRARIES:
-        raise ValueError(f"matmul_library must be one of {MATMUL_LIBRARIES}, got {value!r}")
-    if value != "auto":
-        return value
-    fast = device == "cpu" and fused and large_products and slow_blas_avx512(flags, vendor)
-    return "onednn" if fast else "blas"
+    return _resolve(
+        "matmul_library", value, MATMUL_LIBRARIES, ("onednn", "blas"),
+        device == "cpu" and fused and large_products, lambda: slow_blas_avx512(flags, vendor),
+    )  # fmt: skip
