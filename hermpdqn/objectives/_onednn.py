@@ -8,8 +8,14 @@ that: ``torch.backends.mkldnn.matmul.fp32_precision`` sends float32 products to 
 bfloat16 or tf32 rounding, and the op that computes a float32 linear layer with oneDNN
 (``torch.ops.mkldnn._linear_pointwise``, what inductor emits for frozen inference weights) fails
 inductor's lowering inside a training graph, which assumes frozen weights. So the op is wrapped
-in a custom op (:func:`torch.library.custom_op`, the public way to hand a compiled graph an
-opaque kernel): inductor calls it as it is, and its fake implementation gives the output's shape.
+in an op of our own, ``hermpdqn::onednn_linear``, which inductor calls as it is; its fake
+implementation gives the output's shape.
+
+The op is declared with :class:`torch.library.Library` and given a CPU kernel only, rather than
+through :func:`torch.library.custom_op`: ``custom_op`` also registers a Python autograd kernel,
+so every call from the compiled graph would pass through Python twice. The update never
+differentiates through the op (the fused step writes its own gradients), and each pass through
+Python adds to the op's cost per call.
 """
 
 from __future__ import annotations
@@ -19,16 +25,25 @@ import functools
 import torch
 from torch import Tensor
 
-
-@torch.library.custom_op("hermpdqn::onednn_linear", mutates_args=())
-def onednn_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    """``x @ weightᵀ (+ bias)`` in float32 through oneDNN: x [m, k], weight [n, k], bias [n]."""
-    return torch.ops.mkldnn._linear_pointwise(x, weight, bias, "none", [], "")
+_LIBRARY = torch.library.Library("hermpdqn", "DEF")
+_LIBRARY.define("onednn_linear(Tensor x, Tensor weight, Tensor? bias) -> Tensor")
 
 
-@onednn_linear.register_fake
+def _onednn_linear_cpu(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    return torch.ops.mkldnn._linear_pointwise.default(x, weight, bias, "none", [], "")
+
+
+_LIBRARY.impl("onednn_linear", _onednn_linear_cpu, "CPU")
+
+
+@torch.library.register_fake("hermpdqn::onednn_linear", lib=_LIBRARY)
 def _(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
     return x.new_empty((x.shape[0], weight.shape[0]))
+
+
+def onednn_linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
+    """``x @ weightᵀ (+ bias)`` in float32 through oneDNN: x [m, k], weight [n, k], bias [n]."""
+    return torch.ops.hermpdqn.onednn_linear.default(x, weight, bias)
 
 
 @functools.cache
