@@ -55,20 +55,20 @@ training run, and whether bfloat16 products are fast)."""
 
 
 def cpu_model(cpuinfo: str | None = None) -> str:
-    """The CPU's model name and its MATMUL_FLAGS, e.g. ``AMD EPYC (avx512_bf16, avx512f,
-    avx2)``, from ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); ``platform.processor()``
-    (often empty) where that is unreadable."""
+    """The CPU's model name, family (generations a VM names alike run kernels at other speeds)
+    and MATMUL_FLAGS, e.g. ``AMD EPYC, family 26 (avx512_bf16, avx512f, avx2)``, from
+    ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); ``platform.processor()`` where that is
+    unreadable."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
         except OSError:
             return platform.processor() or "unknown CPU"
-    names = [
-        v
-        for k, _, v in (ln.partition(":") for ln in cpuinfo.splitlines())
-        if k.strip() == "model name"
-    ]
-    name, flags = names[0].strip() if names else "unknown CPU", cpu_flags(cpuinfo)
+    fields: dict[str, str] = {}
+    for k, _, v in (ln.partition(":") for ln in cpuinfo.splitlines()):
+        fields.setdefault(k.strip(), v.strip())
+    name, flags = fields.get("model name") or "unknown CPU", cpu_flags(cpuinfo)
+    name += f", family {fields['cpu family']}" if fields.get("cpu family") else ""
     have = [f for f in MATMUL_FLAGS if f in flags]
     return f"{name} ({', '.join(have)})" if have else name
 

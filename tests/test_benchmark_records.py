@@ -100,6 +100,8 @@ def test_timings_name_the_cpus_fastest_product_kernels() -> None:
     assert vector_tag("flags\t\t: fpu sse2 avx2\n") == "avx2"
     assert vector_tag("flags\t\t: fpu sse2\n") == "generic"
     assert cpu_model(cpuinfo) == "AMD EPYC (avx512_bf16, avx512f, avx2)"
+    with_family = "model name\t: AMD EPYC\ncpu family\t: 26\nflags\t\t: fpu avx2\n" * 2
+    assert cpu_model(with_family) == "AMD EPYC, family 26 (avx2)"
 
 
 def test_against_original_reports_medians_of_alternated_rounds() -> None:
