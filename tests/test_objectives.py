@@ -918,8 +918,8 @@ def test_matmul_library_is_checked():
 
 @pytest.mark.slow
 def test_compiled_onednn_step_equals_the_eager_one():
-    """The compiled step calls oneDNN inside its one graph (the custom op) and equals the eager
-    oneDNN step to float rounding."""
+    """The compiled step calls oneDNN inside its one graph (``hermpdqn::onednn_linear``) and
+    equals the eager oneDNN step to float rounding."""
     eager, compiled = _relay_updater("float32", "onednn"), _relay_updater("float32", "onednn")
     compiled._fused.compile()
     torch._dynamo.reset()

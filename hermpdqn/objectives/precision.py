@@ -153,9 +153,10 @@ def resolve_matmul_library(
 
     ``auto`` becomes ``onednn`` only on a CPU device, for the fused update (``fused``) of networks
     with large products (``large_products``), on a CPU where :func:`slow_blas_avx512`; ``blas``
-    otherwise. The direct networks have no large product, and there oneDNN's per-call cost made
-    the step slower. An explicit value is returned as it is. The choice does not
-    depend on the thread count, so a seed's numbers follow from its configuration alone.
+    otherwise. The direct networks have no large product, and there oneDNN's per-call cost
+    about cancels its faster kernels (docs/speed.md). An explicit value is returned as it is.
+    The choice does not depend on the thread count, so a seed's numbers follow from its
+    configuration alone.
     """
     return _resolve(
         "matmul_library", value, MATMUL_LIBRARIES, ("onednn", "blas"),
