@@ -58,6 +58,9 @@ class EvaluateArgs:
     """Episode horizon (default: the run's env.eval_max_steps)."""
     num_envs: int | None = None
     """Episodes run side by side (default: the run's eval.num_envs)."""
+    mkl_avx512: Any = "auto"
+    """MKL's AVX-512 kernels on AMD CPUs, as the training key of that name: auto, true or false
+    (a run evaluates with the products' rounding it trained with when both say the same)."""
     networks: str | None = None
     """online, target or average networks (default: the run's eval.networks). A training
     checkpoint holds online and target (and average where the run kept one); a policy file holds
@@ -127,6 +130,8 @@ def _check(args: EvaluateArgs) -> None:
         raise ValueError(
             f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"
         )
+    if not (args.mkl_avx512 == "auto" or isinstance(args.mkl_avx512, bool)):
+        raise ValueError(f"mkl_avx512={args.mkl_avx512!r}: allowed values are auto, true, false")
 
 
 def run(args: EvaluateArgs) -> int:
@@ -139,6 +144,11 @@ def run(args: EvaluateArgs) -> int:
     if not Path(args.checkpoint).exists():  # before torch loads: the answer is at once
         print(f"error: checkpoint {args.checkpoint!r} does not exist", file=sys.stderr)
         return 1
+    from hermpdqn.objectives.mkl_dispatch import configure_mkl_avx512
+
+    mkl_note = configure_mkl_avx512(args.mkl_avx512, device=args.device)  # before torch loads
+    if mkl_note is not None:
+        print(f"warning: {mkl_note}", file=sys.stderr)
     from hermpdqn.app.checkpoint import CheckpointError
     from hermpdqn.app.evaluation import describe_evaluation
 

@@ -196,6 +196,13 @@ def _train(
             remove_if_only_hydra_files(run_dir)
         return 2, None
 
+    from hermpdqn.objectives.mkl_dispatch import configure_mkl_avx512
+
+    # Before torch loads (the imports below): MKL binds its choice of kernels then.
+    mkl_note = configure_mkl_avx512(cfg.mkl_avx512, device=cfg.device)
+    if mkl_note is not None:
+        logging.getLogger("hermpdqn.train").warning(mkl_note)
+
     from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
     from hermpdqn.app.evaluation import describe_evaluation
     from hermpdqn.app.metrics import WandbUnavailable

@@ -25,6 +25,7 @@ BAD: dict[str, list[typing.Any]] = {
     "steps_per_batch": [0],
     "device": ["tpu"],
     "num_threads": [0],
+    "mkl_avx512": ["on", 1],
     "log_interval_episodes": [0],
     "draw": ["a b", "x/y"],
     "env.name": ["mars"],

@@ -19,6 +19,7 @@ import pytest
 
 from hermpdqn.app.factory import code_commit
 from hermpdqn.app.metrics import WandbUnavailable, check_wandb_online, resolve_wandb_mode
+from hermpdqn.objectives.mkl_dispatch import resolve_mkl_avx512
 from hermpdqn.objectives.precision import (
     cpu_flags,
     cpu_vendor,
@@ -26,6 +27,7 @@ from hermpdqn.objectives.precision import (
     resolve_matmul_precision,
 )
 from hermpdqn.stats import iqm, mean_std
+from tests.test_mkl_dispatch import HAS_CC
 from tests.wandb_records import read_records
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -96,6 +98,9 @@ def test_the_users_sweep_runs_in_parallel_with_wandb_groups_and_a_summary(tmp_pa
         assert run["update_path"] == "fused-eager"
         assert run["matmul_precision"] in ("float32", "bfloat16_backward")
         assert run["matmul_library"] == "blas"  # the direct networks have no large product
+        # auto: MKL's AVX-512 kernels where this CPU gains from them (and a C compiler builds
+        # the vendor-check library), set before torch loaded in each job
+        assert run["mkl_avx512"] is (resolve_mkl_avx512("auto") and HAS_CC)
         assert "1 torch thread(s)" in (r / "train.log").read_text()
     # W&B: one group per sweep and configuration, names algo-task-seed<k>, tags, every metric
     # stepped by the episode count, the final success rate in the summary.

@@ -72,6 +72,7 @@ ALLOWED: dict[str, str] = {
     "progress": "must be null, true or false",
     "overwrite": "must be true or false",
     "num_threads": "must be a positive integer or null",
+    "mkl_avx512": "must be auto, true or false",
     "draw": "must be null or " + _NAME,
     "log_interval_episodes": "must be a positive integer",
     # env
@@ -556,6 +557,11 @@ class TrainConfig:
     num_threads: int | None = None
     """torch intra-op threads of this run (None: torch's default). Parallel jobs on few cores
     want 1: two processes with torch's default threads stall each other badly."""
+    mkl_avx512: Any = "auto"
+    """MKL's AVX-512 kernels for float32 products on AMD CPUs, where MKL picks its AVX2 ones by
+    itself (hermpdqn/objectives/mkl_dispatch.py): auto (on for an AMD CPU with AVX-512, off
+    elsewhere), true or false. Set when the process starts, before torch loads; run.json
+    records whether it took effect."""
     log_interval_episodes: int = 10
     """Training episodes between metric records (metrics.jsonl and W&B)."""
     draw: str | None = None
@@ -585,6 +591,11 @@ class TrainConfig:
         _check(self.steps_per_batch > 0, "steps_per_batch", self.steps_per_batch)
         _check(self.log_interval_episodes > 0, "log_interval_episodes", self.log_interval_episodes)
         _check(self.num_threads is None or self.num_threads > 0, "num_threads", self.num_threads)
+        _check(
+            self.mkl_avx512 == "auto" or isinstance(self.mkl_avx512, bool),
+            "mkl_avx512",
+            self.mkl_avx512,
+        )
         _check_choice("device", self.device, DEVICES)
         _check_choice("env.name", self.env.name, ENV_NAMES)
         _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps)

@@ -63,6 +63,7 @@ from hermpdqn.app.run_dir import (
 )
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 from hermpdqn.data.protocol import check_replay_buffer
+from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
 
 log = logging.getLogger(__name__)
 # The periodic evaluation's keys logged as eval/<key> (for eval.networks).
@@ -553,11 +554,12 @@ def _run_training(
                 f"of another shape, or state missing): {str(err).splitlines()[0][:200]}"
             ) from None
     log.info(
-        "update: %s, %s products (float32 ones through %s), %d UAVs side by side, "
+        "update: %s, %s products (float32 ones through %s%s), %d UAVs side by side, "
         "%d torch thread(s)",
         trainer.agent.updater.update_path,
         trainer.agent.updater.matmul_precision,
         trainer.agent.updater.matmul_library,
+        ", MKL's AVX-512 kernels" if mkl_avx512_active() else "",
         schema.num_envs,
         torch.get_num_threads(),
     )
@@ -629,6 +631,7 @@ def _run_training(
                 "update_graphs": trainer.agent.updater.update_graphs,
                 "matmul_precision": trainer.agent.updater.matmul_precision,
                 "matmul_library": trainer.agent.updater.matmul_library,
+                "mkl_avx512": mkl_avx512_active(),
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):
                 # short with a warm inductor cache, much longer cold.

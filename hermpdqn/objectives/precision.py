@@ -15,9 +15,10 @@ faster still but learned less on the relay task: the seven seeds of the user's s
 lower than in float32 (docs/speed.md, "bfloat16 products").
 
 ``optim.matmul_library``'s ``auto`` takes oneDNN for the large float32 products on AMD CPUs with
-AVX-512, where torch's BLAS (MKL) runs its AVX2 kernels and oneDNN's AVX-512 kernels take about
-half the time at one thread (docs/speed.md, "float32 products through oneDNN"); elsewhere the
-BLAS, which on Intel CPUs runs its own AVX-512 kernels.
+AVX-512 where torch's BLAS (MKL) runs its AVX2 kernels (oneDNN's AVX-512 kernels take about half
+the time at one thread: docs/speed.md, "float32 products through oneDNN"); elsewhere the BLAS,
+which on Intel CPUs runs its own AVX-512 kernels, and on AMD ones too where the run enabled them
+(``mkl_avx512``, :mod:`hermpdqn.objectives.mkl_dispatch`, faster than oneDNN's).
 
 This module reads ``/proc/cpuinfo`` only: it imports no torch, so the training app's schema can
 use it to validate a value without loading torch.
@@ -131,12 +132,22 @@ def _resolve(
     return choices[0] if applies and cpu_gains() else choices[1]
 
 
-def slow_blas_avx512(flags: frozenset[str] | None = None, vendor: str | None = None) -> bool:
+def slow_blas_avx512(
+    flags: frozenset[str] | None = None,
+    vendor: str | None = None,
+    mkl_avx512: bool | None = None,
+) -> bool:
     """Whether torch's BLAS leaves AVX-512 unused on this CPU (``flags``, ``vendor``: default this
-    machine's): an AMD CPU with AVX-512, on which MKL runs its AVX2 kernels."""
+    machine's): an AMD CPU with AVX-512, on which MKL runs its AVX2 kernels, unless MKL runs its
+    AVX-512 ones there (``mkl_avx512``, default: whether this process enabled them,
+    :mod:`hermpdqn.objectives.mkl_dispatch`)."""
+    if mkl_avx512 is None:
+        from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
+
+        mkl_avx512 = mkl_avx512_active()
     flags = cpu_flags() if flags is None else flags
     vendor = cpu_vendor() if vendor is None else vendor
-    return vendor == "AuthenticAMD" and "avx512f" in flags
+    return vendor == "AuthenticAMD" and "avx512f" in flags and not mkl_avx512
 
 
 def resolve_matmul_library(
@@ -147,18 +158,19 @@ def resolve_matmul_library(
     large_products: bool = True,
     flags: frozenset[str] | None = None,
     vendor: str | None = None,
+    mkl_avx512: bool | None = None,
 ) -> str:
     """The library a configured ``value`` (one of :data:`MATMUL_LIBRARIES`) runs the fused
     update's large float32 products with.
 
     ``auto`` becomes ``onednn`` only on a CPU device, for the fused update (``fused``) of networks
-    with large products (``large_products``), on a CPU where :func:`slow_blas_avx512`; ``blas``
-    otherwise. The direct networks have no large product, and there oneDNN's per-call cost
+    with large products (``large_products``), on a CPU where :func:`slow_blas_avx512` (so not
+    where MKL runs its AVX-512 kernels: they are faster than oneDNN's); ``blas`` otherwise. The direct networks have no large product, and there oneDNN's per-call cost
     about cancels its faster kernels (docs/speed.md). An explicit value is returned as it is.
     The choice does not depend on the thread count, so a seed's numbers follow from its
     configuration alone.
     """
     return _resolve(
         "matmul_library", value, MATMUL_LIBRARIES, ("onednn", "blas"),
-        device == "cpu" and fused and large_products, lambda: slow_blas_avx512(flags, vendor),
+        device == "cpu" and fused and large_products, lambda: slow_blas_avx512(flags, vendor, mkl_avx512),
     )  # fmt: skip
