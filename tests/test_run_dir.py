@@ -25,6 +25,7 @@ from hermpdqn.app.run_dir import (
     truncate_metrics,
 )
 from tests.cli import train_in_process
+from tests.test_mkl_dispatch import HAS_CC
 
 ROOT = Path(__file__).resolve().parent.parent
 register_configs()
@@ -73,6 +74,26 @@ def test_two_processes_on_one_run_directory(tmp_path: Path) -> None:
     # The OS released the killed process's lock: the directory is usable again.
     with RunDirLock(run_dir):
         pass
+
+
+@pytest.mark.skipif(not HAS_CC, reason="no C compiler to build MKL's vendor-check library")
+def test_a_run_resumes_only_with_the_mkl_kernels_it_trained_with(tmp_path: Path) -> None:
+    """Trained in this process (torch loaded first: MKL's own kernels), the run's checkpoint
+    records that; a resume that would run MKL's AVX-512 kernels stops with one line saying how
+    to resume, and the same resume with them off continues."""
+    run_dir = tmp_path / "run"
+    train_in_process(run_dir, *TINY)
+    assert load_checkpoint(run_dir / "checkpoints" / "last.pt")["mkl_avx512"] is False
+    before = (run_dir / "metrics.jsonl").read_text()
+    proc = _cli(f"resume={run_dir}", "episodes=6", "mkl_avx512=true", cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr[-2000:]
+    (line,) = [ln for ln in proc.stderr.splitlines() if ln.startswith("error:")]
+    assert "trained with the kernels MKL picks by itself" in line
+    assert "resume it with mkl_avx512=false" in line and "Traceback" not in proc.stderr
+    assert (run_dir / "metrics.jsonl").read_text() == before
+    proc = _cli(f"resume={run_dir}", "episodes=6", "mkl_avx512=false", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "final greedy evaluation" in proc.stdout
 
 
 def test_resume_refuses_an_override_that_changes_the_run(tmp_path: Path) -> None:

@@ -36,9 +36,12 @@ RESUME_OVERRIDABLE = (
     "checkpoint",
     "overwrite",
     "num_threads",
+    "mkl_avx512",
 )
 """Keys of a resumed run that come from the current command line rather than the checkpoint:
-they change how long to train and how to report, never what is being trained."""
+they change how long to train and how to report, never what is being trained (the thread count
+and MKL's kernels change only the rounding; a run resumes with the kernels it trained with, or
+stops: :func:`hermpdqn.app.trainer.run_training`)."""
 # Config groups whose choice a resumed run compares with the checkpoint's, by the value they set.
 _GROUP_VALUE = {"env": "env.preset", "algo": "algo", "experiment": "experiment.name"}
 RUN_RECORDS = ("metrics.jsonl", "eval.json", "run.json", "policy.pt")

@@ -201,6 +201,8 @@ class Trainer:
             "versions": factory.package_versions(),
             "wandb_id": self.wandb_id,
             "timing": dict(self.timing),
+            # Which kernels MKL ran (their rounding): a resumed run must run the same ones.
+            "mkl_avx512": mkl_avx512_active(),
         }
         if self.cfg.checkpoint.keep_buffer:
             state["replay"] = self.replay.state_dict()
@@ -523,6 +525,15 @@ def _run_training(
                 "training checkpoint"
             )
         check_resume_overrides(overrides, cfg, payload["config"])
+        stored = payload.get("mkl_avx512")  # absent from checkpoints of older versions
+        if stored is not None and bool(stored) != mkl_avx512_active():
+            kernels = {True: "MKL's AVX-512 kernels", False: "the kernels MKL picks by itself"}
+            raise CheckpointError(
+                f"checkpoint {str(checkpoint)!r} trained with {kernels[bool(stored)]}, and this "
+                f"process runs {kernels[mkl_avx512_active()]}: resume it with "
+                f"mkl_avx512={str(bool(stored)).lower()} (python -m hermpdqn.train), so that it "
+                "continues exactly"
+            )
         cfg = _merge_for_resume(cfg, payload["config"])
         episode = int(payload["counters"]["episodes"])
         log.info("resuming from %s at episode %d", checkpoint, episode)
