@@ -19,7 +19,11 @@ from hermpdqn.objectives.mkl_dispatch import (
     mkl_avx512_active,
     resolve_mkl_avx512,
 )
-from hermpdqn.objectives.precision import resolve_matmul_library, slow_blas_avx512
+from hermpdqn.objectives.precision import (
+    resolve_matmul_library,
+    resolve_matmul_precision,
+    slow_blas_avx512,
+)
 
 ZEN_AVX512 = frozenset({"avx2", *AVX512_FLAGS, "avx512_bf16"})
 ZEN_AVX2 = frozenset({"avx2", "fma"})
@@ -51,7 +55,7 @@ def test_other_values_are_refused(value: object) -> None:
         resolve_mkl_avx512(value)
 
 
-def test_with_mkls_avx512_kernels_auto_keeps_the_blas() -> None:
+def test_with_mkls_avx512_kernels_auto_keeps_the_blas_and_float32() -> None:
     """oneDNN is taken only while MKL runs its AVX2 kernels on an AMD CPU with AVX-512."""
     kw = {"flags": ZEN_AVX512, "vendor": "AuthenticAMD"}
     assert slow_blas_avx512(**kw, mkl_avx512=False)
@@ -59,6 +63,12 @@ def test_with_mkls_avx512_kernels_auto_keeps_the_blas() -> None:
     assert resolve_matmul_library("auto", **kw, mkl_avx512=False) == "onednn"
     assert resolve_matmul_library("auto", **kw, mkl_avx512=True) == "blas"
     assert resolve_matmul_library("onednn", **kw, mkl_avx512=True) == "onednn"
+    # and the float32 products are then about as fast as the bfloat16 backward pass
+    assert resolve_matmul_precision("auto", flags=ZEN_AVX512, mkl_avx512=False) == (
+        "bfloat16_backward"
+    )
+    assert resolve_matmul_precision("auto", flags=ZEN_AVX512, mkl_avx512=True) == "float32"
+    assert resolve_matmul_precision("bfloat16", flags=ZEN_AVX512, mkl_avx512=True) == "bfloat16"
 
 
 def test_after_torch_is_imported_nothing_changes() -> None:

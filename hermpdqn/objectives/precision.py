@@ -9,7 +9,8 @@ long (benchmarks/RESULTS.md, "The compiled update's speed options"), so ``auto``
 there. It also keeps float32 off the CPU and for updates that are not the fused step (the autograd
 path offers no bfloat16 products).
 
-Where bfloat16 is fast, ``auto`` takes ``bfloat16_backward``: the backward pass's large products in
+Where bfloat16 is fast (and MKL does not run its AVX-512 kernels, ``mkl_avx512``, with which float32
+products are about as fast), ``auto`` takes ``bfloat16_backward``: the backward pass's large products in
 bfloat16, the forward passes in float32. Rounding the forward passes as well (``bfloat16``) is
 faster still but learned less on the relay task: the seven seeds of the user's sweep scored
 lower than in float32 (docs/speed.md, "bfloat16 products").
@@ -99,18 +100,27 @@ def resolve_matmul_precision(
     fused: bool = True,
     large_products: bool = True,
     flags: frozenset[str] | None = None,
+    mkl_avx512: bool | None = None,
 ) -> str:
     """The precision a configured ``value`` (one of :data:`MATMUL_PRECISIONS`) runs with.
 
     ``auto`` becomes ``bfloat16_backward`` only on a CPU device, for the fused update (``fused``) of
     networks with products large enough to run in bfloat16 (``large_products``: the relay
     networks have them, the direct ones do not, and an update with none gains nothing), on a CPU
-    with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's); ``float32`` otherwise. An
-    explicit value is returned as it is.
+    with :data:`FAST_BF16_FLAGS` (``flags``: default this machine's), unless MKL runs its AVX-512
+    kernels there (``mkl_avx512``, default: whether this process enabled them): then a float32
+    relay step takes about as long as one with the bfloat16 backward pass (benchmarks/RESULTS.md,
+    "MKL's AVX-512 kernels on the update"), and float32 learned at least as well. ``float32``
+    otherwise. An explicit value is returned as it is.
     """
+    if mkl_avx512 is None:
+        from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
+
+        mkl_avx512 = mkl_avx512_active()
     return _resolve(
         "matmul_precision", value, MATMUL_PRECISIONS, ("bfloat16_backward", "float32"),
-        device == "cpu" and fused and large_products, lambda: fast_bfloat16(flags),
+        device == "cpu" and fused and large_products and not mkl_avx512,
+        lambda: fast_bfloat16(flags),
     )  # fmt: skip
 
 
