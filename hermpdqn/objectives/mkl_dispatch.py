@@ -3,8 +3,8 @@
 torch's CPU wheel computes float32 matrix products with Intel MKL, linked into ``libtorch_cpu``.
 MKL picks its kernels by the CPU's vendor before its features: on an AMD CPU it runs its AVX2
 kernels even where the CPU has AVX-512, so every product of the update, the policy and the
-evaluation runs at about half the speed the CPU offers (benchmarks/RESULTS.md, "The compiled
-update's speed options", the rows with ``mkl_avx512``). MKL asks the vendor through one function
+evaluation runs at about half the speed the CPU offers (benchmarks/RESULTS.md, "MKL's AVX-512
+kernels on the update"). MKL asks the vendor through one function
 of its own, ``mkl_serv_intel_cpu_true``, which ``libtorch_cpu`` exports and calls through the
 dynamic linker. :func:`enable_mkl_avx512` loads, into the process's global symbol scope and
 before torch is imported, a one-line library that defines that function to answer "Intel"; MKL
