@@ -80,8 +80,7 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
     wall_text = (f"{span:.0f} s from the first job's start to the last job's end" if wall is None
                  else f"{wall:.0f} s for the whole command ({span:.0f} s of jobs)")  # fmt: skip
     runs = [j["run"] for j in jobs.values() if j["run"]]
-    paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products, float32 ones through {r.get('matmul_library', 'blas')}"
-                    + (", MKL's AVX-512 kernels" if r.get("mkl_avx512") else "") for r in runs})  # fmt: skip
+    paths = sorted({f"{r['update_path']}, {r['matmul_precision']} products, float32 ones through {r.get('matmul_library', 'blas')}" + (", MKL's AVX-512 kernels" if r.get("mkl_avx512") else "") for r in runs})  # fmt: skip
     # The overrides the sweep was started with beyond the command (hydra.* included), so that
     # a sweep run with more than the user's command says so.
     import yaml

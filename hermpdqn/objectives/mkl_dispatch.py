@@ -32,7 +32,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from hermpdqn.objectives.precision import cpu_flags, cpu_vendor
+from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
 
 MKL_AVX512_VALUES = ("auto", True, False)
 """Values of ``mkl_avx512``."""

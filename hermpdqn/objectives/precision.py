@@ -30,7 +30,8 @@ from __future__ import annotations
 import functools
 import itertools
 from collections.abc import Callable
-from pathlib import Path
+
+from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
 
 MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "bfloat16_backward")
 """Values of ``optim.matmul_precision``."""
@@ -38,33 +39,6 @@ MATMUL_LIBRARIES = ("auto", "blas", "onednn")
 """Values of ``optim.matmul_library``."""
 FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 """CPU flags (as ``/proc/cpuinfo`` names them) whose presence makes bfloat16 products fast."""
-
-
-def _cpuinfo_field(names: tuple[str, ...], cpuinfo: str | None) -> str | None:
-    """The value of the first ``/proc/cpuinfo`` line named one of ``names`` (``cpuinfo``: its
-    text); None where the file does not exist (not Linux) or has no such line."""
-    if cpuinfo is None:
-        try:
-            cpuinfo = Path("/proc/cpuinfo").read_text()
-        except OSError:
-            return None
-    for line in cpuinfo.splitlines():
-        name, _, value = line.partition(":")
-        if name.strip() in names:
-            return value.strip()
-    return None
-
-
-def cpu_flags(cpuinfo: str | None = None) -> frozenset[str]:
-    """The CPU feature flags of ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); empty where
-    the file does not exist (not Linux) or names none."""
-    return frozenset((_cpuinfo_field(("flags", "Features"), cpuinfo) or "").split())
-
-
-def cpu_vendor(cpuinfo: str | None = None) -> str:
-    """The CPU's vendor as ``/proc/cpuinfo`` names it (``AuthenticAMD``, ``GenuineIntel``); empty
-    where unknown."""
-    return _cpuinfo_field(("vendor_id",), cpuinfo) or ""
 
 
 @functools.cache
