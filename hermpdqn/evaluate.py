@@ -130,7 +130,9 @@ def _check(args: EvaluateArgs) -> None:
         raise ValueError(
             f"networks={args.networks!r}: allowed values are {', '.join(EVAL_NETWORKS)}"
         )
-    if not (args.mkl_avx512 == "auto" or isinstance(args.mkl_avx512, bool)):
+    from hermpdqn.objectives.mkl_dispatch import valid_mkl_avx512
+
+    if not valid_mkl_avx512(args.mkl_avx512):
         raise ValueError(f"mkl_avx512={args.mkl_avx512!r}: allowed values are auto, true, false")
 
 

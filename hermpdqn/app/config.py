@@ -24,6 +24,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import DictConfig, OmegaConf
 
 from hermpdqn.objectives.lr_schedule import LR_SCHEDULES
+from hermpdqn.objectives.mkl_dispatch import valid_mkl_avx512
 from hermpdqn.objectives.precision import MATMUL_LIBRARIES, MATMUL_PRECISIONS
 
 ENV_NAMES = ("direct", "relay", "relay_multi")
@@ -591,11 +592,7 @@ class TrainConfig:
         _check(self.steps_per_batch > 0, "steps_per_batch", self.steps_per_batch)
         _check(self.log_interval_episodes > 0, "log_interval_episodes", self.log_interval_episodes)
         _check(self.num_threads is None or self.num_threads > 0, "num_threads", self.num_threads)
-        _check(
-            self.mkl_avx512 == "auto" or isinstance(self.mkl_avx512, bool),
-            "mkl_avx512",
-            self.mkl_avx512,
-        )
+        _check(valid_mkl_avx512(self.mkl_avx512), "mkl_avx512", self.mkl_avx512)
         _check_choice("device", self.device, DEVICES)
         _check_choice("env.name", self.env.name, ENV_NAMES)
         _check(self.env.max_steps > 0, "env.max_steps", self.env.max_steps)

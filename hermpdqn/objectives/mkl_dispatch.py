@@ -62,6 +62,11 @@ def _is_auto(value: object) -> bool:
     return isinstance(value, str) and value == "auto"
 
 
+def valid_mkl_avx512(value: object) -> bool:
+    """Whether ``value`` is one of :data:`MKL_AVX512_VALUES` (``auto``, or a real bool: not 1)."""
+    return _is_auto(value) or isinstance(value, bool)
+
+
 def resolve_mkl_avx512(
     value: object,
     *,
@@ -72,11 +77,11 @@ def resolve_mkl_avx512(
     """Whether a run configured with ``value`` (one of :data:`MKL_AVX512_VALUES`) asks for MKL's
     AVX-512 kernels: ``auto`` where :func:`mkl_avx512_gains` on a CPU device (a CUDA run's
     products are not MKL's), ``true`` / ``false`` as they are."""
+    if not valid_mkl_avx512(value):
+        raise ValueError(f"mkl_avx512 must be auto, true or false, got {value!r}")
     if _is_auto(value):
         return device == "cpu" and mkl_avx512_gains(flags, vendor)
-    if isinstance(value, bool):
-        return value
-    raise ValueError(f"mkl_avx512 must be auto, true or false, got {value!r}")
+    return bool(value)
 
 
 def mkl_avx512_active() -> bool:
@@ -158,4 +163,5 @@ __all__ = [
     "mkl_avx512_active",
     "mkl_avx512_gains",
     "resolve_mkl_avx512",
+    "valid_mkl_avx512",
 ]
