@@ -63,6 +63,8 @@ from torch._functorch.partitioners import default_partition
 from torch._inductor.custom_graph_pass import CustomPartitionerFn
 from torch.optim.adam import adam as functional_adam
 
+from hermpdqn.objectives.vec_isa import inductor_options
+
 if TYPE_CHECKING:
     from hermpdqn.objectives.pdqn import PDQNUpdater
 
@@ -116,12 +118,19 @@ class CompiledAutogradStep:
         self._lrs_written: list[float | None] = [None, None]
         # Inductor's C++ wrapper calls the forward graph's kernels from C++ (less Python per
         # step; measured faster for the forward, not for the optimiser graph).
+        device = _device(self.optimizers[0])
         self._forward_fn = torch.compile(
             self._forward,
-            options={"custom_partitioner_fn": _SaveForwardValues(), "cpp_wrapper": True},
+            options=inductor_options(
+                device, custom_partitioner_fn=_SaveForwardValues(), cpp_wrapper=True
+            ),
         )
-        self._apply_fn = torch.compile(self._apply, fullgraph=True)
-        self._steps_fn = torch.compile(self._functional_steps, fullgraph=True)
+        self._apply_fn = torch.compile(
+            self._apply, fullgraph=True, options=inductor_options(device)
+        )
+        self._steps_fn = torch.compile(
+            self._functional_steps, fullgraph=True, options=inductor_options(device)
+        )
         self.compiled = True
         #: 1 (one graph per call), 2 (two graphs per step); None before the first step decides
         self.graphs: int | None = None

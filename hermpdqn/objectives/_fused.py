@@ -45,6 +45,7 @@ logger = logging.getLogger(__name__)
 from hermpdqn.objectives import precision as _precision  # noqa: E402
 from hermpdqn.objectives._onednn import onednn_available, onednn_linear  # noqa: E402
 from hermpdqn.objectives.precision import LARGE_PRODUCT_MACS  # noqa: E402
+from hermpdqn.objectives.vec_isa import inductor_options  # noqa: E402
 
 MATMUL_LIBRARIES = tuple(v for v in _precision.MATMUL_LIBRARIES if v != "auto")
 """Which library runs the fused step's large float32 products: torch's BLAS (``torch.mm``) or
@@ -621,7 +622,9 @@ class FusedPDQNStep:
             # Python: less overhead per step, and a cached graph loads faster; its first,
             # uncached compile is slower. Inductor's option only: another backend (e.g. the
             # tests' counting one) gets none.
-            kwargs.setdefault("options", {"cpp_wrapper": True})
+            # inductor_options: inductor's check of the CPU's vector instructions, once per
+            # machine (hermpdqn.objectives.vec_isa).
+            kwargs.setdefault("options", inductor_options("cpu", cpp_wrapper=True))
         self._graphs_run = set()
         groups = (self.actor_optim.param_groups[0], self.qvalue_optim.param_groups[0])
         if any(g["amsgrad"] for g in groups):

@@ -32,6 +32,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+from hermpdqn.objectives.cache import cache_folder
 from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
 
 MKL_AVX512_VALUES = ("auto", True, False)
@@ -89,21 +90,11 @@ def mkl_avx512_active() -> bool:
     return bool(_state["active"])
 
 
-def _cache_dir() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "hermpdqn"
-
-
 def _build(compiler: str) -> Path:
     """The shared library of :data:`_SOURCE`, compiled once per source and kept in the cache
     folder (written under a temporary name, then renamed: parallel jobs never load half a file)."""
     digest = hashlib.sha256(_SOURCE.encode()).hexdigest()[:16]
-    folder = _cache_dir()
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError:
-        folder = Path(tempfile.gettempdir()) / "hermpdqn"
-        folder.mkdir(parents=True, exist_ok=True)
+    folder = cache_folder()
     target = folder / f"mkl_intel_cpu_{digest}.so"
     if target.is_file():
         return target
