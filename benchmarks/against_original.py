@@ -7,7 +7,7 @@ No-human-is-limited/HER-MPDQN) and of gym-hybrid (thomashirtz/gym-hybrid), this 
    gym 0.17.1, click, gym-hybrid with the authors' ``env.py``) and applies its two shims: gym's
    Monitor no longer raises at the 101st step, and the script loads no absent checkpoint;
 2. runs on the otherwise idle machine ``python -m hermpdqn.train`` on the defaults (seed 0, W&B
-   off) with a cold inductor cache, then ``--repeats`` rounds of it with the warm cache and of
+   off) with cold caches (inductor's, hermpdqn's), then ``--repeats`` rounds of it warm and of
    the authors' ``HER_MPDQN_simple_task.py --seed 0 --episodes 2000 --evaluation-episodes 1000``;
 3. writes each process's wall-clock, final greedy success rate and the authors' time over ours
    into the RESULTS.md section of the CPU's vector features (``against_original_avx2``, ...).
@@ -90,13 +90,13 @@ def _timed(cmd: Sequence[str], cwd: Path, env: dict[str, str], log: Path) -> tup
 def run_ours(work: Path, seed: int, cache: Path, label: str) -> dict[str, object]:
     run_dir = work / f"ours-{label}"
     shutil.rmtree(run_dir, ignore_errors=True)
-    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache), "WANDB_MODE": "disabled"}
+    env = {**os.environ, "TORCHINDUCTOR_CACHE_DIR": str(cache / "inductor"), "WANDB_MODE": "disabled", "XDG_CACHE_HOME": str(cache / "xdg")}  # fmt: skip
     cmd = [sys.executable, "-m", "hermpdqn.train", f"seed={seed}", "logger=none",
            "progress=false", f"hydra.run.dir={run_dir}"]  # fmt: skip
     wall, _ = _timed(cmd, ROOT, env, work / f"ours-{label}.log")
     ev = json.loads((run_dir / "eval.json").read_text())
     run = json.loads((run_dir / "run.json").read_text())
-    return {"process": f"ours, defaults, {label} inductor cache", "wall_s": wall,
+    return {"process": f"ours, defaults, {label} caches", "wall_s": wall,
             "train_s": run["wall_train_s"], "compile_s": run["wall_compile_s"],
             "success_rate": ev["success_rate"]}  # fmt: skip
 
@@ -171,8 +171,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows += [_median(ours, ratios), _median(theirs, [1.0] * len(theirs))]
     body = (
         f"Seed {args.seed}, the direct task, on {cpu_model()}: ours is `python -m hermpdqn.train "
-        f"seed={args.seed} logger=none` (the defaults, torch's default threads), once with an "
-        "empty inductor cache, then with the warm cache in rounds alternating with the authors' "
+        f"seed={args.seed} logger=none` (the defaults, torch's default threads), once with "
+        "empty inductor and hermpdqn caches, then with them warm in rounds alternating with the authors' "
         f"`{SCRIPT} --seed {args.seed} --episodes {args.episodes} --evaluation-episodes 1000` "
         f"(the shims of `against_original.py`, one thread): {args.repeats} round(s), medians, "
         "whole-process range in brackets, ratio = median of the rounds' ratios. Success rates: "
