@@ -107,3 +107,14 @@ def test_inductors_own_check_passes_here_and_matches_the_reported_sets(fresh: Pa
     assert vec_isa.vec_isa_verified()
     (marker,) = _markers(fresh)
     assert vec_isa._reported_sets()[0] in marker.read_text()
+
+
+@x86
+def test_no_cpp_compiler_changes_nothing(fresh: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def missing() -> str:
+        raise RuntimeError("no C++ compiler found")  # what inductor's compiler search raises
+
+    monkeypatch.setattr(vec_isa, "_compiler_fingerprint", missing)
+    assert not vec_isa.vec_isa_verified()
+    assert vec_isa.inductor_options("cpu", cpp_wrapper=True) == {"cpp_wrapper": True}
+    assert _markers(fresh) == []

@@ -80,19 +80,28 @@ def vec_isa_verified() -> bool:
 
     verified = False
     if platform.machine() in ("x86_64", "AMD64") and config.cpp.vec_isa_ok is None:
-        reported = _reported_sets()
-        marker = _marker(reported) if reported else None
-        if marker is not None and marker.is_file():
-            verified = True
-        elif marker is not None:
-            from torch._inductor import cpu_vec_isa
-
-            # Inductor's own check: a test library per set, built and loaded in a child process.
-            if [str(isa) for isa in cpu_vec_isa.valid_vec_isa_list()] == reported:
-                verified = True
-                _write_marker(marker, reported)
+        try:
+            verified = _check_once()
+        except Exception:  # no C++ compiler, say: inductor then checks (and fails) by itself
+            verified = False
     _state["verified"] = verified
     return verified
+
+
+def _check_once() -> bool:
+    reported = _reported_sets()
+    if not reported:
+        return False
+    marker = _marker(reported)
+    if marker.is_file():
+        return True
+    from torch._inductor import cpu_vec_isa
+
+    # Inductor's own check: a test library per set, built and loaded in a child process.
+    if [str(isa) for isa in cpu_vec_isa.valid_vec_isa_list()] != reported:
+        return False
+    _write_marker(marker, reported)
+    return True
 
 
 def _write_marker(marker: Path, reported: list[str]) -> None:
