@@ -1037,9 +1037,11 @@ def test_adam_scalars_are_torch_adams_step_size_and_bias_correction():
 
 
 def test_step_many_without_a_multi_step_graph_is_the_step_loop():
-    """Eager (no compiled graph) or with the evaluation average kept, step_many is exactly the
-    loop of step: bit for bit."""
-    for kw in ({}, {"average_tau": 0.01}):
+    """Eager (no compiled graph), with or without the evaluation average kept, step_many trains
+    exactly as the loop of step, bit for bit; the average then moves once, after the last
+    batch, at the compounded rate 1 - (1 - tau)^n."""
+    tau = 0.01
+    for kw in ({}, {"average_tau": tau}):
         ups = []
         for _ in range(2):
             torch.manual_seed(3)
@@ -1047,6 +1049,7 @@ def test_step_many_without_a_multi_step_graph_is_the_step_loop():
                 obs_dim=5, num_actions=3, action_param_slots=RELAY, hidden_sizes=(16, 8)
             )
             ups.append(PDQNUpdater(PDQNLoss(agent.actor, agent.qnet), **kw))
+        start = [a.clone() for a in ups[0].average._averages] if ups[0].average else []
         batches = [_batch(32, 5, 3, seed=i) for i in range(5)]
         m_many = ups[0].step_many(batches)
         for b in batches:
@@ -1056,8 +1059,32 @@ def test_step_many_without_a_multi_step_graph_is_the_step_loop():
         for key, value in ups[1].loss.state_dict().items():
             assert torch.equal(ups[0].loss.state_dict()[key], value), key
         if ups[0].average is not None:
-            for a, b in zip(ups[0].average._averages, ups[1].average._averages, strict=True):
-                assert torch.equal(a, b)
+            rate = 1 - (1 - tau) ** len(batches)
+            online = [p.detach() for p in ups[0].average._sources]
+            for got, s, w in zip(ups[0].average._averages, start, online, strict=True):
+                torch.testing.assert_close(got, s + rate * (w - s), rtol=1e-6, atol=1e-7)
+            # the loop's per-step average weighs the steps otherwise, but spans as much
+            assert not all(
+                torch.equal(a, b)
+                for a, b in zip(ups[0].average._averages, ups[1].average._averages, strict=True)
+            )
+
+
+def test_average_of_several_steps_at_once_is_the_compounded_rate():
+    """update(steps=n) towards fixed weights equals n single updates (hand-computed rate)."""
+    from hermpdqn.objectives.averaging import PolyakAverage
+
+    w = torch.nn.Parameter(torch.tensor([1.0, -2.0]))
+    params = TensorDict({"w": w}, batch_size=[])
+    once, stepwise = PolyakAverage(params, params, 0.1), PolyakAverage(params, params, 0.1)
+    with torch.no_grad():
+        w.copy_(torch.tensor([3.0, 2.0]))
+    once.update(steps=3)
+    for _ in range(3):
+        stepwise.update()
+    expected = torch.tensor([1.0, -2.0]) + (1 - 0.9**3) * torch.tensor([2.0, 4.0])
+    torch.testing.assert_close(once._averages[0], expected)
+    torch.testing.assert_close(stepwise._averages[0], expected)
 
 
 @pytest.mark.parametrize("steps_per_call", [1, 2])

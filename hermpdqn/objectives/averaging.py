@@ -19,7 +19,8 @@ from torch import Tensor
 
 
 class PolyakAverage:
-    """``average <- average + tau·(online - average)`` after every gradient step.
+    """``average <- average + tau·(online - average)`` after every gradient step (after every
+    call of several, at the compounded rate: :meth:`update`).
 
     Args:
         actor_params, qvalue_params: the online parameters (the loss's ``actor_network_params``
@@ -48,11 +49,14 @@ class PolyakAverage:
             self.params[name] = TensorDict(flat, batch_size=[])
 
     @torch.no_grad()
-    def update(self) -> None:
-        """One step of the average towards the current online weights."""
+    def update(self, steps: int = 1) -> None:
+        """Move the average towards the current online weights for ``steps`` gradient steps at
+        once, at the compounded rate ``1 - (1 - tau)^steps`` (the per-step rate's span; after
+        one call of several steps, only the weights at its end are averaged in)."""
+        rate = 1.0 - (1.0 - self.tau) ** steps
         # .data each time: the fused update keeps the weights as views of flat buffers and may
         # re-lay them out, so the live storage is looked up, not cached.
-        torch._foreach_lerp_(self._averages, [p.data for p in self._sources], self.tau)
+        torch._foreach_lerp_(self._averages, [p.data for p in self._sources], rate)
 
     def state_dict(self) -> dict[str, dict[str, Tensor]]:
         return {name: dict(td.items()) for name, td in self.params.items()}

@@ -567,17 +567,21 @@ class PDQNUpdater:
 
         The same updates as the loop. With a compiled fused step, or a compiled autograd update
         in one graph, and ``steps_per_call`` n > 1, runs of n steps go through one compiled
-        graph each (less per-call overhead); with the evaluation average kept (``average_tau``),
-        which is updated after every step, in a subclass that overrides ``step`` or ``_step``, or on any other path, it is the loop.
+        graph each (less per-call overhead); the evaluation average (``average_tau``) then moves
+        once, after all of ``batches``, at the compounded rate
+        (:meth:`~hermpdqn.objectives.averaging.PolyakAverage.update`). In a subclass that
+        overrides ``step`` or ``_step``, or on any other path, it is the loop.
         """
         customised = type(self).step is not PDQNUpdater.step or (
             type(self)._step is not PDQNUpdater._step
         )
-        if self.average is None and not customised:
-            if self._fused is not None:
-                return self._fused.step_many(batches)
-            if self._compiled_autograd is not None:
-                return self._compiled_autograd.step_many(batches)
+        if not customised:
+            fast = self._fused if self._fused is not None else self._compiled_autograd
+            if fast is not None:
+                metrics = fast.step_many(batches)
+                if self.average is not None and batches:
+                    self.average.update(steps=len(batches))
+                return metrics
         metrics = None
         for batch in batches:
             metrics = self.step(batch)
