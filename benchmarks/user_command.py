@@ -93,19 +93,18 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
         if not o.startswith(("hydra.sweep.dir=", "hydra.mode="))
     ]
     added += [o for o in recorded.get("task", []) if o.split("=", 1)[0] not in _COMMAND_KEYS]
-    launcher = "one job at a time, one torch thread" if "hydra.launcher.n_jobs=1" in added else (
-        "the default launcher (one job per core, one torch thread each)")  # fmt: skip
+    launcher = "one job at a time, one torch thread" if "hydra.launcher.n_jobs=1" in added else "the default launcher (one job per core, one torch thread each)"  # fmt: skip
     extra = f" plus `{' '.join(added)}`" if added else ", nothing else"
     lines = [
         f"`{command}`{extra}: {len(jobs)} jobs on {cpu_model()}, "
         f"{os.cpu_count()} cores, {launcher}. "
-        f"Sweep wall-clock: **{wall_text}**. Update: {'; '.join(paths)}. {note}".rstrip(),
-        "",
+        f"Sweep wall-clock: **{wall_text}**. Update: {'; '.join(paths)}. {note}".rstrip(), "",
         "| seed | final greedy success (target networks) | online networks | run wall-clock (s) | compile (s) |",
         "|---|---|---|---|---|",
-    ]
+    ]  # fmt: skip
     ends: dict[str, list[float]] = {}
     by_stage: list[dict[str, float]] = []  # eval.json's failures by stage, per seed
+    chosen = "target"  # the runs' eval.networks, from their eval.json
     for seed, j in sorted(jobs.items()):
         if j["status"] != "completed":
             lines.append(f"| {seed} | {j['status']}: {j.get('error')} | — | — | — |")
@@ -115,12 +114,13 @@ def section_body(sweep: Path, command: str, wall: float | None, note: str) -> st
             if key in ev:
                 ends.setdefault(key, []).append(ev[key])
         by_stage += [ev["failures_by_stage"]] if "failures_by_stage" in ev else []
-        online = ev["by_networks"].get("online", {}).get("success_rate")
+        online, chosen = ev["by_networks"].get("online", {}).get("success_rate"), ev.get("networks", "target")  # fmt: skip
         compile_s = j["run"].get("wall_compile_s")
         lines.append(
             f"| {seed} | {j['success_rate']:.3f} | {'—' if online is None else f'{online:.3f}'} "
             f"| {j['wall_s']:.0f} | {'—' if compile_s is None else f'{compile_s:.1f}'} |"
         )
+    lines[2] = lines[2].replace("(target networks)", f"({chosen} networks: eval.networks)")
     for g in summary["groups"]:
         if g["completed"]:
             lo, hi = g["success_iqm_ci95"]
