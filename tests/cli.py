@@ -62,4 +62,4 @@ def train_in_process(run_dir: Path, *overrides: str):
     register_configs()
     with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
         cfg = compose("config", overrides=list(overrides))
-    return run_training(cfg, run_dir=run_dir)
+    return run_training(cfg, run_dir=run_dir, overrides=list(overrides))

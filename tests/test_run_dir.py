@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from hydra import compose, initialize_config_dir
+from omegaconf import OmegaConf
 
 from hermpdqn.app.checkpoint import load_checkpoint
 from hermpdqn.app.config import ConfigError, register_configs
@@ -191,3 +192,20 @@ def test_only_hydras_own_files_are_removed(tmp_path: Path, monkeypatch: pytest.M
     (logged / "train.log").write_text("a line\n")
     assert not remove_if_only_hydra_files(logged) and logged.is_dir()
     assert not remove_if_only_hydra_files(tmp_path / "absent")
+
+
+def test_a_resume_keeps_the_checkpoints_value_of_a_key_the_command_line_leaves_alone() -> None:
+    """A resumable key the command line does not set keeps the checkpoint's value, not today's
+    default (a run started when the default evaluated the target networks goes on doing so);
+    one it sets takes the new value; resume always comes from this invocation."""
+    from hermpdqn.app.trainer import _merge_for_resume
+
+    current = OmegaConf.create(
+        {"episodes": 2000, "resume": "/runs/a", "eval": {"networks": "average", "episodes": 100}}
+    )
+    stored = {"episodes": 6, "resume": None, "eval": {"networks": "target", "episodes": 100}}
+    merged = _merge_for_resume(current, stored, ["resume=/runs/a"])
+    assert merged.eval.networks == "target" and merged.episodes == 6
+    assert merged.resume == "/runs/a"
+    merged = _merge_for_resume(current, stored, ["resume=/runs/a", "episodes=2000", "eval.networks=average"])  # fmt: skip
+    assert merged.eval.networks == "average" and merged.episodes == 2000

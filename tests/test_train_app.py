@@ -80,7 +80,7 @@ def _cli(
 def _run(run_dir: Path, *overrides: str):
     with initialize_config_dir(config_dir=CONF, version_base="1.3"):
         cfg = compose("config", overrides=[*TINY, *overrides])
-    return run_training(cfg, run_dir=run_dir)
+    return run_training(cfg, run_dir=run_dir, overrides=[*TINY, *overrides])
 
 
 def _records(run_dir: Path) -> list[dict]:

@@ -38,8 +38,8 @@ RESUME_OVERRIDABLE = (
     "num_threads",
     "mkl_avx512",
 )
-"""Keys of a resumed run that come from the current command line rather than the checkpoint:
-they change how long to train and how to report, never what is being trained (the thread count
+"""Keys of a resumed run that the current command line may set (where it leaves one alone, the
+checkpoint's value stands, not the value today's defaults would give it): they change how long to train and how to report, never what is being trained (the thread count
 and MKL's kernels change only the rounding; a run resumes with the kernels it trained with, or
 stops: :func:`hermpdqn.app.trainer.run_training`)."""
 # Config groups whose choice a resumed run compares with the checkpoint's, by the value they set.
@@ -194,6 +194,11 @@ def _parse(overrides: Iterable[str]) -> list[tuple[str, Any]]:
         key = o.key_or_group.lstrip("+~")
         out.append((key, o.value()))
     return out
+
+
+def override_keys(overrides: Iterable[str]) -> list[str]:
+    """The keys (or config groups) that command-line ``overrides`` set, without ``+`` / ``~``."""
+    return [key for key, _ in _parse(overrides)]
 
 
 def check_resume_overrides(

@@ -57,6 +57,7 @@ from hermpdqn.app.run_dir import (
     RunDirLock,
     check_fresh_run_dir,
     check_resume_overrides,
+    override_keys,
     remove_stale_temp_files,
     truncate_metrics,
     write_json_atomic,
@@ -471,11 +472,21 @@ def _tensors_only(obj: Any) -> Any:
     return None
 
 
-def _merge_for_resume(current: DictConfig, stored: dict[str, Any]) -> DictConfig:
-    """The stored config, with the keys in RESUME_OVERRIDABLE taken from the current command line."""
+_INVOCATION_KEYS = ("resume", "overwrite")
+"""Keys about this invocation, never the checkpoint's: taken from the current config always."""
+
+
+def _merge_for_resume(
+    current: DictConfig, stored: dict[str, Any], overrides: list[str]
+) -> DictConfig:
+    """The stored config, with the keys of RESUME_OVERRIDABLE that the command line
+    (``overrides``) sets taken from it. A key it leaves alone keeps the checkpoint's value, not
+    the one today's defaults would give it: a default that changed since the run started (its
+    evaluation networks, say) must not change how it continues."""
     merged = OmegaConf.merge(current, stored)
-    for key in RESUME_OVERRIDABLE:
-        merged[key] = current[key]
+    for key in (*_INVOCATION_KEYS, *override_keys(overrides)):
+        if key.split(".")[0] in RESUME_OVERRIDABLE:
+            OmegaConf.update(merged, key, OmegaConf.select(current, key), merge=False)
     return merged
 
 
@@ -534,7 +545,7 @@ def _run_training(
                 f"mkl_avx512={str(bool(stored)).lower()} (python -m hermpdqn.train), so that it "
                 "continues exactly"
             )
-        cfg = _merge_for_resume(cfg, payload["config"])
+        cfg = _merge_for_resume(cfg, payload["config"], overrides)
         episode = int(payload["counters"]["episodes"])
         log.info("resuming from %s at episode %d", checkpoint, episode)
         if truncate_metrics(run_dir, episode):
