@@ -26,17 +26,23 @@ def fresh(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[Path]:
         yield tmp_path / "hermpdqn"
 
 
+@pytest.fixture
+def reported() -> list[str]:
+    """The vector instruction sets this CPU reports (the test is skipped where there are none)."""
+    sets = vec_isa._reported_sets()
+    if not sets:
+        pytest.skip("the CPU reports no vector instruction set inductor uses")
+    return sets
+
+
 def _markers(folder: Path) -> list[Path]:
     return sorted(folder.glob("inductor_vec_isa_*.json")) if folder.is_dir() else []
 
 
 @x86
 def test_a_passed_check_is_recorded_and_spares_later_processes_the_check(
-    fresh: Path, monkeypatch: pytest.MonkeyPatch
+    fresh: Path, reported: list[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    reported = vec_isa._reported_sets()
-    if not reported:
-        pytest.skip("the CPU reports no vector instruction set inductor uses")
     calls = []
     monkeypatch.setattr(
         cpu_vec_isa, "valid_vec_isa_list", lambda: calls.append(1) or list(_isas(reported))
@@ -65,11 +71,8 @@ def _must_not_run() -> list[object]:
 
 @x86
 def test_a_check_that_rejects_a_set_is_not_recorded_and_changes_nothing(
-    fresh: Path, monkeypatch: pytest.MonkeyPatch
+    fresh: Path, reported: list[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    reported = vec_isa._reported_sets()
-    if not reported:
-        pytest.skip("the CPU reports no vector instruction set inductor uses")
     monkeypatch.setattr(cpu_vec_isa, "valid_vec_isa_list", lambda: list(_isas(reported[1:])))
     assert not vec_isa.vec_isa_verified()
     assert _markers(fresh) == []
@@ -100,13 +103,13 @@ def test_the_record_is_keyed_by_torch_the_compiler_and_the_sets(
 
 
 @x86
-def test_inductors_own_check_passes_here_and_matches_the_reported_sets(fresh: Path) -> None:
+def test_inductors_own_check_passes_here_and_matches_the_reported_sets(
+    fresh: Path, reported: list[str]
+) -> None:
     """The real check (a test library per set, loaded in a child process) on this machine."""
-    if not vec_isa._reported_sets():
-        pytest.skip("the CPU reports no vector instruction set inductor uses")
     assert vec_isa.vec_isa_verified()
     (marker,) = _markers(fresh)
-    assert vec_isa._reported_sets()[0] in marker.read_text()
+    assert reported[0] in marker.read_text()
 
 
 @x86
