@@ -221,4 +221,7 @@ if __name__ == "__main__":
     except _Interrupted as stop:
         print(f"interrupted by {stop.args[0]}", file=sys.stderr)
         sys.exit(128 + stop.signum)
+    from hermpdqn.app.heap import freeze_before_exit
+
+    freeze_before_exit()
     sys.exit(_exit_code)

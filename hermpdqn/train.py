@@ -320,4 +320,7 @@ if __name__ == "__main__":
         )
         sys.exit(stop.code)
     _print_sweep_summary()
+    from hermpdqn.app.heap import freeze_before_exit
+
+    freeze_before_exit()
     sys.exit(_exit_code)
