@@ -186,3 +186,36 @@ def test_failures_by_stage_of_a_real_relay_evaluation_add_up() -> None:
     shares = ev["failures_by_stage"]
     assert set(shares) <= {"0", "1"} and shares
     assert sum(shares.values()) == pytest.approx(1.0 - ev["success_rate"])
+
+
+def test_every_round_starts_from_the_same_states_whatever_the_policy() -> None:
+    """Full throttle ends episodes at different steps, turning on the spot ends every episode at
+    the horizon. A round steps no environment past the end of its episode (torchrl's partial
+    steps), so nothing the policy does changes what the environments draw: the start states of
+    each round are the same for both policies, and differ between rounds."""
+    from hermpdqn.app.evaluation import evaluation_rollouts
+
+    register_configs()
+    with initialize_config_dir(config_dir=str(ROOT / "conf"), version_base="1.3"):
+        cfg = validate(compose("config", overrides=["env=direct", "logger=none"]))
+
+    def make(n: int):
+        return factory.make_env(cfg, num_envs=n, training=False)
+
+    param_dim = make(1).param_dim
+    starts = {}
+    for name, policy in (
+        ("throttle", ConstantPolicy(0, 1.0, param_dim)),
+        ("turn", ConstantPolicy(1, 0.0, param_dim)),
+    ):
+        rounds = list(evaluation_rollouts(policy, make, episodes=30, seed=5, num_envs=10))
+        lengths = {int(r.shape[-1]) for r in rounds}
+        starts[name] = [r[:, 0][keys.OBSERVATION] for r in rounds]
+        if name == "throttle":
+            first_done = rounds[0]["next", keys.DONE].squeeze(-1).float().argmax(-1)
+            assert len(set(first_done.tolist())) > 1  # some envs finish before others
+        else:
+            assert lengths == {cfg.env.eval_max_steps}
+    for a, b in zip(starts["throttle"], starts["turn"], strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert not torch.equal(starts["turn"][0], starts["turn"][1])
