@@ -21,27 +21,24 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 
 _depth = 0
-"""How many :func:`frozen_heap` blocks are open (a block inside another unfreezes nothing)."""
-_unfreeze_at_end = False
-"""Whether the outermost open block unfreezes the heap when it ends: not where the process had
-frozen objects of its own before it opened."""
+"""How many :func:`frozen_heap` blocks are open."""
 
 
 @contextmanager
 def frozen_heap() -> Iterator[None]:
     """Freeze the objects alive now for the block (:func:`gc.freeze`); unfreeze them after it,
     so that a process that goes on (a notebook, a sweep's worker between its jobs) collects its
-    garbage as before. A process that had frozen objects itself keeps them frozen."""
-    global _depth, _unfreeze_at_end
-    if _depth == 0:
-        _unfreeze_at_end = gc.get_freeze_count() == 0
+    garbage as before. Where objects were frozen already when it opened (an outer block, or the
+    process's own freeze), it leaves them frozen."""
+    global _depth
+    unfreeze_at_end = gc.get_freeze_count() == 0
     gc.freeze()
     _depth += 1
     try:
         yield
     finally:
         _depth -= 1
-        if _depth == 0 and _unfreeze_at_end:
+        if unfreeze_at_end:
             gc.unfreeze()
 
 

@@ -368,8 +368,9 @@ class Trainer:
                         minibatches = self._minibatches(updates_for_episode(cfg, int(length)))
                         metrics = self.agent.update_many(minibatches)
                         if not updated:
-                            # The first call built (or loaded) the update's compiled graph, whose
-                            # objects live as long as the run.
+                            # Everything built so far lives as long as the run: the networks,
+                            # env and buffer, and the compiled graph this first call built or
+                            # loaded.
                             freeze_new_objects()
                             updated = True
                         c.updates += len(minibatches)
@@ -512,7 +513,9 @@ def run_training(
     validate(cfg)  # every range check, before anything is built
     rss_at_start = rss_bytes()
     run_dir = Path(run_dir)
-    with RunDirLock(run_dir):
+    # The long-lived heap stays out of the garbage collector's scans for the run
+    # (hermpdqn.app.heap); the training loop adds the run's own objects after its first update.
+    with RunDirLock(run_dir), frozen_heap():
         remove_stale_temp_files(run_dir)
         return _run_training(cfg, run_dir, sweep_dir, overrides or [], rss_at_start)
 
@@ -618,80 +621,75 @@ def _run_training(
         draw=schema.draw,
     )
     previous = {s: signal.signal(s, trainer._signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    # From here to the run's end the long-lived heap stays out of the garbage collector's
-    # scans (hermpdqn.app.heap): nothing built so far becomes garbage before then.
-    with frozen_heap():
-        try:
-            trainer.train(logger)
-            result.checkpoint = trainer.save()
-            trainer.export_policy()
+    try:
+        trainer.train(logger)
+        result.checkpoint = trainer.save()
+        trainer.export_policy()
+        trainer.stop_if_signalled()
+        if schema.eval_episodes > 0:
+            t_eval = time.perf_counter()
+            final = trainer.final_evaluation(schema.eval_episodes, trajectories=4)
+            trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
+            result.plots = _draw_run_plots(run_dir, final.pop("trajectories"), schema)
             trainer.stop_if_signalled()
-            if schema.eval_episodes > 0:
-                t_eval = time.perf_counter()
-                final = trainer.final_evaluation(schema.eval_episodes, trajectories=4)
-                trainer.timing["final_eval_s"] = time.perf_counter() - t_eval
-                result.plots = _draw_run_plots(run_dir, final.pop("trajectories"), schema)
-                trainer.stop_if_signalled()
-                logged = {f"final/{k}": v for k, v in final.items() if isinstance(v, int | float)}
-                for networks, ev in final["by_networks"].items():
-                    logged[f"final/success_rate_{networks}"] = ev["success_rate"]
-                logger.log(logged, step=trainer.counters.episodes)
-                logger.summarize(
-                    {
-                        "final/success_rate": final["success_rate"],
-                        "final/mean_reward": final["mean_reward"],
-                        "final/networks": final["networks"],
-                    }
-                )
-                write_json_atomic(run_dir / "eval.json", final)
-                result.final_eval = final
-            write_json_atomic(
-                run_dir / "run.json",
+            logged = {f"final/{k}": v for k, v in final.items() if isinstance(v, int | float)}
+            for networks, ev in final["by_networks"].items():
+                logged[f"final/success_rate_{networks}"] = ev["success_rate"]
+            logger.log(logged, step=trainer.counters.episodes)
+            logger.summarize(
                 {
-                    "algo": schema.algo,
-                    "env": schema.env.preset,
-                    "seed": schema.seed,
-                    "episodes": trainer.counters.episodes,
-                    "env_steps": trainer.counters.env_steps,
-                    "updates": trainer.counters.updates,
-                    "experiment": schema.experiment.name,
-                    "draw": schema.draw,
-                    "code_commit": factory.code_commit(),
-                    "num_envs": schema.num_envs,
-                    # What the update ran (auto choices resolved on this machine).
-                    "update_path": trainer.agent.updater.update_path,
-                    "update_graphs": trainer.agent.updater.update_graphs,
-                    "matmul_precision": trainer.agent.updater.matmul_precision,
-                    "matmul_library": trainer.agent.updater.matmul_library,
-                    "mkl_avx512": mkl_avx512_active(),
-                    **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
-                    # The one-off compile of the update in this process (inside wall_update_s):
-                    # short with a warm inductor cache, much longer cold.
-                    "wall_compile_s": _rounded(
-                        getattr(trainer.agent.updater, "compile_seconds", None)
-                    ),
-                    # Resident memory of this process when the run started (in a sweep's worker,
-                    # what earlier jobs left) and at its peak (the process's whole life).
-                    "rss_at_start_mib": round(rss_at_start / 2**20, 1),
-                    "peak_rss_mib": round(peak_rss_bytes() / 2**20, 1),
-                    "versions": factory.package_versions(),
-                },
+                    "final/success_rate": final["success_rate"],
+                    "final/mean_reward": final["mean_reward"],
+                    "final/networks": final["networks"],
+                }
             )
-        except TrainingInterrupted as stop:
-            result.checkpoint = trainer.save()
-            result.interrupted = stop.args[0]
-            log.warning(
-                "%s received at episode %d: checkpoint written to %s; resume with "
-                "`python -m hermpdqn.train resume=%s` (plus the same overrides)",
-                stop.args[0],
-                trainer.counters.episodes,
-                result.checkpoint,
-                run_dir,
-            )
-        finally:
-            for s, handler in previous.items():
-                signal.signal(s, handler)
-            logger.close()
+            write_json_atomic(run_dir / "eval.json", final)
+            result.final_eval = final
+        write_json_atomic(
+            run_dir / "run.json",
+            {
+                "algo": schema.algo,
+                "env": schema.env.preset,
+                "seed": schema.seed,
+                "episodes": trainer.counters.episodes,
+                "env_steps": trainer.counters.env_steps,
+                "updates": trainer.counters.updates,
+                "experiment": schema.experiment.name,
+                "draw": schema.draw,
+                "code_commit": factory.code_commit(),
+                "num_envs": schema.num_envs,
+                # What the update ran (auto choices resolved on this machine).
+                "update_path": trainer.agent.updater.update_path,
+                "update_graphs": trainer.agent.updater.update_graphs,
+                "matmul_precision": trainer.agent.updater.matmul_precision,
+                "matmul_library": trainer.agent.updater.matmul_library,
+                "mkl_avx512": mkl_avx512_active(),
+                **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
+                # The one-off compile of the update in this process (inside wall_update_s):
+                # short with a warm inductor cache, much longer cold.
+                "wall_compile_s": _rounded(getattr(trainer.agent.updater, "compile_seconds", None)),
+                # Resident memory of this process when the run started (in a sweep's worker,
+                # what earlier jobs left) and at its peak (the process's whole life).
+                "rss_at_start_mib": round(rss_at_start / 2**20, 1),
+                "peak_rss_mib": round(peak_rss_bytes() / 2**20, 1),
+                "versions": factory.package_versions(),
+            },
+        )
+    except TrainingInterrupted as stop:
+        result.checkpoint = trainer.save()
+        result.interrupted = stop.args[0]
+        log.warning(
+            "%s received at episode %d: checkpoint written to %s; resume with "
+            "`python -m hermpdqn.train resume=%s` (plus the same overrides)",
+            stop.args[0],
+            trainer.counters.episodes,
+            result.checkpoint,
+            run_dir,
+        )
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+        logger.close()
     result.episodes = trainer.counters.episodes
     return result
 
