@@ -765,6 +765,64 @@ def test_fast_row_gather_equals_torchrl_storage_indexing() -> None:
     assert torch.equal(rb._gather_rows(index)["observation"], rb.storage[index]["observation"])
 
 
+def _row_blocks(rb: HindsightReplayBuffer) -> dict[torch.dtype, torch.Tensor]:
+    return {block.dtype: block for block, _ in rb.storage._blocks}
+
+
+@pytest.mark.parametrize("how", ["fresh", "state_dict", "dumps"])
+def test_stored_leaves_of_a_dtype_share_one_row_block(how: str, tmp_path) -> None:
+    """Each dtype's leaves are column views of one [capacity, columns] tensor, so a stored row
+    of them is adjacent in memory: after the first write, and after either way of loading."""
+    batches, _ = make_batches(3, 6, 12, seed=8, gsm=True)
+    rb = make_buffer(goal_switching=True)
+    fill(rb, batches)
+    if how != "fresh":
+        other = make_buffer(goal_switching=True)
+        if how == "state_dict":
+            other.load_state_dict(rb.state_dict())
+        else:
+            rb.dumps(tmp_path / "rb")
+            other.loads(tmp_path / "rb")
+        assert (other.sample(64) == rb.sample(64)).all()
+        rb = other
+    blocks = _row_blocks(rb)
+    root = rb.storage.root
+    leaves = list(root.items(include_nested=True, leaves_only=True))
+    assert {leaf.dtype for _, leaf in leaves} == set(blocks)
+    for key, leaf in leaves:
+        block = blocks[leaf.dtype]
+        assert block.shape[0] == rb.capacity
+        assert leaf.untyped_storage().data_ptr() == block.untyped_storage().data_ptr(), key
+    # the columns of a dtype are its leaves' widths, none shared
+    for dtype, block in blocks.items():
+        assert block.shape[1] == sum(leaf[0].numel() for _, leaf in leaves if leaf.dtype == dtype)
+
+
+def test_row_block_gather_equals_per_leaf_index_select() -> None:
+    """The sample path's reader gives exactly each leaf's ``index_select``: values, dtypes,
+    shapes and a contiguous layout, for every leaf and for a restricted subset of them; a leaf
+    torchrl replaced (outside the blocks now) is read on its own."""
+    batches, _ = make_batches(3, 6, 12, seed=8, gsm=True)
+    rb = make_buffer(goal_switching=True)
+    fill(rb, batches)
+    storage = rb.storage
+    root = storage.root
+    all_keys = [tuple(k) if isinstance(k, tuple) else (k,) for k in root.keys(True, True)]
+    index = torch.randint(len(rb), (301,), generator=torch.Generator().manual_seed(1))
+    subset = all_keys[1::3]
+    replaced = all_keys[2]
+    for keys_ in (all_keys, subset, "replaced"):
+        if keys_ == "replaced":
+            root.set(replaced, root.get(replaced).clone() + 1)
+            keys_ = all_keys
+        got = storage.row_gather(keys_)(index)
+        for key, tensor in zip(keys_, got, strict=True):
+            want = root.get(key).index_select(0, index)
+            assert tensor.dtype == want.dtype and tensor.shape == want.shape, key
+            assert tensor.is_contiguous(), key
+            assert torch.equal(tensor, want), key
+
+
 def test_memmap_storage_samples_through_torchrl(tmp_path) -> None:
     batches, _ = make_batches(3, 6, 12, seed=8)
     rb = make_buffer(storage="memmap", scratch_dir=tmp_path)

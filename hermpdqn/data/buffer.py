@@ -53,7 +53,12 @@ from hermpdqn.data.hindsight import (
     segment_offsets,
 )
 from hermpdqn.data.staging import EpisodeStaging, LeafReader, flat_key
-from hermpdqn.data.storage import EpisodeMemmapStorage, EpisodeTensorStorage, EpisodeWriter
+from hermpdqn.data.storage import (
+    EpisodeMemmapStorage,
+    EpisodeTensorStorage,
+    EpisodeWriter,
+    RowGather,
+)
 from hermpdqn.data.zones import STATE_COLLIDED, STATE_OBSTACLES, ZonePlacement, ZoneRelabeller
 
 logger = logging.getLogger(__name__)
@@ -403,7 +408,7 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         self._store_leaves: list[torch.Tensor] | None = None
         self._gather_root: TensorDictBase | None = None
         self._gather_keys: list[tuple[str, ...]] = []
-        self._gather_leaves: list[torch.Tensor] = []
+        self._gather_leaves: RowGather | None = None
         self._store_index: torch.Tensor | None = None
         self._sample_keys: set[tuple[str, ...]] | None = None
         if sample_keys is not None:
@@ -632,9 +637,8 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         Everything is still stored; a sample just leaves out the leaves nobody reads, e.g. the
         raw physics under ``"state"`` (``PDQNLoss.in_keys`` lists what the loss reads; the
         trainer passes it). Sampling gathers random rows from a storage larger than the CPU
-        caches, one leaf at a time, so its cost grows with the number of leaves: with the
-        trainer's keys the direct task gathers 12 of its 26 stored leaves (relay: 14 of 30).
-        ``None`` gathers every
+        caches, so its cost grows with the columns it reads: with the trainer's keys the direct
+        task gathers 12 of its 26 stored leaves (relay: 14 of 30). ``None`` gathers every
         key again. Applies to the in-RAM storage's gather path (:meth:`_gather_rows`); a
         memory-mapped storage returns every key.
         """
@@ -653,7 +657,9 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
         return None if self._sample_keys is None else sorted(self._sample_keys)
 
     def _gather_rows(self, index: torch.Tensor) -> TensorDictBase:
-        """``storage[index]`` as one ``index_select`` per leaf (see :meth:`_can_gather_rows`).
+        """``storage[index]`` through the storage's row blocks: one ``index_select`` per dtype
+        (:meth:`~hermpdqn.data.storage.EpisodeTensorStorage.row_gather`; see
+        :meth:`_can_gather_rows`).
 
         Deliberately not torchrl's ``storage.get``: TensorDict's nested advanced indexing costs
         several times more per sample (benchmarks/replay_throughput.py), and sampling runs once
@@ -674,10 +680,11 @@ class HindsightReplayBuffer(TensorDictReplayBuffer):
                         f"keys: {sorted(stored)}"
                     )
                 self._gather_keys = [k for k in self._gather_keys if k in self._sample_keys]
-            self._gather_leaves = [root.get(k) for k in self._gather_keys]
+            self._gather_leaves = self.storage.row_gather(self._gather_keys)
             self._gather_root = root
-        rows = [leaf.index_select(0, index) for leaf in self._gather_leaves]
-        return _rows_tensordict(self._gather_keys, rows, index.shape[0], root.device)
+        return _rows_tensordict(
+            self._gather_keys, self._gather_leaves(index), index.shape[0], root.device
+        )
 
     def _sample(self, batch_size: int) -> tuple[Any, dict]:
         if self._can_gather_rows():
