@@ -88,7 +88,7 @@ AT_START = {
 }
 # Any value of the key's type is allowed (true/false, null, or free text).
 TYPE_ONLY = {
-    "progress", "overwrite", "agent.layer_norm", "env.out_of_bounds_terminates", "env.negative_acceleration",
+    "progress", "overwrite", "saved_graphs", "agent.layer_norm", "env.out_of_bounds_terminates", "env.negative_acceleration",
     "env.catch_far_hovers", "env.goal_switching", "replay.failures_under_every_goal", "loss.clamp_target", "loss.absorbing_failure",
     "optim.updates_from_length", "optim.compile_update", "replay.sample_loss_keys_only",
     "logger.group", "logger.name", "experiment.label", "checkpoint.keep_buffer",

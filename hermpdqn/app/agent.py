@@ -29,9 +29,12 @@ from tensordict.nn import TensorDictModule
 from torchrl.envs import EnvBase
 
 from hermpdqn.app.config import COMPILE_MIN_UPDATES, TrainConfig
+from hermpdqn.app.graph_key import update_graph_key
 from hermpdqn.modules import GoalFeatures, PDQNExploration, PDQNPolicy, feature_fn, make_agent
 from hermpdqn.objectives import PDQNUpdater
 from hermpdqn.objectives._onednn import onednn_available
+from hermpdqn.objectives.cache import cache_folder
+from hermpdqn.objectives.graph_cache import GraphCache
 from hermpdqn.objectives.lr_schedule import EpisodeLRSchedule
 from hermpdqn.objectives.precision import (
     has_large_products,
@@ -134,6 +137,22 @@ class Agent:
         fused = PDQNUpdater.fused_supported(loss)
         # The multi-pass Q-network sees K·B rows, the largest batch of any product.
         large = has_large_products(env.num_actions * cfg.optim.batch_size, hidden)
+        precision = resolve_matmul_precision(
+            cfg.optim.matmul_precision, device=cfg.device, fused=fused, large_products=large
+        )
+        library = resolve_matmul_library(
+            cfg.optim.matmul_library,
+            device=cfg.device,
+            fused=fused,
+            # auto keeps the BLAS in a torch build without oneDNN
+            large_products=large and onednn_available(),
+        )
+        compile_step = should_compile_update(cfg)
+        graph_cache = None
+        if compile_step and cfg.saved_graphs:
+            key = update_graph_key(cfg, matmul_precision=precision, matmul_library=library)
+            if key is not None:
+                graph_cache = GraphCache(cache_folder() / "graphs", key)
         updater = PDQNUpdater(
             loss,
             actor_lr=cfg.optim.lr_actor,
@@ -141,19 +160,12 @@ class Agent:
             actor_max_grad_norm=clip,
             qvalue_max_grad_norm=clip,
             tau=cfg.optim.tau,
-            compile_step=should_compile_update(cfg),
-            matmul_precision=resolve_matmul_precision(
-                cfg.optim.matmul_precision, device=cfg.device, fused=fused, large_products=large
-            ),
-            matmul_library=resolve_matmul_library(
-                cfg.optim.matmul_library,
-                device=cfg.device,
-                fused=fused,
-                # auto keeps the BLAS in a torch build without oneDNN
-                large_products=large and onednn_available(),
-            ),
+            compile_step=compile_step,
+            matmul_precision=precision,
+            matmul_library=library,
             steps_per_call=cfg.optim.steps_per_call,
             average_tau=cfg.eval.average_tau if cfg.eval.networks == "average" else None,
+            graph_cache=graph_cache,
         )
         schedule = None
         if cfg.optim.lr_schedule != "constant":

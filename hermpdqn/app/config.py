@@ -73,6 +73,7 @@ ALLOWED: dict[str, str] = {
     "progress": "must be null, true or false",
     "overwrite": "must be true or false",
     "num_threads": "must be a positive integer or null",
+    "saved_graphs": "must be true or false",
     "mkl_avx512": "must be auto, true or false",
     "draw": "must be null or " + _NAME,
     "log_interval_episodes": "must be a positive integer",
@@ -563,6 +564,11 @@ class TrainConfig:
     itself (hermpdqn/objectives/mkl_dispatch.py): auto (on for an AMD CPU with AVX-512, off
     elsewhere), true or false. Set when the process starts, before torch loads; run.json
     records whether it took effect."""
+    saved_graphs: bool = True
+    """Save the compiled update's graphs in hermpdqn's cache folder (graphs/), and load them in
+    later runs of the same code and configuration but the seed instead of tracing the update
+    again (hermpdqn.objectives.graph_cache; torch's ahead-of-time compile). false: trace it in
+    every run. The same update either way."""
     log_interval_episodes: int = 10
     """Training episodes between metric records (metrics.jsonl and W&B)."""
     draw: str | None = None

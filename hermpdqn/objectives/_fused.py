@@ -44,6 +44,7 @@ logger = logging.getLogger(__name__)
 # speed options").
 from hermpdqn.objectives import precision as _precision  # noqa: E402
 from hermpdqn.objectives._onednn import onednn_available, onednn_linear  # noqa: E402
+from hermpdqn.objectives.graph_cache import GraphCache  # noqa: E402
 from hermpdqn.objectives.precision import LARGE_PRODUCT_MACS  # noqa: E402
 from hermpdqn.objectives.vec_isa import inductor_options  # noqa: E402
 
@@ -198,6 +199,8 @@ class FusedPDQNStep:
         self._apply_fn: Callable[..., dict[str, Tensor]] | None = None  # set by compile()
         self._apply_many_fn: Callable[..., dict[str, Tensor]] | None = None  # steps_per_call > 1
         self._graphs_run: set[str] = set()  # the compiled graphs ("one", "many") that have run
+        self._graph_cache: GraphCache | None = None  # set by compile()
+        self._compile_kwargs: dict[str, object] = {}
         self.steps_per_call = 1
         """Gradient steps per call of the compiled graph in :meth:`step_many` (see compile)."""
         self.compile_seconds: float | None = None
@@ -605,14 +608,19 @@ class FusedPDQNStep:
         self.target_flat.lerp_(self.flat, self.tau)
         return metrics
 
-    def compile(self, steps_per_call: int = 1, **kwargs: object) -> None:
+    def compile(
+        self, steps_per_call: int = 1, graph_cache: GraphCache | None = None, **kwargs: object
+    ) -> None:
         """Run the update through ``torch.compile`` (``kwargs`` go to it).
 
         The whole step (:meth:`_compute_and_apply`) is one compiled graph; with AMSGrad, which
         it does not implement, only the losses and gradients (:meth:`_compute`) are compiled.
         ``steps_per_call`` > 1 also compiles a graph of that many consecutive steps, which
         :meth:`step_many` uses (its first call compiles it: about ``steps_per_call`` times the
-        one-step graph's compile time).
+        one-step graph's compile time). ``graph_cache``: load both graphs from there where an
+        earlier process saved them, and save them there otherwise
+        (:class:`~hermpdqn.objectives.graph_cache.GraphCache`; its key must name this step's
+        whole configuration).
         """
         check_steps_per_call(steps_per_call)
         kwargs.setdefault("dynamic", False)
@@ -630,6 +638,10 @@ class FusedPDQNStep:
         if any(g["amsgrad"] for g in groups):
             self._compute_fn = torch.compile(self._compute, **kwargs)  # type: ignore[arg-type]
             return
+        # A saved graph needs one whole graph (fullgraph) of inductor's, the default here.
+        whole = kwargs.get("fullgraph") and "backend" not in kwargs and "mode" not in kwargs
+        self._graph_cache = graph_cache if whole else None
+        self._compile_kwargs = kwargs
         self._apply_fn = torch.compile(self._compute_and_apply, **kwargs)  # type: ignore[arg-type]
         self.steps_per_call = steps_per_call
         self._apply_many_fn = None
@@ -776,6 +788,13 @@ class FusedPDQNStep:
         if name in self._graphs_run:
             return fn(*args)
         t0 = time.perf_counter()
+        if self._graph_cache is not None:
+            method = self._compute_and_apply if name == "one" else self._compute_and_apply_many
+            fn = self._graph_cache.compiled(f"fused-{name}", method, args, **self._compile_kwargs)
+            if name == "one":
+                self._apply_fn = fn
+            else:
+                self._apply_many_fn = fn
         out = fn(*args)
         self.compile_seconds = (self.compile_seconds or 0.0) + (time.perf_counter() - t0)
         self._graphs_run.add(name)

@@ -45,6 +45,7 @@ from hermpdqn.objectives._fused import (
     fused_supported,
 )
 from hermpdqn.objectives.averaging import PolyakAverage
+from hermpdqn.objectives.graph_cache import GraphCache
 
 
 def _tuple_key(name: str) -> tuple[str, ...]:
@@ -415,6 +416,11 @@ class PDQNUpdater:
             fused path, and on the autograd path where its update is one graph (a loss that
             evaluates its networks through ``_actor`` / ``_qvalues``,
             :mod:`hermpdqn.objectives._compiled`). The same updates either way.
+        graph_cache: with ``compile_step`` on the fused path, where the compiled graphs are
+            saved and loaded from by later processes instead of traced again
+            (:class:`~hermpdqn.objectives.graph_cache.GraphCache`, whose key must name the
+            whole configuration; the training app's ``saved_graphs``). None: traced in
+            every process.
     """
 
     def __init__(
@@ -433,6 +439,7 @@ class PDQNUpdater:
         matmul_precision: str = "float32",
         steps_per_call: int = 1,
         matmul_library: str = "blas",
+        graph_cache: GraphCache | None = None,
     ) -> None:
         if not 0.0 < tau <= 1.0:
             raise ValueError(f"tau must be in (0, 1], got {tau}")
@@ -467,7 +474,7 @@ class PDQNUpdater:
                 matmul_library=matmul_library,
             )
             if compile_step:
-                self._fused.compile(steps_per_call=steps_per_call)
+                self._fused.compile(steps_per_call=steps_per_call, graph_cache=graph_cache)
         elif matmul_precision != "float32" or matmul_library != "blas":
             # The autograd path would need autocast, which lowers every product (the small ones
             # are slower in bfloat16 on CPU) and more than the products: not offered. Its
