@@ -81,6 +81,61 @@ def test_a_saved_graph_loads_in_a_new_updater_and_trains_bit_for_bit_alike(tmp_p
         assert torch.equal(mine[key], value), key
 
 
+def _train_both(updater: PDQNUpdater) -> dict[str, torch.Tensor]:
+    """Both graphs: several steps per call, then single steps (an episode's remainder)."""
+    for call in range(2):
+        updater.step_many([_batch(16, seed=2 * call + j) for j in range(2)])
+        updater.step(_batch(16, seed=10 + call))
+    return {k: v.clone() for k, v in updater.loss.state_dict().items()}
+
+
+def test_the_second_graph_is_saved_and_loaded_beside_the_first(tmp_path: Path):
+    """The one-step graph is traced while the step holds the saved multi-step graph (the
+    guards' state pickles the step's attributes): both are saved, and both load."""
+    cache = GraphCache(tmp_path, "k3")
+    plain = _train_both(_updater(None))
+    torch._dynamo.reset()
+    saved = _train_both(_updater(cache))
+    assert cache.path("fused-many").is_file() and cache.path("fused-one").is_file()
+    assert not list(tmp_path.glob("*.unsupported"))
+    torch._dynamo.reset()
+    second = _updater(cache)
+    loaded = _train_both(second)
+    assert second._fused._apply_many_fn.loaded and second._fused._apply_fn.loaded
+    for key, value in plain.items():
+        assert torch.equal(saved[key], value), key
+        assert torch.equal(loaded[key], value), key
+
+
+def test_a_graph_torch_cannot_save_is_marked_and_compiled_as_usual(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+):
+    """An ahead-of-time compile that fails leaves a marker with its error; a later process
+    then compiles the usual way without trying again, and trains alike."""
+    import torch._dynamo.aot_compile as aot
+
+    calls = []
+
+    def fail(*args, **kwargs):
+        calls.append(1)
+        raise RuntimeError("this graph cannot be saved")
+
+    monkeypatch.setattr(aot, "aot_compile_fullgraph", fail)
+    cache = GraphCache(tmp_path, "k4")
+    plain = _train(_updater(None))
+    trained = _train(_updater(cache))
+    marker = cache.unsupported_path("fused-many")
+    assert "this graph cannot be saved" in marker.read_text()
+    assert not cache.path("fused-many").exists() and len(calls) == 1
+    again = _updater(cache)
+    retrained = _train(again)
+    assert len(calls) == 1  # not tried again
+    assert not hasattr(again._fused._apply_many_fn, "loaded")  # torch.compile's own
+    for key, value in plain.items():
+        assert torch.equal(trained[key], value), key
+        assert torch.equal(retrained[key], value), key
+
+
 def test_a_damaged_file_is_compiled_again(tmp_path: Path):
     cache = GraphCache(tmp_path, "k2")
     cache.path("fused-many").write_bytes(b"not a graph")

@@ -48,6 +48,12 @@ class _SavedGraph:
         #: whether the graph came from the file (False: compiled here, ahead of time)
         self.loaded = loaded
 
+    def __getstate__(self) -> dict[str, object]:
+        # The step's other graph, traced while this one sits on the step, pickles the step's
+        # attributes into its guards' state: a loaded graph (its guard manager) cannot be
+        # pickled, and the traced graph never reads it, so it pickles as an empty shell.
+        return {"_graph": None, "_owner": None, "_fallback": None, "loaded": self.loaded}
+
     def __call__(self, *args: object) -> Any:
         if self._graph is not None:
             try:
@@ -81,6 +87,11 @@ class GraphCache:
     def path(self, name: str) -> Path:
         return self.folder / f"{name}-{self.key}.pt2"
 
+    def unsupported_path(self, name: str) -> Path:
+        """Where a graph torch could not compile ahead of time says so (with the error), so
+        that later processes compile it the usual way at once instead of trying again."""
+        return self.folder / f"{name}-{self.key}.unsupported"
+
     def compiled(
         self, name: str, method: Callable[..., Any], args: tuple[object, ...], **kwargs: Any
     ) -> Callable[..., Any]:
@@ -92,6 +103,8 @@ class GraphCache:
         if owner is None:
             raise TypeError(f"GraphCache.compiled needs a bound method, got {method!r}")
         fallback = torch.compile(method, **kwargs)
+        if self.unsupported_path(name).is_file():
+            return fallback
         path = self.path(name)
         graph = self._load(path, method, owner, args, kwargs.get("options") or {})
         if graph is not None:
@@ -100,6 +113,7 @@ class GraphCache:
             graph = fallback.aot_compile((args, {}))  # type: ignore[attr-defined]
         except Exception as err:  # torch cannot save this graph: compile it as usual
             logger.info("no ahead-of-time compile of the update (%s)", err)
+            self._write(self.unsupported_path(name), f"{type(err).__name__}: {err}\n")
             return fallback
         self._save(graph, path)
         return _SavedGraph(graph, owner, fallback, loaded=False)
@@ -141,10 +155,18 @@ class GraphCache:
         except Exception as err:  # a full or read-only disk: the run goes on without the file
             logger.warning("could not save the compiled update graph to %s (%s)", path, err)
 
+    def _write(self, path: Path, text: str) -> None:
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text)
+            self._prune()
+        except OSError as err:  # a full or read-only disk: the run goes on without the file
+            logger.warning("could not write %s (%s)", path, err)
+
     def _prune(self) -> None:
         """Delete all but the :attr:`keep` files used last."""
         files = []
-        for f in self.folder.glob("*.pt2"):
+        for f in [*self.folder.glob("*.pt2"), *self.folder.glob("*.unsupported")]:
             try:
                 files.append((f.stat().st_mtime, f))
             except OSError:  # deleted meanwhile by another job's prune
