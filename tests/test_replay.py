@@ -381,6 +381,15 @@ def test_sample_minibatches_rejects_bad_sizes(bad: dict) -> None:
         rb.sample_minibatches(**args)
 
 
+def _load_into(other, rb, how: str, tmp_path) -> None:
+    """Load ``rb``'s contents into ``other``: through ``state_dict`` or ``dumps``/``loads``."""
+    if how == "state_dict":
+        other.load_state_dict(rb.state_dict())
+    else:
+        rb.dumps(tmp_path / "rb")
+        other.loads(tmp_path / "rb")
+
+
 @pytest.mark.parametrize("how", ["state_dict", "dumps"])
 def test_save_load_round_trip_identical_samples(how: str, tmp_path) -> None:
     batches, _ = make_batches(3, 5, 10, seed=10)
@@ -390,11 +399,7 @@ def test_save_load_round_trip_identical_samples(how: str, tmp_path) -> None:
     assert bool(rb.pending_steps.any())
     rb.sample(32)
     other = make_buffer(seed=123, **kw)
-    if how == "state_dict":
-        other.load_state_dict(rb.state_dict())
-    else:
-        rb.dumps(tmp_path / "rb")
-        other.loads(tmp_path / "rb")
+    _load_into(other, rb, how, tmp_path)
     assert (rb.sample(128) == other.sample(128)).all()
     # Partial episodes resumed: the next writes complete the same episodes in both.
     for b in batches[7:]:
@@ -778,11 +783,7 @@ def test_stored_leaves_of_a_dtype_share_one_row_block(how: str, tmp_path) -> Non
     fill(rb, batches)
     if how != "fresh":
         other = make_buffer(goal_switching=True)
-        if how == "state_dict":
-            other.load_state_dict(rb.state_dict())
-        else:
-            rb.dumps(tmp_path / "rb")
-            other.loads(tmp_path / "rb")
+        _load_into(other, rb, how, tmp_path)
         assert (other.sample(64) == rb.sample(64)).all()
         rb = other
     blocks = _row_blocks(rb)
