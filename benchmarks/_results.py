@@ -19,7 +19,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from hermpdqn.app.run_dir import write_text_atomic
-from hermpdqn.objectives.precision import cpu_flags
+from hermpdqn.objectives.cpuinfo import LIBRARIES, cpu_flags, isa_cap, usable_flags
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "conf" / "experiment"
@@ -54,11 +54,11 @@ MATMUL_FLAGS = ("amx_bf16", "avx512_bf16", "avx512f", "avx2")
 training run, and whether bfloat16 products are fast)."""
 
 
-def cpu_model(cpuinfo: str | None = None) -> str:
+def cpu_model(cpuinfo: str | None = None, environ: dict[str, str] | None = None) -> str:
     """The CPU's model name, family (generations a VM names alike run kernels at other speeds)
     and MATMUL_FLAGS, e.g. ``AMD EPYC, family 26 (avx512_bf16, avx512f, avx2)``, from
     ``/proc/cpuinfo`` (``cpuinfo``: its text, for tests); ``platform.processor()`` where that is
-    unreadable."""
+    unreadable; then the instruction-set caps in ``environ`` (default: this process's), if any."""
     if cpuinfo is None:
         try:
             cpuinfo = Path("/proc/cpuinfo").read_text()
@@ -70,13 +70,19 @@ def cpu_model(cpuinfo: str | None = None) -> str:
     name, flags = fields.get("model name") or "unknown CPU", cpu_flags(cpuinfo)
     name += f", family {fields['cpu family']}" if fields.get("cpu family") else ""
     have = [f for f in MATMUL_FLAGS if f in flags]
-    return f"{name} ({', '.join(have)})" if have else name
+    name = f"{name} ({', '.join(have)})" if have else name
+    caps = ", ".join("=".join(c) for c in (isa_cap(lib, environ) for lib in LIBRARIES) if c)
+    left = [f for f in MATMUL_FLAGS if f in usable_flags(None, flags, environ)] or ["none"]
+    return f"{name}, kept to {', '.join(left)} by {caps}" if caps else name
 
 
-def vector_tag(cpuinfo: str | None = None) -> str:
-    """The first of MATMUL_FLAGS this CPU has (``generic``: none), a RESULTS.md section suffix."""
+def vector_tag(cpuinfo: str | None = None, environ: dict[str, str] | None = None) -> str:
+    """The first of MATMUL_FLAGS this CPU has (``generic``: none), a RESULTS.md section suffix;
+    under caps in ``environ`` that leave less, e.g. ``avx2_on_avx512_bf16``."""
     flags = cpu_flags(cpuinfo)
-    return next((f for f in MATMUL_FLAGS if f in flags), "generic")
+    tag, capped = (next((f for f in MATMUL_FLAGS if f in fs), "generic")
+                   for fs in (flags, usable_flags(None, flags, environ)))  # fmt: skip
+    return tag if capped == tag else f"{capped}_on_{tag}"
 
 
 def provenance() -> str:
@@ -84,10 +90,8 @@ def provenance() -> str:
     commit = git_commit()
     import torch
 
-    machine = (
-        f"{platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, {platform.system()}, "
-        f"torch {torch.__version__}, {torch.get_num_threads()} thread(s)"
-    )
+    machine = (f"{platform.machine()}, {cpu_model()}, {os.cpu_count()} cores, {platform.system()}, "
+               f"torch {torch.__version__}, {torch.get_num_threads()} thread(s)")  # fmt: skip
     command = "python " + " ".join(shlex.quote(a) for a in sys.argv)
     date = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
     return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"
@@ -141,9 +145,6 @@ def experiment_metadata(conf_dir: Path = EXPERIMENTS) -> dict[str, dict]:
     out = {}
     for path in sorted(conf_dir.glob("*.yaml")):
         meta = OmegaConf.to_container(OmegaConf.load(path)).get("experiment", {})  # type: ignore[union-attr]
-        out[path.stem] = {
-            "label": meta.get("label", path.stem),
-            "compare_to": meta.get("compare_to"),
-            "plan": list(meta.get("plan", [])),
-        }
+        out[path.stem] = {"label": meta.get("label", path.stem), "compare_to": meta.get("compare_to"),
+                          "plan": list(meta.get("plan", []))}  # fmt: skip
     return out

@@ -130,9 +130,8 @@ def _table(rows: list[dict[str, object]]) -> str:
         "|---|---|---|---|---|---|",
     ]
     for r in rows:
-        compile_s, train_s = (
-            "—" if r[k] is None else f"{r[k]:.1f}" for k in ("compile_s", "train_s")
-        )
+        compile_s, train_s = ("—" if r[k] is None else f"{r[k]:.1f}"
+                              for k in ("compile_s", "train_s"))  # fmt: skip
         ratio = r.get("ratio") or theirs["wall_s"] / r["wall_s"]
         lines.append(
             f"| {r['process']} | {r['wall_s']:.1f}{r.get('spread', '')} | {train_s} | {compile_s} "

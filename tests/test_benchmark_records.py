@@ -104,6 +104,22 @@ def test_timings_name_the_cpus_fastest_product_kernels() -> None:
     assert cpu_model(with_family) == "AMD EPYC, family 26 (avx2)"
 
 
+def test_timings_under_an_instruction_set_cap_name_it() -> None:
+    """A run with the libraries kept to AVX2 on an AVX-512 BF16 CPU is not filed as either."""
+    cpuinfo = "model name\t: AMD EPYC\nflags\t\t: fpu avx2 avx512f avx512_bf16\n"
+    to_avx2 = {"ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2",
+               "ATEN_CPU_CAPABILITY": "avx2"}  # fmt: skip
+    assert vector_tag(cpuinfo, to_avx2) == "avx2_on_avx512_bf16"
+    assert cpu_model(cpuinfo, to_avx2) == (
+        "AMD EPYC (avx512_bf16, avx512f, avx2), kept to avx2 by ONEDNN_MAX_CPU_ISA=AVX2, "
+        "MKL_ENABLE_INSTRUCTIONS=AVX2, ATEN_CPU_CAPABILITY=avx2"
+    )
+    only_onednn = {"ONEDNN_MAX_CPU_ISA": "AVX512_CORE"}
+    assert vector_tag(cpuinfo, only_onednn) == "avx512f_on_avx512_bf16"
+    assert vector_tag(cpuinfo, {"ONEDNN_MAX_CPU_ISA": "ALL"}) == "avx512_bf16"
+    assert vector_tag(cpuinfo, {}) == "avx512_bf16"
+
+
 def test_against_original_reports_medians_of_alternated_rounds() -> None:
     """Rounds of (ours, the authors') give medians, the whole-process range and the median of
     the rounds' own ratios, not the ratio of the medians."""

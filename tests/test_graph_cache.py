@@ -220,6 +220,19 @@ def test_the_key_changes_with_torch_threads_and_a_loss_class_of_ones_own(
     assert _key("env=direct", "loss._target_=my_loss_module.MyLoss") != mine
 
 
+@pytest.mark.parametrize(
+    "variable", ["ATEN_CPU_CAPABILITY", "ONEDNN_MAX_CPU_ISA", "MKL_ENABLE_INSTRUCTIONS"]
+)
+def test_the_key_changes_with_an_instruction_set_cap(
+    variable: str, monkeypatch: pytest.MonkeyPatch
+):
+    """A graph compiled for AVX-512 must not load where inductor or a library is kept to AVX2:
+    its guards do not check the environment."""
+    base = _key("env=direct")
+    monkeypatch.setenv(variable, "avx2")
+    assert _key("env=direct") != base
+
+
 def test_saved_graphs_is_on_by_default():
     assert _config().saved_graphs is True
     assert _config("saved_graphs=false").saved_graphs is False

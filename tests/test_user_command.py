@@ -19,13 +19,9 @@ import pytest
 
 from hermpdqn.app.factory import code_commit
 from hermpdqn.app.metrics import WandbUnavailable, check_wandb_online, resolve_wandb_mode
+from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
 from hermpdqn.objectives.mkl_dispatch import resolve_mkl_avx512
-from hermpdqn.objectives.precision import (
-    cpu_flags,
-    cpu_vendor,
-    resolve_matmul_library,
-    resolve_matmul_precision,
-)
+from hermpdqn.objectives.precision import resolve_matmul_library, resolve_matmul_precision
 from hermpdqn.stats import iqm, mean_std
 from tests.test_mkl_dispatch import HAS_CC
 from tests.wandb_records import read_records

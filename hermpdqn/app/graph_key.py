@@ -3,12 +3,13 @@
 A saved graph keeps only the guards torch can serialise, so its key must change with everything
 else its trace depended on: hermpdqn's own source (an edit of a checkout changes the key), the
 source of any loss or network class of one's own that the run names, the packages' versions,
-the CPU's features, torch's threads, the environment variables read by torch, inductor, MKL and
-OpenMP, and every section of the configuration that shapes the update: the task, the agent, the
-loss, the optimiser (with the precision and library its ``auto`` values resolved to), the replay
-and the evaluation's networks. It leaves out what only picks numbers fed to the graph or what
-the run does around it (the seed, the episodes, the logger, checkpoints, progress), so the jobs
-of a seed sweep share their graphs.
+the CPU's features, torch's threads, the environment variables read by torch, inductor, oneDNN,
+MKL and OpenMP (``ATEN_CPU_CAPABILITY`` picks inductor's vector instructions), and every section
+of the configuration that shapes the update: the task, the agent, the loss, the optimiser (with
+the precision and library its ``auto`` values resolved to), the replay and the evaluation's
+networks. It leaves out what only picks numbers fed to the graph or what the run does around it
+(the seed, the episodes, the logger, checkpoints, progress), so the jobs of a seed sweep share
+their graphs.
 """
 
 from __future__ import annotations
@@ -33,7 +34,18 @@ from hermpdqn.objectives.cpuinfo import cpu_flags
 from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
 
 #: Prefixes of the environment variables whose values can change a compiled graph or its kernels.
-_ENV_PREFIXES = ("TORCH", "INDUCTOR", "MKL_", "OMP_", "KMP_", "DNNL_", "ONEDNN_", "CXX", "CC")
+_ENV_PREFIXES = (
+    "TORCH",
+    "INDUCTOR",
+    "ATEN_",
+    "MKL_",
+    "OMP_",
+    "KMP_",
+    "DNNL_",
+    "ONEDNN_",
+    "CXX",
+    "CC",
+)
 #: The configuration's sections (and top-level keys) that shape the update's graph.
 _SECTIONS = ("algo", "device", "env", "agent", "loss", "optim", "replay")
 

@@ -33,12 +33,10 @@ import tempfile
 from pathlib import Path
 
 from hermpdqn.objectives.cache import cache_folder
-from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
+from hermpdqn.objectives.cpuinfo import AVX512_FLAGS, cpu_vendor, usable_flags
 
 MKL_AVX512_VALUES = ("auto", True, False)
 """Values of ``mkl_avx512``."""
-AVX512_FLAGS = ("avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl")
-"""CPU flags (``/proc/cpuinfo`` names) of the AVX-512 subsets MKL's AVX-512 kernels use."""
 
 _SOURCE = """\
 /* hermpdqn: MKL's vendor check answers "Intel", so that MKL picks its kernels by the CPU's
@@ -50,11 +48,12 @@ _state: dict[str, object] = {"active": False, "library": None}
 
 
 def mkl_avx512_gains(flags: frozenset[str] | None = None, vendor: str | None = None) -> bool:
-    """Whether a CPU (``flags``, ``vendor``: default this machine's) gains from MKL's AVX-512
-    kernels over the ones MKL picks by itself: an AMD CPU with every flag of
-    :data:`AVX512_FLAGS`. Intel CPUs get MKL's AVX-512 kernels anyway; on AMD CPUs with AVX2
-    only, MKL's Intel AVX2 kernels are not measured against its AMD ones, so nothing changes."""
-    flags = cpu_flags() if flags is None else flags
+    """Whether a CPU (``flags``, ``vendor``: default this machine's, the flags that
+    ``MKL_ENABLE_INSTRUCTIONS`` leaves MKL) gains from MKL's AVX-512 kernels over the ones MKL
+    picks by itself: an AMD CPU with every flag of :data:`AVX512_FLAGS`. Intel CPUs get MKL's
+    AVX-512 kernels anyway; on AMD CPUs with AVX2 only, MKL's Intel AVX2 kernels are not
+    measured against its AMD ones, so nothing changes."""
+    flags = usable_flags("mkl") if flags is None else flags
     vendor = cpu_vendor() if vendor is None else vendor
     return vendor == "AuthenticAMD" and all(f in flags for f in AVX512_FLAGS)
 
@@ -88,6 +87,12 @@ def resolve_mkl_avx512(
 def mkl_avx512_active() -> bool:
     """Whether :func:`enable_mkl_avx512` took effect in this process."""
     return bool(_state["active"])
+
+
+def mkl_runs_avx512() -> bool:
+    """Whether MKL runs its AVX-512 kernels on this AMD CPU in this process: enabled
+    (:func:`mkl_avx512_active`) and not kept below AVX-512 by ``MKL_ENABLE_INSTRUCTIONS``."""
+    return mkl_avx512_active() and all(f in usable_flags("mkl") for f in AVX512_FLAGS)
 
 
 def _build(compiler: str) -> Path:
@@ -153,6 +158,7 @@ __all__ = [
     "enable_mkl_avx512",
     "mkl_avx512_active",
     "mkl_avx512_gains",
+    "mkl_runs_avx512",
     "resolve_mkl_avx512",
     "valid_mkl_avx512",
 ]

@@ -31,7 +31,7 @@ import functools
 import itertools
 from collections.abc import Callable
 
-from hermpdqn.objectives.cpuinfo import cpu_flags, cpu_vendor
+from hermpdqn.objectives.cpuinfo import cpu_vendor, usable_flags
 
 MATMUL_PRECISIONS = ("auto", "float32", "bfloat16", "bfloat16_backward")
 """Values of ``optim.matmul_precision``."""
@@ -43,11 +43,13 @@ FAST_BF16_FLAGS = ("amx_bf16", "avx512_bf16")
 
 @functools.cache
 def _host_has_fast_bfloat16() -> bool:
-    return fast_bfloat16(cpu_flags())
+    # bfloat16 products run through oneDNN: the instruction sets it may use count.
+    return fast_bfloat16(usable_flags("onednn"))
 
 
 def fast_bfloat16(flags: frozenset[str] | None = None) -> bool:
-    """Whether a CPU with these ``flags`` (default: this machine's) runs bfloat16 products fast."""
+    """Whether a CPU with these ``flags`` (default: this machine's, less those that
+    ``ONEDNN_MAX_CPU_ISA`` keeps oneDNN from using) runs bfloat16 products fast."""
     if flags is None:
         return _host_has_fast_bfloat16()
     return any(f in flags for f in FAST_BF16_FLAGS)
@@ -88,9 +90,9 @@ def resolve_matmul_precision(
     otherwise. An explicit value is returned as it is.
     """
     if mkl_avx512 is None:
-        from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
+        from hermpdqn.objectives.mkl_dispatch import mkl_runs_avx512
 
-        mkl_avx512 = mkl_avx512_active()
+        mkl_avx512 = mkl_runs_avx512()
     return _resolve(
         "matmul_precision", value, MATMUL_PRECISIONS, ("bfloat16_backward", "float32"),
         device == "cpu" and fused and large_products and not mkl_avx512,
@@ -121,15 +123,16 @@ def slow_blas_avx512(
     vendor: str | None = None,
     mkl_avx512: bool | None = None,
 ) -> bool:
-    """Whether torch's BLAS leaves AVX-512 unused on this CPU (``flags``, ``vendor``: default this
-    machine's): an AMD CPU with AVX-512, on which MKL runs its AVX2 kernels, unless MKL runs its
-    AVX-512 ones there (``mkl_avx512``, default: whether this process enabled them,
-    :mod:`hermpdqn.objectives.mkl_dispatch`)."""
+    """Whether torch's BLAS leaves AVX-512 unused on this CPU where oneDNN would use it
+    (``flags``, ``vendor``: default this machine's, the flags those oneDNN may use): an AMD CPU
+    with AVX-512, on which MKL runs its AVX2 kernels, unless MKL runs its AVX-512 ones there
+    (``mkl_avx512``, default: whether it does in this process,
+    :func:`~hermpdqn.objectives.mkl_dispatch.mkl_runs_avx512`)."""
     if mkl_avx512 is None:
-        from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active
+        from hermpdqn.objectives.mkl_dispatch import mkl_runs_avx512
 
-        mkl_avx512 = mkl_avx512_active()
-    flags = cpu_flags() if flags is None else flags
+        mkl_avx512 = mkl_runs_avx512()
+    flags = usable_flags("onednn") if flags is None else flags
     vendor = cpu_vendor() if vendor is None else vendor
     return vendor == "AuthenticAMD" and "avx512f" in flags and not mkl_avx512
 
