@@ -9,6 +9,11 @@ long (benchmarks/RESULTS.md, "The compiled update's speed options"), so ``auto``
 there. It also keeps float32 off the CPU and for updates that are not the fused step (the autograd
 path offers no bfloat16 products).
 
+Each ``auto`` reads the instruction sets the library it concerns may use in this process
+(:func:`~hermpdqn.objectives.cpuinfo.usable_flags`): bfloat16 products run through oneDNN, so a
+CPU with AVX-512 BF16 under ``ONEDNN_MAX_CPU_ISA=AVX2`` counts as one without, where oneDNN
+emulates them.
+
 Where bfloat16 is fast (and MKL does not run its AVX-512 kernels, ``mkl_avx512``, with which float32
 products are about as fast), ``auto`` takes ``bfloat16_backward``: the backward pass's large products in
 bfloat16, the forward passes in float32. Rounding the forward passes as well (``bfloat16``) is
