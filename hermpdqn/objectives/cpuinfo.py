@@ -21,9 +21,10 @@ AVX512_FLAGS = ("avx512f", "avx512cd", "avx512bw", "avx512dq", "avx512vl")
 kernels use."""
 
 # Each cap a library reads, as (variables, {value: level}), and the level each CPU flag needs
-# (any other AVX-512 flag that of AVX512_CORE, any other AMX flag that of AMX). The levels follow oneDNN's ISA masks (``dnnl_cpu_isa_t``): AVX2 0x7,
-# AVX512_CORE 0x27, AVX512_CORE_BF16 0xe7, AMX 0xfef. A value a library does not know caps
-# nothing, as the libraries ignore it too.
+# (any other AVX-512 flag that of AVX512_CORE, any other AMX flag that of AMX). The levels are
+# oneDNN's ISA masks (``dnnl_cpu_isa_t``: AVX2 0x7, AVX512_CORE 0x27, AVX512_CORE_BF16 0xe7,
+# AMX 0xfef), each a superset of the bits of those below it, so a flag is usable where its bits
+# are all in the cap's. A value a library does not know caps nothing, as the library ignores it.
 _AVX2, _AVX512, _AVX512_BF16, _AMX = 0x7, 0x27, 0xE7, 0xFEF
 _FLAG_LEVELS = {"avx2": _AVX2, **dict.fromkeys(AVX512_FLAGS, _AVX512), "avx512_vnni": 0x67,
                 "avx512_bf16": _AVX512_BF16, "amx_bf16": _AMX}  # fmt: skip
@@ -107,6 +108,7 @@ def usable_flags(
 
 
 def _flag_level(flag: str) -> int:
+    """The cap level a CPU flag needs (0: no cap leaves it out)."""
     if flag in _FLAG_LEVELS:
         return _FLAG_LEVELS[flag]
     return _AVX512 if flag.startswith("avx512") else _AMX if flag.startswith("amx") else 0

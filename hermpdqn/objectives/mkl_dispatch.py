@@ -51,8 +51,9 @@ def mkl_avx512_gains(flags: frozenset[str] | None = None, vendor: str | None = N
     """Whether a CPU (``flags``, ``vendor``: default this machine's, the flags that
     ``MKL_ENABLE_INSTRUCTIONS`` leaves MKL) gains from MKL's AVX-512 kernels over the ones MKL
     picks by itself: an AMD CPU with every flag of :data:`AVX512_FLAGS`. Intel CPUs get MKL's
-    AVX-512 kernels anyway; on AMD CPUs with AVX2 only, MKL's Intel AVX2 kernels are not
-    measured against its AMD ones, so nothing changes."""
+    AVX-512 kernels anyway. On AMD CPUs with AVX2 only nothing changes: MKL's Intel AVX2 kernels
+    were measured against its own choice only with the libraries kept to AVX2 on a CPU with
+    AVX-512 (docs/speed.md, "MKL's AVX-512 kernels on AMD CPUs"), not on such a CPU."""
     flags = usable_flags("mkl") if flags is None else flags
     vendor = cpu_vendor() if vendor is None else vendor
     return vendor == "AuthenticAMD" and all(f in flags for f in AVX512_FLAGS)

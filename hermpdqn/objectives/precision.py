@@ -129,7 +129,7 @@ def slow_blas_avx512(
     mkl_avx512: bool | None = None,
 ) -> bool:
     """Whether torch's BLAS leaves AVX-512 unused on this CPU where oneDNN would use it
-    (``flags``, ``vendor``: default this machine's, the flags those oneDNN may use): an AMD CPU
+    (``flags``, ``vendor``: default this machine's, the flags oneDNN may use): an AMD CPU
     with AVX-512, on which MKL runs its AVX2 kernels, unless MKL runs its AVX-512 ones there
     (``mkl_avx512``, default: whether it does in this process,
     :func:`~hermpdqn.objectives.mkl_dispatch.mkl_runs_avx512`)."""
