@@ -19,7 +19,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from hermpdqn.app.run_dir import write_text_atomic
-from hermpdqn.objectives.cpuinfo import LIBRARIES, cpu_flags, isa_cap, usable_flags
+from hermpdqn.objectives.cpuinfo import cpu_flags, isa_caps, usable_flags
 
 RESULTS = Path(__file__).resolve().parent / "RESULTS.md"
 EXPERIMENTS = Path(__file__).resolve().parent.parent / "conf" / "experiment"
@@ -71,7 +71,7 @@ def cpu_model(cpuinfo: str | None = None, environ: dict[str, str] | None = None)
     name += f", family {fields['cpu family']}" if fields.get("cpu family") else ""
     have = [f for f in MATMUL_FLAGS if f in flags]
     name = f"{name} ({', '.join(have)})" if have else name
-    caps = ", ".join("=".join(c) for c in (isa_cap(lib, environ) for lib in LIBRARIES) if c)
+    caps = ", ".join(f"{var}={value}" for var, value in isa_caps(environ))
     left = [f for f in MATMUL_FLAGS if f in usable_flags(None, flags, environ)] or ["none"]
     return f"{name}, kept to {', '.join(left)} by {caps}" if caps else name
 

@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from hermpdqn.objectives import cpuinfo, mkl_dispatch, precision
-from hermpdqn.objectives.cpuinfo import AVX512_FLAGS, isa_cap, usable_flags
+from hermpdqn.objectives.cpuinfo import AVX512_FLAGS, isa_cap, isa_caps, usable_flags
 
 ZEN_BF16 = frozenset({"sse4_2", "avx", "avx2", "fma", *AVX512_FLAGS, "avx512_vnni", "avx512_bf16"})
 SAPPHIRE = ZEN_BF16 | {"amx_bf16", "amx_tile", "amx_int8"}
@@ -58,6 +58,9 @@ def test_the_cap_in_effect_is_named_and_a_library_must_be_known() -> None:
     assert isa_cap("onednn", {"DNNL_MAX_CPU_ISA": "AVX2"}) == ("DNNL_MAX_CPU_ISA", "AVX2")
     assert isa_cap("onednn", {"ONEDNN_MAX_CPU_ISA": "DEFAULT"}) is None
     assert isa_cap("mkl", {}) is None
+    assert isa_caps({"ATEN_CPU_CAPABILITY": "avx2", "DNNL_MAX_CPU_ISA": "AVX2", "X": "1"}) == [
+        ("DNNL_MAX_CPU_ISA", "AVX2"), ("ATEN_CPU_CAPABILITY", "avx2")]  # fmt: skip
+    assert isa_caps({"MKL_ENABLE_INSTRUCTIONS": "AVX512"}) == []
     with pytest.raises(ValueError, match=r"library must be one of \('onednn', 'mkl', 'aten'\)"):
         usable_flags("blas", SAPPHIRE, {})
 

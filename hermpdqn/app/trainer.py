@@ -65,7 +65,7 @@ from hermpdqn.app.run_dir import (
 )
 from hermpdqn.app.seeding import capture_global_rng, restore_global_rng, seed_everything
 from hermpdqn.data.protocol import check_replay_buffer
-from hermpdqn.objectives.cpuinfo import LIBRARIES, isa_cap
+from hermpdqn.objectives.cpuinfo import isa_caps
 from hermpdqn.objectives.mkl_dispatch import mkl_avx512_active, mkl_runs_avx512
 
 log = logging.getLogger(__name__)
@@ -586,7 +586,6 @@ def _run_training(
                 f"checkpoint {str(checkpoint)!r} does not fit its own configuration (networks "
                 f"of another shape, or state missing): {str(err).splitlines()[0][:200]}"
             ) from None
-    caps = [isa_cap(library) for library in LIBRARIES]
     log.info(
         "update: %s, %s products (float32 ones through %s%s), %d UAVs side by side, "
         "%d torch thread(s)%s",
@@ -596,7 +595,7 @@ def _run_training(
         ", MKL's AVX-512 kernels" if mkl_runs_avx512() else "",
         schema.num_envs,
         torch.get_num_threads(),
-        "".join(f", {var}={value}" for var, value in filter(None, caps)),
+        "".join(f", {var}={value}" for var, value in isa_caps()),
     )
     run_dir.mkdir(parents=True, exist_ok=True)
     if payload is None:

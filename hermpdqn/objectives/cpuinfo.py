@@ -85,6 +85,11 @@ def isa_cap(library: str, environ: Mapping[str, str] | None = None) -> tuple[str
     return None
 
 
+def isa_caps(environ: Mapping[str, str] | None = None) -> list[tuple[str, str]]:
+    """Every cap in effect (:func:`isa_cap` of each of :data:`LIBRARIES`), as (variable, value)."""
+    return [cap for library in LIBRARIES if (cap := isa_cap(library, environ)) is not None]
+
+
 def usable_flags(
     library: str | None,
     flags: frozenset[str] | None = None,
@@ -121,5 +126,6 @@ __all__ = [
     "cpu_flags",
     "cpu_vendor",
     "isa_cap",
+    "isa_caps",
     "usable_flags",
 ]
