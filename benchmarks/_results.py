@@ -7,6 +7,7 @@ RESULTS.md always come from a script run and carry the commit, date, machine and
 
 from __future__ import annotations
 
+import argparse
 import datetime as _dt
 import json
 import os
@@ -97,11 +98,12 @@ def provenance() -> str:
     return f"- commit: `{commit}`\n- date: {date}\n- machine: {machine}\n- command: `{command}`\n"
 
 
-def check_section_tag(tag: str | None) -> None:
-    """ValueError unless ``tag`` (a ``--section-tag``, part of a RESULTS.md section name) is
-    None or letters, digits, ``-``, ``_`` and ``.``."""
-    if tag is not None and (not tag or not all(c.isalnum() or c in "-_." for c in tag)):
-        raise ValueError(f"--section-tag must be letters, digits, '-', '_' or '.', got {tag!r}")
+def section_tag(tag: str) -> str:
+    """``type=`` of every ``--section-tag`` (part of a RESULTS.md section name): the tag if it is
+    letters, digits, ``-``, ``_`` and ``.``; else argparse's one-line usage error."""
+    if not tag or not all(c.isalnum() or c in "-_." for c in tag):
+        raise argparse.ArgumentTypeError(f"must be letters, digits, '-', '_' or '.', got {tag!r}")
+    return tag
 
 
 def update_section(name: str, title: str, body: str, results: Path | None = None) -> None:

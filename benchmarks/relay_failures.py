@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 import torch  # noqa: E402
 from omegaconf import OmegaConf  # noqa: E402
 
-from benchmarks._results import update_section  # noqa: E402
+from benchmarks._results import section_tag, update_section  # noqa: E402
 from hermpdqn import keys  # noqa: E402
 from hermpdqn.app import factory  # noqa: E402
 from hermpdqn.app.agent import Agent  # noqa: E402
@@ -266,7 +266,7 @@ def _run_dirs(paths: list[Path]) -> list[Path]:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("runs", type=Path, nargs="+", help="run folders, or sweep folders of them")
-    parser.add_argument("--section-tag", default="", help="the section's suffix")
+    parser.add_argument("--section-tag", type=section_tag, help="the section's suffix")
     parser.add_argument("--no-write", action="store_true", help="print, do not write RESULTS.md")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)

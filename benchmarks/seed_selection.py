@@ -1,13 +1,10 @@
 """The tuning and confirmation columns of a default configuration (docs/seed_selection.md).
 
-Given the sweep folders of the user's command on the tuning seeds and on one draw of
-confirmation seeds (benchmarks/seeds.json: ``--draw confirmation`` or ``confirmation_2``), and
-optionally on the user's own seeds 0..6, writes the RESULTS.md section ``seed_selection_<task>``
-(``..._<draw>`` for a later draw): per column the seeds, mean ± std, IQM with its 95 % bootstrap
-interval and the lowest seed, then tuning and confirmation pooled, against the goals (mean ≥ 0.95,
-every seed ≥ 0.90, IQM lower bound ≥ 0.94). Sweeps are read through their ``job.json`` files, so
-a partly finished sweep shows its finished seeds.
-
+From the sweeps of the user's command (their ``job.json`` files) on the tuning seeds, on one draw
+of confirmation seeds (benchmarks/seeds.json, ``--draw``) and optionally on seeds 0..6, writes the
+RESULTS.md section ``seed_selection_<task>[_<draw>][_<tag>]``: per column the seeds, mean ± std,
+IQM with its 95 % bootstrap interval and the lowest seed, then tuning and confirmation pooled,
+against the goals (mean ≥ 0.95, every seed ≥ 0.90, IQM lower bound ≥ 0.94).
 Run: ``python benchmarks/seed_selection.py --task relay --tuning DIR --confirmation DIR``.
 """
 
@@ -22,7 +19,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from benchmarks._results import update_section  # noqa: E402
+from benchmarks._results import section_tag, update_section  # noqa: E402
 from hermpdqn.stats import score_summary  # noqa: E402
 
 SEEDS = json.loads((ROOT / "benchmarks" / "seeds.json").read_text())
@@ -94,15 +91,17 @@ def main(argv: Sequence[str] | None = None) -> int:
                    and k.startswith("confirmation")], help="which draw of confirmation seeds")  # fmt: skip
     p.add_argument("--user", type=Path, nargs="*", help="sweep folders of seeds 0..6")
     p.add_argument("--note", default="", help="a sentence on how the sweeps were run")
+    p.add_argument(
+        "--section-tag", type=section_tag, help="suffix of the section name (a second CPU, say)"
+    )
     args = p.parse_args(argv)
-    tuning = seed_scores(*args.tuning, allowed=SEEDS["tuning"])
-    confirmation = seed_scores(*args.confirmation, allowed=SEEDS[args.draw])
+    tuning, confirmation = (seed_scores(*args.tuning, allowed=SEEDS["tuning"]),
+                            seed_scores(*args.confirmation, allowed=SEEDS[args.draw]))  # fmt: skip
     user = seed_scores(*args.user, allowed=range(7)) if args.user is not None else None
-    body = section_body(args.task, tuning, confirmation, user, args.draw)
-    body = f"{args.note}\n\n{body}" if args.note else body
-    suffix = "" if args.draw == "confirmation" else f"_{args.draw}"
-    title = f"Tuning and confirmation seeds: {args.task}" + (f" ({args.draw})" if suffix else "")
-    update_section(f"seed_selection_{args.task}{suffix}", title, body)
+    body = (f"{args.note}\n\n" if args.note else "") + section_body(args.task, tuning, confirmation, user, args.draw)  # fmt: skip
+    tags = [t for t in (args.draw, args.section_tag) if t and t != "confirmation"]
+    title = f"Tuning and confirmation seeds: {args.task}" + (f" ({', '.join(tags)})" * bool(tags))
+    update_section("_".join(["seed_selection", args.task, *tags]), title, body)
     print(body)
     return 0
 

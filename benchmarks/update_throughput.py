@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from tensordict import TensorDict
 from torch import nn
 
-from benchmarks._results import check_section_tag, update_section
+from benchmarks._results import section_tag, update_section
 from examples.double_q_loss import DoubleQLoss
 from hermpdqn.modules import make_agent
 from hermpdqn.objectives import PDQNLoss, PDQNUpdater
@@ -156,12 +156,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--quick", action="store_true", help="short run (fewer repeats)")
     parser.add_argument("--compile", action="store_true", help="also time compile_step=True")
-    parser.add_argument("--section-tag", default="", help="section name suffix (another CPU)")
+    parser.add_argument("--section-tag", type=section_tag, help="section name suffix (another CPU)")
     args = parser.parse_args()
-    try:
-        check_section_tag(args.section_tag or None)
-    except ValueError as err:  # one line, no traceback
-        parser.error(str(err))
     torch.set_num_threads(1)
     torch.manual_seed(0)
     n, repeats = (30, 3) if args.quick else (200, 7)

@@ -29,10 +29,10 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks._results import (  # noqa: E402
     CHECKPOINTS,
-    check_section_tag,
     cpu_model,
     git_commit,
     record_policies,
+    section_tag,
     update_section,
 )
 from hermpdqn.app.sweep import summarize_sweep  # noqa: E402
@@ -190,14 +190,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--sweep-dir", type=Path, help="record a sweep of the command that already ran")
     p.add_argument("--scratch", type=Path, default=ROOT / "benchmarks" / "runs" / "user_command")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the sweep")
-    p.add_argument("--section-tag", help="suffix of the section name (a second CPU, say)")
+    p.add_argument(
+        "--section-tag", type=section_tag, help="suffix of the section name (a second CPU, say)"
+    )
     p.add_argument("--keep-policies", action="store_true",
                    help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)")  # fmt: skip
     args = p.parse_args(argv)
-    try:
-        check_section_tag(args.section_tag)
-    except ValueError as err:
-        p.error(str(err))
     command = f"python -m hermpdqn.train env={args.env} algo={args.algo} seed={args.seeds} -m"
     if args.sweep_dir is None:
         sweep, wall = run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())

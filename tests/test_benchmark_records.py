@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import pytest
+
 from benchmarks._results import cpu_model, record_policies, vector_tag
 from benchmarks.seed_selection import section_body, seed_scores
 from benchmarks.user_command import keep_policies
@@ -139,3 +141,36 @@ def test_against_original_reports_medians_of_alternated_rounds() -> None:
     assert warm.startswith("| ours, warm | 50.0 (40.0–80.0) | 45.0 | 3.0 |")
     assert warm.endswith("| 3.00x |")
     assert authors.startswith("| the authors' code | 200.0 (150.0–240.0) | 195.0 | — |")
+
+
+def test_seed_selection_names_its_section_by_draw_and_tag(tmp_path: Path, monkeypatch) -> None:
+    import benchmarks._results as results
+    from benchmarks import seed_selection
+
+    monkeypatch.setattr(results, "RESULTS", tmp_path / "RESULTS.md")
+    sweep = _fake_sweep(tmp_path / "sweep", {0: 0.96})
+    argv = ["--task", "direct", "--tuning", str(sweep), "--draw", "confirmation_2"]
+    assert seed_selection.main([*argv, "--section-tag", "avx2_on_x"]) == 0
+    assert seed_selection.main(["--task", "direct", "--tuning", str(sweep)]) == 0
+    text = (tmp_path / "RESULTS.md").read_text()
+    assert "<!-- BEGIN seed_selection_direct_confirmation_2_avx2_on_x -->" in text
+    assert "## Tuning and confirmation seeds: direct (confirmation_2, avx2_on_x)" in text
+    assert (
+        "<!-- BEGIN seed_selection_direct -->\n## Tuning and confirmation seeds: direct\n" in text
+    )
+
+
+@pytest.mark.parametrize("script", ["seed_selection", "user_command", "relay_failures"])
+def test_a_bad_section_tag_fails_in_one_line_before_any_work(script: str, capsys) -> None:
+    import importlib
+
+    main = importlib.import_module(f"benchmarks.{script}").main
+    first = {"seed_selection": ["--task", "direct"], "user_command": ["--env", "direct"],
+             "relay_failures": ["/nonexistent"]}[script]  # fmt: skip
+    with pytest.raises(SystemExit) as exit_:
+        main([*first, "--section-tag", "a b"])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].endswith(
+        "argument --section-tag: must be letters, digits, '-', '_' or '.', got 'a b'"
+    )
