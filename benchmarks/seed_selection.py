@@ -91,9 +91,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                    and k.startswith("confirmation")], help="which draw of confirmation seeds")  # fmt: skip
     p.add_argument("--user", type=Path, nargs="*", help="sweep folders of seeds 0..6")
     p.add_argument("--note", default="", help="a sentence on how the sweeps were run")
-    p.add_argument(
-        "--section-tag", type=section_tag, help="suffix of the section name (a second CPU, say)"
-    )
+    p.add_argument("--section-tag", type=section_tag, help="the section name's suffix")
     args = p.parse_args(argv)
     tuning, confirmation = (seed_scores(*args.tuning, allowed=SEEDS["tuning"]),
                             seed_scores(*args.confirmation, allowed=SEEDS[args.draw]))  # fmt: skip

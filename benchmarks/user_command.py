@@ -7,7 +7,8 @@ the run, the mean ± std and IQM with its 95 % bootstrap interval, the update pa
 library the runs chose on this CPU, and the CPU's vector features.
 
 ``--sweep-dir DIR`` records a sweep of that command that already ran (its wall-clock is then the
-span from the first job's start to the last job's end, without Hydra's start-up).
+span from the first job's start to the last job's end, without Hydra's start-up), in a process
+with the runs' instruction-set caps (``ONEDNN_MAX_CPU_ISA`` ...), which the record names.
 
 Run: ``python benchmarks/user_command.py --env relay [--algo hermpdqn] [--seeds 0..6]``.
 """
@@ -36,6 +37,7 @@ from benchmarks._results import (  # noqa: E402
     update_section,
 )
 from hermpdqn.app.sweep import summarize_sweep  # noqa: E402
+from hermpdqn.objectives.cpuinfo import isa_caps  # noqa: E402
 
 
 def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, float]:
@@ -43,17 +45,13 @@ def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, flo
     scratch.mkdir(parents=True, exist_ok=True)
     before = set((scratch / "multirun").glob("*"))
     cmd = [sys.executable, "-m", "hermpdqn.train", f"env={env}", f"algo={algo}", f"seed={seeds}"]
-    # This checkout's package, not whichever one the interpreter has installed (a worktree).
-    env_vars = {
-        **os.environ,
-        # no empty entry: Python would read it as the working directory
-        "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])),
-    }
+    # This checkout's package, not whichever one the interpreter has installed (a worktree); no
+    # empty PYTHONPATH entry: Python would read it as the working directory.
+    path = os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))
     t0 = time.perf_counter()
     with (scratch / f"{env}-{algo}.log").open("w") as log:
-        proc = subprocess.run(
-            [*cmd, "-m"], cwd=scratch, env=env_vars, stdout=log, stderr=subprocess.STDOUT
-        )
+        proc = subprocess.run([*cmd, "-m"], cwd=scratch, env={**os.environ, "PYTHONPATH": path},
+                              stdout=log, stderr=subprocess.STDOUT)  # fmt: skip
     wall = time.perf_counter() - t0
     (sweep,) = set((scratch / "multirun").glob("*")) - before
     if proc.returncode != 0:
@@ -62,6 +60,18 @@ def run_sweep(env: str, algo: str, seeds: str, scratch: Path) -> tuple[Path, flo
 
 
 _COMMAND_KEYS = ("env", "algo", "seed")
+
+
+def recorded_sweep(folder: str, environ: dict[str, str] | None = None) -> Path:
+    """``type=`` of ``--sweep-dir``: the folder, unless one of its runs (``run.json``) had other
+    instruction-set caps than this process (``environ``), whose CPU and caps the record names."""
+    here, sweep = dict(isa_caps(environ)), Path(folder).resolve()
+    for run in sorted(sweep.glob("*/run.json")):
+        ran = json.loads(run.read_text()).get("isa_caps", here)  # absent: runs of older code
+        if ran != here:
+            raise argparse.ArgumentTypeError(f"{run.parent.name} ran with caps {ran}, this process "
+                                             f"has {here}: record it with the runs' variables set")  # fmt: skip
+    return sweep
 
 
 def section_body(sweep: Path, command: str, wall: float | None, note: str) -> str:
@@ -187,20 +197,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--env", required=True, choices=presets, help="a conf/env preset")
     p.add_argument("--algo", default="hermpdqn", choices=["hermpdqn", "herpdqn", "mpdqn", "pdqn"])
     p.add_argument("--seeds", default="0..6", help="the seed range, as the user types it")
-    p.add_argument("--sweep-dir", type=Path, help="record a sweep of the command that already ran")
+    p.add_argument("--sweep-dir", type=recorded_sweep, help="record a finished sweep of it")
     p.add_argument("--scratch", type=Path, default=ROOT / "benchmarks" / "runs" / "user_command")
     p.add_argument("--note", default="", help="a sentence on the machine's load during the sweep")
-    p.add_argument(
-        "--section-tag", type=section_tag, help="suffix of the section name (a second CPU, say)"
-    )
+    p.add_argument("--section-tag", type=section_tag, help="the section name's suffix")
     p.add_argument("--keep-policies", action="store_true",
                    help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)")  # fmt: skip
     args = p.parse_args(argv)
     command = f"python -m hermpdqn.train env={args.env} algo={args.algo} seed={args.seeds} -m"
-    if args.sweep_dir is None:
-        sweep, wall = run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())
-    else:
-        sweep, wall = args.sweep_dir.resolve(), None
+    sweep, wall = (args.sweep_dir, None) if args.sweep_dir else run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())  # fmt: skip
     body = section_body(sweep, command, wall, args.note)
     tag = args.section_tag  # in the title too, so that the section's anchor is unique
     name = f"user_command_{args.env}_{args.algo}" + (f"_{tag}" if tag else "")

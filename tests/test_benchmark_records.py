@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -174,3 +175,23 @@ def test_a_bad_section_tag_fails_in_one_line_before_any_work(script: str, capsys
     assert err[-1].endswith(
         "argument --section-tag: must be letters, digits, '-', '_' or '.', got 'a b'"
     )
+
+
+def test_a_sweep_is_recorded_only_under_its_runs_caps(tmp_path: Path) -> None:
+    """The record names this process's CPU and caps as the runs': a sweep whose runs were kept
+    to AVX2 is refused in a process without that cap, and taken in one with it (or when its
+    runs are of code that did not record caps)."""
+    from benchmarks.user_command import recorded_sweep
+
+    sweep = _fake_sweep(tmp_path / "sweep", {0: 0.96})
+    run = sweep / "hermpdqn-relay-seed0" / "run.json"
+    run.write_text(json.dumps({"updates": 1}))
+    assert recorded_sweep(str(sweep), {}) == sweep.resolve()
+    run.write_text(json.dumps({"isa_caps": {"ONEDNN_MAX_CPU_ISA": "AVX2"}}))
+    with pytest.raises(argparse.ArgumentTypeError, match="hermpdqn-relay-seed0 ran with caps"):
+        recorded_sweep(str(sweep), {})
+    assert recorded_sweep(str(sweep), {"ONEDNN_MAX_CPU_ISA": "AVX2"}) == sweep.resolve()
+    with pytest.raises(argparse.ArgumentTypeError, match="MKL_ENABLE_INSTRUCTIONS"):
+        recorded_sweep(
+            str(sweep), {"ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
+        )

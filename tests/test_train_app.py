@@ -26,6 +26,7 @@ from hermpdqn.app.config import register_configs
 from hermpdqn.app.evaluation import EVAL_KEYS
 from hermpdqn.app.trainer import run_training
 from hermpdqn.evaluate import EvaluateArgs, evaluate_checkpoint
+from hermpdqn.objectives.cpuinfo import isa_caps
 
 ROOT = Path(__file__).resolve().parent.parent
 CONF = str(ROOT / "conf")
@@ -188,6 +189,8 @@ def test_many_envs_finishing_together_never_overrun_the_budget(tmp_path: Path) -
     last = [r for r in _records(tmp_path / "r") if "counters/updates" in r][-1]
     assert last["episode"] == 5
     assert info["updates"] == last["counters/updates"] == 5 * 3
+    # the caps on the libraries' instruction sets the kernels followed, for the run's records
+    assert info["isa_caps"] == dict(isa_caps())
 
 
 def test_updates_multiplier_multiplies_each_episodes_updates(tmp_path: Path) -> None:

@@ -666,6 +666,9 @@ def _run_training(
                 "matmul_precision": trainer.agent.updater.matmul_precision,
                 "matmul_library": trainer.agent.updater.matmul_library,
                 "mkl_avx512": mkl_avx512_active(),
+                # The environment's caps on the libraries' instruction sets, which the run's
+                # kernels followed: a benchmark record of this run names them.
+                "isa_caps": dict(isa_caps()),
                 **{f"wall_{k}": round(v, 3) for k, v in trainer.timing.items()},
                 # The one-off compile of the update in this process (inside wall_update_s):
                 # short with a warm inductor cache, much longer cold.
