@@ -6,7 +6,7 @@ rounds; the success rate is checked against ``eval.json``) and every episode is 
 it ended and, on relay tasks, whether the UAV carried the supply then; with no-fly zones, also by
 whether a zone lies across the straight line to the first goal. Per class: where the first goal
 lay (max-norm from the arena's centre), the acting networks' greedy value at the first step
-(``PDQNLoss.action_values``) beside the discounted return; per run: the gradient norms and TD
+(``PDQNPolicy.action_values``) beside the discounted return; per run: the gradient norms and TD
 error of the last tenth of training, and a figure of the periodic evaluations.
 
 Run: ``python benchmarks/relay_failures.py SWEEP_OR_RUN_DIR ... [--section-tag NAME]`` (section
@@ -102,11 +102,8 @@ def classify_run(run_dir: Path) -> dict[str, Any]:
             steps = before.sum(-1).double()
             ret = ret + torch.where(failed, cfg.loss.gamma**steps * (-1 / (1 - cfg.loss.gamma)), 0)
         parts["return"].append(ret)
-        if networks == "average":  # no loss networks to read: the average is kept apart
-            parts["value"].append(torch.full((done.shape[0],), float("nan")))
-        else:
-            q0 = agent.loss.action_values(r[:, 0], target=networks == "target")
-            parts["value"].append(q0.amax(-1).double())
+        # the acting networks' own values (online, target or the evaluation's average)
+        parts["value"].append(policy.action_values(r[:, 0]).amax(-1).double())
     out: dict[str, Any] = {k: torch.cat(v)[:episodes] for k, v in parts.items() if v}
     stored = json.loads((run_dir / "eval.json").read_text())
     score = stored["by_networks"][networks]["success_rate"] if "by_networks" in stored else None
@@ -197,13 +194,13 @@ def table(results: dict[str, dict[str, Any]]) -> list[str]:
     for name, r in sorted(results.items(), key=lambda kv: kv[1]["success"]):
         o, c, t = r["outcome"], r["stage"] > 0, r["training"]
         bias = float((r["value"] - r["return"]).mean())
-        best = max(t["evals"], key=lambda e: e[1]) if t["evals"] else (None, float("nan"))
+        best = max(t["evals"], key=lambda e: e[1]) if t["evals"] else None
         lines.append(
             f"| {name} | {r['success']:.3f} | {float(((o == 1) & ~c).double().mean()):.3f} | "
             f"{float(((o == 1) & c).double().mean()):.3f} | {float((o == 2).double().mean()):.3f} "
             f"| {_mean(r['start_distance'][o == 0])} / {_mean(r['start_distance'][o == 2])} "
             f"| {bias:+.2f} | {t['grad_norm_qvalue']:.2f} / {t['grad_norm_actor']:.3f} "
-            f"| {t['td_error']:.3f} | {best[1]:.2f} ({best[0]}) |"
+            f"| {t['td_error']:.3f} | {'none' if best is None else f'{best[1]:.2f} ({best[0]})'} |"
         )
     return lines
 

@@ -55,6 +55,9 @@ def test_greedy_action_is_the_argmax_over_clamped_parameters(
     assert torch.equal(out[keys.ACTION_PARAMS], params)
     assert torch.equal(out[keys.ACTION_TYPE], best)
     assert len(set(best.tolist())) > 1, "the check should see several actions"
+    # the values it maximises, at the clamped parameters, as a diagnostic of its own
+    values = PDQNPolicy(actor, qnet).action_values(td.clone())
+    assert torch.equal(values, qnet.module(features, params))
 
 
 def test_a_goal_features_module_replaces_the_built_in_features() -> None:

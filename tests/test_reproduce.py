@@ -332,3 +332,20 @@ def test_multi_stage_failures_are_broken_down_by_stage(tmp_path: Path) -> None:
     first = lines[: lines.index("")]  # the class table, up to its blank line
     rows = [ln.split(" | ") for ln in first[2:] if not ln.startswith("| all episodes")]
     assert {int(cells[1]) for cells in rows} == stages
+
+
+@pytest.mark.parametrize("networks", ["online", "target", "average"])
+def test_failure_analysis_reads_the_values_of_the_networks_that_acted(
+    tmp_path: Path, networks: str
+) -> None:
+    """The greedy value at each episode's first step is read for whichever networks the final
+    evaluation scored, the evaluation's slow average included (the replayed policy's own action
+    values), finite in every column."""
+    from benchmarks import relay_failures
+    from tests.cli import train_in_process
+
+    run = tmp_path / "run"
+    train_in_process(run, *TINY_RUN, "episodes=2", "eval_episodes=6", f"eval.networks={networks}")
+    res = relay_failures.classify_run(run)
+    assert res["value"].shape == (6,) and torch.isfinite(res["value"]).all()
+    assert relay_failures.table({run.name: res})[-1].count("nan") == 0

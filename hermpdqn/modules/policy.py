@@ -286,7 +286,7 @@ class PDQNPolicy(TensorDictModuleBase):
         )
         self.out_keys = [keys.ACTION_TYPE, keys.ACTION_PARAMS]
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+    def _params_and_values(self, tensordict: TensorDictBase) -> tuple[Tensor, Tensor]:
         if self._on_tensors:
             # On tensors: writing "goal_features" into the collector's TensorDict would store it.
             inputs = [tensordict.get(k) for k in self.in_keys]
@@ -295,7 +295,17 @@ class PDQNPolicy(TensorDictModuleBase):
         else:
             features = self.goal_features(tensordict).get(keys.GOAL_FEATURES)
         params = torch.maximum(torch.minimum(self.actor_net(features), self.high), self.low)
-        action_type = self.qnet_net(features, params).argmax(dim=-1)
+        return params, self.qnet_net(features, params)
+
+    def action_values(self, tensordict: TensorDictBase) -> Tensor:
+        """Q(s, k, x_k(s)) [*, K] of every discrete action at the actor's parameters clamped to
+        the bounds, with this policy's networks: what its greedy choice maximises (eq. 12). A
+        value diagnostic: the maximum at an episode's first step estimates its discounted return."""
+        return self._params_and_values(tensordict)[1]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        params, values = self._params_and_values(tensordict)
+        action_type = values.argmax(dim=-1)
         tensordict.set(keys.ACTION_TYPE, action_type)
         tensordict.set(keys.ACTION_PARAMS, params)
         if self.exploration is not None:
