@@ -187,13 +187,13 @@ def test_defaults_are_the_fast_tuned_configuration(algo: str) -> None:
     # α_Q = 1e-3 on the direct task for the hindsight algorithms (measured better for both),
     # the paper's 1e-2 for MP-DQN and P-DQN (measured worse at 1e-3).
     assert direct.optim.lr_qvalue == (1e-3 if algo in ("hermpdqn", "herpdqn") else 1e-2)
-    # The relay annealing and the Q-networks' LayerNorm (both tasks) were measured for
-    # HER-MPDQN only; the obstacle task keeps the plain Q-networks its runs measured.
+    # The relay annealing and the Q-networks' LayerNorm (both tasks, and the direct obstacle
+    # task) were measured for HER-MPDQN only.
     assert relay.optim.lr_schedule == ("linear" if algo == "hermpdqn" else "constant")
     assert relay.agent.layer_norm is (algo == "hermpdqn")
     assert direct.agent.layer_norm is (algo == "hermpdqn")
     obstacles = _compose("env=direct_obstacles", f"algo={algo}")
-    assert obstacles.agent.layer_norm is False
+    assert obstacles.agent.layer_norm is (algo == "hermpdqn")
     assert obstacles.optim.lr_qvalue == direct.optim.lr_qvalue
     assert relay.optim.lr_qvalue == 1e-3 and relay.optim.lr_actor == 1e-5
 

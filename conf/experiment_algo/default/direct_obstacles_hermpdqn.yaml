@@ -1,7 +1,5 @@
 # @package _global_
-# As on the direct task, but with plain Q-networks: the LayerNorm was measured on the direct
-# task only, and the obstacle task keeps the configuration its own runs measured.
+# As on the direct task, the LayerNorm in the Q-network included: over seeds 0..6, paired,
+# 0.844 ± 0.014 against 0.824 ± 0.029 with plain Q-networks (docs/beyond_the_paper.md).
 defaults:
   - /experiment_algo/default/direct_hermpdqn
-agent:
-  layer_norm: false
