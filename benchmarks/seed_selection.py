@@ -93,10 +93,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--note", default="", help="a sentence on how the sweeps were run")
     p.add_argument("--section-tag", type=section_tag, help="the section name's suffix")
     args = p.parse_args(argv)
-    tuning, confirmation = (seed_scores(*args.tuning, allowed=SEEDS["tuning"]),
-                            seed_scores(*args.confirmation, allowed=SEEDS[args.draw]))  # fmt: skip
+    tuning = seed_scores(*args.tuning, allowed=SEEDS["tuning"])
+    confirmation = seed_scores(*args.confirmation, allowed=SEEDS[args.draw])
     user = seed_scores(*args.user, allowed=range(7)) if args.user is not None else None
-    body = (f"{args.note}\n\n" if args.note else "") + section_body(args.task, tuning, confirmation, user, args.draw)  # fmt: skip
+    body = section_body(args.task, tuning, confirmation, user, args.draw)
+    body = f"{args.note}\n\n{body}" if args.note else body
     tags = [t for t in (args.draw, args.section_tag) if t and t != "confirmation"]
     title = f"Tuning and confirmation seeds: {args.task}" + (f" ({', '.join(tags)})" * bool(tags))
     update_section("_".join(["seed_selection", args.task, *tags]), title, body)

@@ -205,7 +205,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                    help="copy the runs' policies into benchmarks/checkpoints/ (the README's results)")  # fmt: skip
     args = p.parse_args(argv)
     command = f"python -m hermpdqn.train env={args.env} algo={args.algo} seed={args.seeds} -m"
-    sweep, wall = (args.sweep_dir, None) if args.sweep_dir else run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())  # fmt: skip
+    if args.sweep_dir is None:
+        sweep, wall = run_sweep(args.env, args.algo, args.seeds, args.scratch.resolve())
+    else:
+        sweep, wall = args.sweep_dir, None
     body = section_body(sweep, command, wall, args.note)
     tag = args.section_tag  # in the title too, so that the section's anchor is unique
     name = f"user_command_{args.env}_{args.algo}" + (f"_{tag}" if tag else "")
