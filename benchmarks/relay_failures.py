@@ -240,24 +240,25 @@ def _mean(x: torch.Tensor) -> str:
 
 
 def plot_curves(results: dict[str, dict[str, Any]], path: Path) -> Path:
-    """Every run's periodic evaluations against training episodes, one line per run, worst first
-    in the legend (hermpdqn.plotting.plot_seed_bands, one seed per line)."""
+    """Every run's periodic evaluations against episodes, a line per run, worst first."""
     import numpy as np
 
     from hermpdqn.plotting import plot_seed_bands
 
-    runs = sorted(results.values(), key=lambda r: r["success"])
-    lines = {f"seed {r['seed']} (final {r['success']:.3f})": [np.asarray(r["training"]["evals"], float).T]
-             for r in runs if r["training"]["evals"]}  # fmt: skip
+    runs = sorted(results.items(), key=lambda kv: kv[1]["success"])
+    lines = {f"{label} (final {r['success']:.3f})": [np.asarray(r["training"]["evals"], float).T]
+             for label, r in runs if r["training"]["evals"]}  # fmt: skip
     episodes = max(int(c[0][0][-1]) for c in lines.values()) if lines else 1
     path.parent.mkdir(parents=True, exist_ok=True)
     return plot_seed_bands(path, [("periodic greedy success rate", lines)], episodes=episodes)
 
 
-def _run_dirs(paths: list[Path]) -> list[Path]:
-    """Finished run folders: the paths that are one, and those inside the others."""
-    return [d for p in paths for d in ([p] if (p / "eval.json").is_file() else sorted(
+def run_dirs(paths: list[Path]) -> dict[str, Path]:
+    """Finished run folders (the paths, or in them) by name; ``sweep/name`` where two share one."""
+    dirs = [d for p in paths for d in ([p] if (p / "eval.json").is_file() else sorted(
         e.parent for e in p.glob("*/eval.json")))]  # fmt: skip
+    names = [d.name for d in dirs]
+    return {f"{d.parent.name}/{d.name}" if names.count(d.name) > 1 else d.name: d for d in dirs}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -269,9 +270,9 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     register_configs()
     results = {}
-    for run_dir in _run_dirs(args.runs):
-        results[run_dir.name] = classify_run(run_dir)
-        print(f"{run_dir.name}: success {results[run_dir.name]['success']:.3f}", flush=True)
+    for label, run_dir in run_dirs(args.runs).items():
+        results[label] = classify_run(run_dir)
+        print(f"{label}: success {results[label]['success']:.3f}", flush=True)
     if not results:
         print("error: no finished runs under " + " ".join(map(str, args.runs)), file=sys.stderr)
         return 1

@@ -195,3 +195,23 @@ def test_a_sweep_is_recorded_only_under_its_runs_caps(tmp_path: Path) -> None:
         recorded_sweep(
             str(sweep), {"ONEDNN_MAX_CPU_ISA": "AVX2", "MKL_ENABLE_INSTRUCTIONS": "AVX2"}
         )
+
+
+def test_the_failure_analysis_tells_apart_runs_of_two_sweeps_with_one_name(tmp_path: Path) -> None:
+    """A probe's runs beside the defaults' of the same seeds (both named ``hermpdqn-relay-seed0``)
+    stay two rows: each is labelled by its sweep folder too, and a run given by its own path
+    keeps its plain name where nothing else shares it."""
+    from benchmarks.relay_failures import run_dirs
+
+    for sweep in ("probe", "defaults"):
+        for seed in (0, 1):
+            run = tmp_path / sweep / f"hermpdqn-relay-seed{seed}"
+            run.mkdir(parents=True)
+            (run / "eval.json").write_text("{}")
+    (tmp_path / "probe" / "unfinished").mkdir()
+    found = run_dirs([tmp_path / "probe", tmp_path / "defaults" / "hermpdqn-relay-seed0"])
+    assert found == {
+        "probe/hermpdqn-relay-seed0": tmp_path / "probe" / "hermpdqn-relay-seed0",
+        "hermpdqn-relay-seed1": tmp_path / "probe" / "hermpdqn-relay-seed1",
+        "defaults/hermpdqn-relay-seed0": tmp_path / "defaults" / "hermpdqn-relay-seed0",
+    }
