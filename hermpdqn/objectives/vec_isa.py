@@ -12,10 +12,20 @@ same instruction sets, without the child processes. The first process takes the 
 once its check has passed, so that inductor's cache key of a graph is the same in every process.
 
 A user's ``TORCHINDUCTOR_VEC_ISA_OK`` is left to decide, and so are CPUs other than x86.
+
+The same options name the vector width a graph is generated for (``cpp.simdlen``: the bit width
+of the instruction set inductor picks, which ``ATEN_CPU_CAPABILITY`` can lower), so that it is
+part of inductor's cache key. Without it, inductor's cache of compiled graphs keys a CPU graph
+by neither the CPU nor ``ATEN_CPU_CAPABILITY``: a graph generated for 8-float AVX2 vectors,
+served to a process that compiles its kernels for 16-float AVX-512 ones (the cap lifted, or the
+cache folder shared by CPUs of both kinds), runs loops of one width over vectors of the other,
+overruns its buffers and aborts the process or corrupts its numbers. The width names the same
+instruction set inductor picks without it, so the generated code is the same.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -115,12 +125,34 @@ def _write_marker(marker: Path, reported: list[str]) -> None:
         pass
 
 
+def vector_width(**options: Any) -> int:
+    """The bit width of the vector instruction set inductor picks for a CPU graph under
+    ``options`` (0: none, scalar code), as :func:`torch._inductor.cpu_vec_isa.pick_vec_isa`
+    picks it: the CPU's widest usable set unless ``ATEN_CPU_CAPABILITY`` lowers it."""
+    from torch._inductor import config
+    from torch._inductor.cpu_vec_isa import pick_vec_isa
+
+    # pick_vec_isa is inductor's internal function: no public API names the set it compiles
+    # for, and this must be that very set.
+    with config.patch({k: v for k, v in options.items() if k == "cpp.vec_isa_ok"}):
+        return int(pick_vec_isa().bit_width())
+
+
 def inductor_options(device: Any, **options: Any) -> dict[str, Any]:
     """Inductor options (``torch.compile(options=...)``) for a graph on ``device``: ``options``,
-    plus ``cpp.vec_isa_ok=True`` for a CPU graph where :func:`vec_isa_verified`."""
-    if str(device).split(":")[0] == "cpu" and vec_isa_verified():
-        options.setdefault("cpp.vec_isa_ok", True)
+    plus, for a CPU graph, ``cpp.vec_isa_ok=True`` where :func:`vec_isa_verified` and
+    ``cpp.simdlen`` (:func:`vector_width`) unless set, so that inductor's cache keeps graphs of
+    different vector widths apart."""
+    if str(device).split(":")[0] == "cpu":
+        from torch._inductor import config
+
+        if vec_isa_verified():
+            options.setdefault("cpp.vec_isa_ok", True)
+        if config.cpp.simdlen is None and "cpp.simdlen" not in options:
+            # no C++ compiler, say: no width then, and inductor fails by itself, as before
+            with contextlib.suppress(Exception):
+                options["cpp.simdlen"] = vector_width(**options)
     return options
 
 
-__all__ = ["inductor_options", "vec_isa_verified"]
+__all__ = ["inductor_options", "vec_isa_verified", "vector_width"]
