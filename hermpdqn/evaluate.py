@@ -151,8 +151,11 @@ def run(args: EvaluateArgs) -> int:
     mkl_note = configure_mkl_avx512(args.mkl_avx512, device=args.device)  # before torch loads
     if mkl_note is not None:
         print(f"warning: {mkl_note}", file=sys.stderr)
-    from hermpdqn.app.checkpoint import CheckpointError
-    from hermpdqn.app.evaluation import describe_evaluation
+    from hermpdqn.app.signals import signals_deferred
+
+    with signals_deferred():  # torch's import runs whole; a signal then ends the run as usual
+        from hermpdqn.app.checkpoint import CheckpointError
+        from hermpdqn.app.evaluation import describe_evaluation
 
     try:
         out = evaluate_checkpoint(args)

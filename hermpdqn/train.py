@@ -203,12 +203,15 @@ def _train(
     if mkl_note is not None:
         logging.getLogger("hermpdqn.train").warning(mkl_note)
 
-    from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
-    from hermpdqn.app.evaluation import describe_evaluation
-    from hermpdqn.app.metrics import WandbUnavailable
-    from hermpdqn.app.run_dir import RunDirError
-    from hermpdqn.app.trainer import run_training
-    from hermpdqn.data.protocol import ReplayBufferError
+    from hermpdqn.app.signals import signals_deferred
+
+    with signals_deferred():  # torch's import runs whole; a signal then ends the run as usual
+        from hermpdqn.app.checkpoint import CheckpointError, RunWriteError
+        from hermpdqn.app.evaluation import describe_evaluation
+        from hermpdqn.app.metrics import WandbUnavailable
+        from hermpdqn.app.run_dir import RunDirError
+        from hermpdqn.app.trainer import run_training
+        from hermpdqn.data.protocol import ReplayBufferError
 
     try:
         result = run_training(cfg, run_dir=run_dir, sweep_dir=sweep_dir, overrides=overrides)

@@ -17,6 +17,35 @@ SHAPE = [*TINY, "num_envs=4", "episodes=8", "progress=null", "eval.num_envs=10"]
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_during_the_deferred_imports_reaches_the_handler_after_them(
+    sig: signal.Signals,
+) -> None:
+    """While torch is imported (``signals_deferred``) a signal is held, the block runs to its
+    end, and then the handler in place before it gets the signal, once."""
+    import os
+
+    from hermpdqn.app.signals import signals_deferred
+
+    got: list[int] = []
+
+    def handler(signum: int, frame: object) -> None:
+        got.append(signum)
+
+    before = signal.signal(sig, handler)
+    try:
+        with signals_deferred():
+            os.kill(os.getpid(), sig)
+            os.kill(os.getpid(), sig)
+            time.sleep(0.05)
+            assert got == []  # held back
+            finished = True
+        assert finished and got == [int(sig)]
+        assert signal.getsignal(sig) is handler
+    finally:
+        signal.signal(sig, before)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
 def test_a_signal_during_start_up_exits_cleanly(tmp_path: Path, sig: signal.Signals) -> None:
     proc = start_cli("hermpdqn.train", *SHAPE, f"hydra.run.dir={tmp_path}/run", cwd=tmp_path)
     # importing torch and composing take several seconds; by now the CLI has installed its
