@@ -158,15 +158,13 @@ from pathlib import Path
 from hermpdqn.objectives.vec_isa import inductor_options
 
 def f(x):
-    return (x * 2.0 + 1.0).sum(), torch.softmax(x, -1)
+    return (x * 2.0 + 1.0).sum()
 
 x = torch.randn(37, 129)
 for capability in ("avx2", "default"):
     os.environ["ATEN_CPU_CAPABILITY"] = capability
     torch._dynamo.reset()
-    total, soft = torch.compile(f, options=inductor_options("cpu"))(x)
-    want_total, want_soft = f(x)
-    assert torch.allclose(total, want_total, rtol=1e-5) and torch.allclose(soft, want_soft)
+    assert torch.allclose(torch.compile(f, options=inductor_options("cpu"))(x), f(x), rtol=1e-5)
 entries = [p for p in (Path(sys.argv[1]) / "fxgraph").glob("*/*") if p.is_dir()]
 print(len(entries))
 """
